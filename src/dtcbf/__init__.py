@@ -1,0 +1,55 @@
+"""dtcbf: discrete-time control barrier functions, high-order and adaptive (Xiong et al. 2023)."""
+
+from ._version import __version__
+from .barriers import Barrier, box, half_space, joint_limits, lower_limit, upper_limit
+from .blocks import ConstraintBlock
+from .cbf import HighOrderCBF, detect_relative_degree, psi_table
+from .classk import ClassK, Linear
+from .clf import CLF
+from .errors import (
+    ClassKError,
+    ConfigError,
+    DTCBFError,
+    InfeasibleError,
+    RelativeDegreeError,
+    ShapeError,
+    SolverError,
+    ValidationError,
+)
+from .filter import FilterResult, SafetyFilter, Status, StepProblem
+from .simulate import SimulationInterrupted, Trajectory, simulate
+from .systems import DiscreteSystem, LinearSystem
+
+__all__ = [
+    "__version__",
+    "Barrier",
+    "box",
+    "half_space",
+    "joint_limits",
+    "lower_limit",
+    "upper_limit",
+    "ConstraintBlock",
+    "HighOrderCBF",
+    "detect_relative_degree",
+    "psi_table",
+    "ClassK",
+    "Linear",
+    "CLF",
+    "DTCBFError",
+    "ValidationError",
+    "ShapeError",
+    "ClassKError",
+    "ConfigError",
+    "RelativeDegreeError",
+    "InfeasibleError",
+    "SolverError",
+    "FilterResult",
+    "SafetyFilter",
+    "Status",
+    "StepProblem",
+    "simulate",
+    "Trajectory",
+    "SimulationInterrupted",
+    "DiscreteSystem",
+    "LinearSystem",
+]

@@ -1,0 +1,81 @@
+"""The abstract interface every per-step constraint implements.
+
+A *block* contributes rows ``g(z) >= 0`` to the per-step problem of the safety filter, where
+``z = (u, extras)`` stacks the input and the block's own extra decision variables (a CLF slack,
+the virtual inputs and last gain of an adaptive CBF, ...). A block may also carry an auxiliary
+state between steps (the adaptive gains).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ConstraintBlock"]
+
+
+class ConstraintBlock(abc.ABC):
+    """Abstract base of :class:`HighOrderCBF`, :class:`CLF` and :class:`AdaptiveCBF`."""
+
+    name: str
+
+    @property
+    @abc.abstractmethod
+    def horizon(self) -> int:
+        """How many steps of prediction ``rows`` reads (``xs`` has ``horizon + 1`` states)."""
+
+    @property
+    @abc.abstractmethod
+    def row_names(self) -> list[str]:
+        """One name per row returned by :meth:`rows`."""
+
+    @abc.abstractmethod
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+        """Constraint values for a batch of candidates.
+
+        Args:
+            xs: predictions, shape ``(>= horizon + 1, B, nx)``; ``xs[i, b]`` is ``x_{k+i}`` under
+                candidate ``b``'s input.
+            extras: the block's extra decision variables per candidate, ``(B, n_extra)``.
+            aux: the block's auxiliary state at step ``k`` (``None`` for stateless blocks).
+
+        Returns:
+            ``(B, len(row_names))`` values; the constraint is ``rows >= 0``.
+        """
+
+    @abc.abstractmethod
+    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+        """Named values (barrier, ψ's, V, gains) to record along a trajectory."""
+
+    # -- extras and auxiliary state: none by default ----------------------------------------
+    @property
+    def n_extra(self) -> int:
+        return 0
+
+    @property
+    def extra_names(self) -> list[str]:
+        return []
+
+    def extra_spec(self) -> dict[str, np.ndarray]:
+        """Bounds, cost weight and target, and scale of each extra variable.
+
+        The cost of extra ``e`` is ``weight_e * (z_e - target_e)**2``.
+        """
+        empty = np.zeros(0)
+        return {"lower": empty, "upper": empty, "weight": empty, "target": empty, "scale": empty}
+
+    def initial_aux(self) -> Any:
+        """The auxiliary state at ``k = 0``."""
+        return None
+
+    def next_aux(self, aux: Any, extras: np.ndarray) -> Any:
+        """The auxiliary state at ``k + 1`` once ``extras`` were applied at ``k``."""
+        return aux
+
+    def check_relative_degree(
+        self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0
+    ) -> None:
+        """Raise :class:`dtcbf.RelativeDegreeError` if the block does not fit ``system``."""
+        return None

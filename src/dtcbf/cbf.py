@@ -1,0 +1,207 @@
+"""High-order discrete-time CBFs (paper Section III, eq. (16)-(18), Definitions 6-7).
+
+For a barrier ``h`` of relative degree ``m`` the ψ chain is
+
+    psi_0(x_k) = h(x_k)
+    psi_i(x_k) = psi_{i-1}(x_{k+1}) - psi_{i-1}(x_k) + alpha_i(psi_{i-1}(x_k)),  i = 1..m
+
+and the constraint enforced on ``u_k`` is ``psi_m(x_k) >= 0`` (eq. (18)). Evaluating
+``psi_m(x_k)`` needs ``h(x_k), ..., h(x_{k+m})``, obtained by rolling the system forward
+``m`` steps with the candidate input held (Definition 6 makes ``h(x_{k+i})``, ``i <= m``,
+independent of later inputs). ``psi_m = h(x_{k+m}) + c(x_k)`` with ``c`` independent of
+``u_k`` for every choice of the alphas, so the row is affine in ``u_k`` whenever
+``h(x_{k+m})`` is.
+
+``m = 1`` is the plain DT-CBF of Definition 5, eq. (10).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .barriers import Barrier
+from .blocks import ConstraintBlock
+from .classk import ClassK, as_class_k
+from .errors import RelativeDegreeError, ValidationError
+from .systems import DiscreteSystem
+
+__all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree"]
+
+
+def psi_table(
+    hs: np.ndarray, alphas: Sequence[ClassK], gains: Sequence[np.ndarray] | None = None
+) -> list[np.ndarray]:
+    """The ψ chain of eq. (16) (or (23) with ``gains``) from barrier values along a rollout.
+
+    Args:
+        hs: ``h(x_{k+i})`` for ``i = 0..m``, shape ``(m + 1, B)``.
+        alphas: the ``m`` class-K functions.
+        gains: optional time-varying multipliers of eq. (23): ``gains[j - 1]`` has shape
+            ``(m - j + 1, B)``, the value of ``gamma_j`` at ``k + i`` for ``i = 0..m-j``.
+
+    Returns:
+        ``[psi_0, ..., psi_m]`` where ``psi_j`` has shape ``(m - j + 1, B)``: row ``i`` is
+        ``psi_j(x_{k+i})``. ``psi_m[0]`` is the constraint value of eq. (18).
+    """
+    m = len(alphas)
+    out = [hs]
+    cur = hs
+    for j in range(1, m + 1):
+        now = cur[:-1]
+        a = alphas[j - 1](now)
+        if gains is not None:
+            a = gains[j - 1] * a
+        cur = cur[1:] - now + a
+        out.append(cur)
+    return out
+
+
+def _spread(vals: np.ndarray) -> np.ndarray:
+    """How much each row of ``vals`` (``(H, B)``) varies across the batch, relative to size."""
+    rng = vals.max(axis=1) - vals.min(axis=1)
+    return rng / np.maximum(1.0, np.abs(vals).max(axis=1))
+
+
+def detect_relative_degree(
+    system: DiscreteSystem,
+    barrier: Barrier,
+    x: Any,
+    k: int = 0,
+    *,
+    max_degree: int | None = None,
+    input_scale: Any = 1.0,
+    seed: int = 0,
+    tol: float = 1e-9,
+) -> int | None:
+    """The relative degree of ``barrier`` for ``system`` at state ``x`` (Definition 6).
+
+    Rolls the system forward from ``x`` under a few inputs (zero and random ones of size
+    ``input_scale``) and returns the first ``i >= 1`` at which ``h(x_{k+i})`` depends on
+    ``u_k``, or ``None`` if it does not within ``max_degree`` steps (default ``nx + 1``).
+    """
+    nu = system.nu
+    horizon = int(max_degree if max_degree is not None else system.nx + 1)
+    rng = np.random.default_rng(seed)
+    scale = np.broadcast_to(np.asarray(input_scale, dtype=float), (nu,))
+    U = np.vstack([np.zeros(nu), np.eye(nu) * scale, rng.standard_normal((3, nu)) * scale])
+    xs = system.rollout(np.asarray(x, dtype=float), U, k, horizon)
+    with np.errstate(invalid="ignore"):
+        hs = barrier.batch(xs)  # (horizon + 1, B)
+    for i in range(1, horizon + 1):
+        row = hs[i]
+        if not np.isfinite(row).all():
+            return None
+        if _spread(row[None, :])[0] > tol:
+            return i
+    return None
+
+
+class HighOrderCBF(ConstraintBlock):
+    """A high-order DT-CBF of relative degree ``m`` (Definition 7).
+
+    Args:
+        barrier: the barrier ``h`` (a :class:`Barrier` or a callable ``x -> float``).
+        gammas: linear class-K gains ``(gamma_1, ..., gamma_m)``, each in ``(0, 1]``; the
+            relative degree is ``m = len(gammas)``.
+        alphas: general class-K functions instead of ``gammas`` (each a :class:`ClassK`, a
+            callable checked for ``alpha(r) < r``, or a number).
+        name: label (default: the barrier's name).
+
+    The constraint is ``psi_m(x_k) >= 0``; see the module docstring.
+    """
+
+    def __init__(
+        self,
+        barrier: Barrier | Any,
+        gammas: Sequence[float] | None = None,
+        *,
+        alphas: Sequence[Any] | None = None,
+        name: str | None = None,
+    ) -> None:
+        if not isinstance(barrier, Barrier):
+            if not callable(barrier):
+                raise ValidationError(f"barrier must be a Barrier or a callable, got {barrier!r}")
+            barrier = Barrier(barrier, name=name or "h")
+        if (gammas is None) == (alphas is None):
+            raise ValidationError(
+                "give exactly one of gammas=(gamma_1, ..., gamma_m) or alphas=(alpha_1, ..., alpha_m)"
+            )
+        spec = list(gammas if gammas is not None else alphas)  # type: ignore[arg-type]
+        if len(spec) < 1:
+            raise ValidationError(
+                "gammas/alphas is empty; the relative degree m = len(gammas) must be >= 1"
+            )
+        self.barrier = barrier
+        self.name = name or barrier.name
+        self.alphas: tuple[ClassK, ...] = tuple(
+            as_class_k(a, f"{'gamma' if gammas is not None else 'alpha'}_{i + 1} of {self.name}")
+            for i, a in enumerate(spec)
+        )
+
+    @property
+    def relative_degree(self) -> int:
+        return len(self.alphas)
+
+    @property
+    def horizon(self) -> int:
+        """How many steps ahead the constraint looks."""
+        return self.relative_degree
+
+    @property
+    def is_linear(self) -> bool:
+        """Whether every class-K function is linear (then the row is affine in h values)."""
+        return all(a.is_linear for a in self.alphas)
+
+    @property
+    def row_names(self) -> list[str]:
+        return [f"psi{self.relative_degree}[{self.name}]"]
+
+    # -- evaluation -------------------------------------------------------------------------
+    def chain(self, xs: np.ndarray) -> list[np.ndarray]:
+        """The ψ table (see :func:`psi_table`) from a rollout ``xs`` of shape ``(>= m+1, B, nx)``."""
+        m = self.relative_degree
+        hs = self.barrier.batch(xs[: m + 1])
+        return psi_table(hs, self.alphas)
+
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+        """Constraint values ``psi_m(x_k)`` for each candidate, shape ``(B, 1)``."""
+        return self.chain(xs)[-1][0][:, None]
+
+    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+        """Barrier and ψ values at ``x_k`` (``xs`` is a rollout under the applied input)."""
+        table = self.chain(xs)
+        out = {self.name: float(table[0][0, 0])}
+        for j in range(1, self.relative_degree + 1):
+            out[f"psi{j}[{self.name}]"] = float(table[j][0, 0])
+        return out
+
+    def check_relative_degree(
+        self, system: DiscreteSystem, x: Any, k: int = 0, *, input_scale: Any = 1.0
+    ) -> None:
+        """Raise :class:`RelativeDegreeError` unless ``h`` has relative degree ``m`` at ``x``."""
+        m = self.relative_degree
+        detected = detect_relative_degree(
+            system, self.barrier, x, k, max_degree=max(m, system.nx) + 1, input_scale=input_scale
+        )
+        if detected == m:
+            return
+        if detected is None:
+            msg = (
+                f"barrier {self.name!r} was given relative degree {m}, but u_k does not appear in "
+                f"h(x_(k+i)) for any i <= {max(m, system.nx) + 1} at x = {np.asarray(x)}: "
+                "this input cannot influence the barrier"
+            )
+        else:
+            msg = (
+                f"barrier {self.name!r} has relative degree {detected} for {system.name}, but the "
+                f"CBF was built with relative degree {m} (len(gammas) = {m}); "
+                f"u_k first appears in h(x_(k+{detected})). Use {detected} class-K gains, "
+                f"e.g. HighOrderCBF(barrier, gammas={tuple([0.5] * detected)})"
+            )
+        raise RelativeDegreeError(msg, declared=m, detected=detected, barrier=self.name)
+
+    def __repr__(self) -> str:
+        return f"HighOrderCBF({self.name!r}, m={self.relative_degree}, alphas={list(self.alphas)})"

@@ -1,0 +1,119 @@
+"""Class-K functions for discrete-time CBFs (paper Definitions 3-5, Remark 2).
+
+A discrete-time CBF needs ``alpha(r) < r`` for every ``r > 0`` (Definition 4) on top of the
+class-K properties (continuous, strictly increasing, ``alpha(0) = 0``). For the linear choice
+``alpha(r) = gamma r`` this reads ``0 < gamma <= 1`` (Remark 2 admits ``gamma = 1``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .errors import ClassKError
+
+__all__ = ["ClassK", "Linear", "as_class_k"]
+
+# Probe points for checking a user's alpha at construction: from tiny to large arguments.
+_PROBES = np.concatenate([np.geomspace(1e-8, 1e8, 49)])
+
+
+class ClassK:
+    """A class-K function ``alpha`` with ``alpha(r) < r`` for ``r > 0``.
+
+    Args:
+        fn: the function, applied element-wise to arrays. It is called on the barrier value
+            ``psi_{i-1}(x_k)``, which may be negative outside the safe set; ``fn`` must accept
+            negative arguments (an extended class-K function).
+        name: label for messages.
+        linear_gain: set when ``fn(r) == linear_gain * r``; lets the filter know the CBF rows
+            are affine in the ψ values.
+
+    Raises:
+        ClassKError: if ``fn(0) != 0``, ``fn`` is not strictly increasing on the probe points,
+            or ``fn(r) >= r`` for some probed ``r > 0`` (excepting ``r`` itself when
+            ``linear_gain == 1``).
+    """
+
+    def __init__(
+        self, fn: Callable[[Any], Any], *, name: str = "alpha", linear_gain: float | None = None
+    ):
+        if not callable(fn):
+            raise ClassKError(f"{name} must be callable r -> alpha(r), got {fn!r}")
+        self.fn = fn
+        self.name = name
+        self.linear_gain = linear_gain
+        if linear_gain is None:
+            self._check()
+
+    def _check(self) -> None:
+        name = self.name
+        try:
+            at0 = float(np.asarray(self.fn(np.zeros(1)), dtype=float).reshape(-1)[0])
+            vals = np.asarray(self.fn(_PROBES.copy()), dtype=float).reshape(-1)
+        except Exception as exc:  # noqa: BLE001 - report any failure of the user's function
+            raise ClassKError(
+                f"{name} failed when called on an array of arguments: {exc!r}; "
+                "class-K functions must accept NumPy arrays element-wise"
+            ) from exc
+        if vals.shape != _PROBES.shape or not np.isfinite(vals).all() or not np.isfinite(at0):
+            raise ClassKError(f"{name} must return finite values of the same shape as its argument")
+        if abs(at0) > 1e-12:
+            raise ClassKError(f"{name}(0) = {at0}, but a class-K function needs alpha(0) = 0")
+        if np.any(np.diff(vals) <= 0) or vals[0] <= 0:
+            i = int(np.flatnonzero(np.diff(np.concatenate([[0.0], vals])) <= 0)[0])
+            raise ClassKError(
+                f"{name} is not strictly increasing: {name}({_PROBES[i]:.3g}) = {vals[i]:.6g}; "
+                "class-K functions must be strictly increasing with alpha(0) = 0"
+            )
+        bad = vals >= _PROBES
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ClassKError(
+                f"{name}({_PROBES[i]:.3g}) = {vals[i]:.6g} is not below its argument; a "
+                "discrete-time CBF needs alpha(r) < r for r > 0 (Definition 4 of the paper), "
+                "e.g. alpha(r) = gamma r with 0 < gamma < 1"
+            )
+
+    def __call__(self, r: Any) -> np.ndarray:
+        if self.linear_gain is not None:
+            return self.linear_gain * np.asarray(r, dtype=float)
+        return np.asarray(self.fn(np.asarray(r, dtype=float)), dtype=float)
+
+    @property
+    def is_linear(self) -> bool:
+        return self.linear_gain is not None
+
+    def __repr__(self) -> str:
+        if self.linear_gain is not None:
+            return f"Linear({self.linear_gain})"
+        return f"ClassK({self.name})"
+
+
+def Linear(gamma: float, *, name: str = "gamma") -> ClassK:
+    """The linear class-K function ``alpha(r) = gamma r`` with ``0 < gamma <= 1``.
+
+    Raises:
+        ClassKError: if ``gamma`` is not a finite number in ``(0, 1]``.
+    """
+    try:
+        g = float(gamma)
+    except (TypeError, ValueError) as exc:
+        raise ClassKError(f"{name} must be a number in (0, 1], got {gamma!r}") from exc
+    if not np.isfinite(g) or not 0.0 < g <= 1.0:
+        raise ClassKError(
+            f"{name} = {gamma!r} is outside (0, 1]; a discrete-time CBF needs "
+            "alpha(r) = gamma r < r for r > 0 (Remark 2: 0 < gamma <= 1)"
+        )
+    return ClassK(lambda r: g * r, name=name, linear_gain=g)
+
+
+def as_class_k(value: Any, name: str) -> ClassK:
+    """Accept a :class:`ClassK`, a number (linear gain) or a callable."""
+    if isinstance(value, ClassK):
+        return value
+    if callable(value):
+        return ClassK(value, name=name)
+    return Linear(value, name=name)

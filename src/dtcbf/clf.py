@@ -1,0 +1,124 @@
+"""Discrete-time control Lyapunov functions (paper Definition 1, eq. (3), problems (11)/(19)).
+
+The relaxed DT-CLF condition is
+
+    V(x_{k+1}) - V(x_k) + c3 * rho(x_k) <= delta
+
+with ``rho(x) = ||x||^2`` (eq. (3), the default ``rate="norm"``) or ``rho(x) = V(x)``
+(``rate="value"``), and the slack ``delta`` penalised by ``weight * delta**2`` in the cost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .blocks import ConstraintBlock
+from .errors import ValidationError
+
+__all__ = ["CLF", "clf_decrease"]
+
+
+def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) -> np.ndarray:
+    """``V(x_{k+1}) - V(x_k) + c3 * rho(x_k)``, the left side of eq. (3)."""
+    return v_next - v_now + c3 * rate_term
+
+
+def _positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValidationError(f"{name} = {value!r}; it must be a finite number {bound}")
+    return v
+
+
+class CLF(ConstraintBlock):
+    """A relaxed DT-CLF constraint on the state.
+
+    Args:
+        V: ``x (nx,) -> float``, the Lyapunov function.
+        c3: decrease rate ``c3 > 0`` of eq. (3).
+        weight: ``p`` in the cost term ``p * delta**2``.
+        rate: ``"norm"`` for ``c3 ||x_k||^2`` (eq. (3) literally) or ``"value"`` for
+            ``c3 V(x_k)``.
+        relaxed: when ``False`` there is no slack and the condition is a hard constraint.
+        V_batch: optional vectorised ``X (B, nx) -> (B,)``.
+        name: label.
+    """
+
+    @property
+    def horizon(self) -> int:
+        return 1
+
+    def __init__(
+        self,
+        V: Callable[[np.ndarray], Any],
+        *,
+        c3: float,
+        weight: float = 1.0,
+        rate: str = "norm",
+        relaxed: bool = True,
+        V_batch: Callable[[np.ndarray], Any] | None = None,
+        name: str = "V",
+    ) -> None:
+        if not callable(V):
+            raise ValidationError(f"V must be callable x -> V(x), got {V!r}")
+        if rate not in ("norm", "value"):
+            raise ValidationError(f"rate = {rate!r}; use 'norm' (c3 ||x||^2) or 'value' (c3 V(x))")
+        self.V = V
+        self.V_batch = V_batch
+        self.c3 = _positive(c3, "c3")
+        self.weight = _positive(weight, "weight")
+        self.rate = rate
+        self.relaxed = bool(relaxed)
+        self.name = name
+
+    # -- block protocol ---------------------------------------------------------------------
+    @property
+    def n_extra(self) -> int:
+        return 1 if self.relaxed else 0
+
+    @property
+    def extra_names(self) -> list[str]:
+        return [f"delta[{self.name}]"] if self.relaxed else []
+
+    def extra_spec(self) -> dict[str, np.ndarray]:
+        n = self.n_extra
+        return {
+            "lower": np.full(n, -np.inf),
+            "upper": np.full(n, np.inf),
+            "weight": np.full(n, self.weight),
+            "target": np.zeros(n),
+            "scale": np.ones(n),
+        }
+
+    @property
+    def row_names(self) -> list[str]:
+        return [f"clf[{self.name}]"]
+
+    def _values(self, X: np.ndarray) -> np.ndarray:
+        if self.V_batch is not None:
+            return np.asarray(self.V_batch(X), dtype=float).reshape(X.shape[0])
+        return np.array([float(np.asarray(self.V(x), dtype=float).reshape(())) for x in X])
+
+    def _rate_term(self, x: np.ndarray, v_now: float) -> float:
+        return float(x @ x) if self.rate == "norm" else v_now
+
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+        """``delta - (V(x_{k+1}) - V(x_k) + c3 rho(x_k)) >= 0`` for each candidate."""
+        x = xs[0, 0]
+        v_now = float(self._values(xs[0, :1])[0])
+        dec = clf_decrease(self._values(xs[1]), v_now, self._rate_term(x, v_now), self.c3)
+        delta = extras[:, 0] if self.relaxed else 0.0
+        return (delta - dec)[:, None]
+
+    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+        return {self.name: float(self._values(xs[0, :1])[0])}
+
+    def __repr__(self) -> str:
+        return f"CLF({self.name!r}, c3={self.c3}, weight={self.weight}, rate={self.rate!r})"

@@ -1,0 +1,215 @@
+"""The 3-link elbow arm used as the stand-in for the paper's robot (SPEC.md Sec. 1).
+
+The paper takes its arm's parameters from "the Appendix of [29]" ("Discrete dynamics of robot
+arms"), which could not be found. :class:`ElbowArm3` is the documented stand-in: an
+anthropomorphic (elbow) arm whose
+
+* joint 1 yaws about the vertical axis ``z``; joints 2 and 3 pitch about parallel horizontal
+  axes; ``q2`` is the elevation of link 2 above the horizontal plane and ``q3`` the angle of
+  link 3 relative to link 2 (link 3's elevation is ``q2 + q3``);
+* link 1 is a vertical column of height ``l1`` that adds only a yaw inertia
+  ``I1z = m1 (l1/4)^2 / 2``;
+* links 2 and 3 are uniform thin rods (centre of mass at ``l/2``, inertia ``m l^2 / 12`` about
+  any axis perpendicular to the rod, none about its own axis);
+* gravity acts along ``-z``.
+
+With ``c2 = cos q2``, ``c3 = cos q3``, ``c23 = cos(q2 + q3)``, ``s3 = sin q3``:
+
+    B11 = I1z + m2 l2^2 c2^2/3 + m3 l3^2 c23^2/12 + m3 (2 l2 c2 + l3 c23)^2/4
+    B12 = B13 = 0
+    B22 = m2 l2^2/3 + m3 l2^2 + m3 l2 l3 c3 + m3 l3^2/3
+    B23 = m3 l3 (l2 c3/2 + l3/3)
+    B33 = m3 l3^2/3
+    f1  = 0
+    f2  = -g [m2 l2 c2/2 + m3 (l2 c2 + l3 c23/2)]
+          - (qd1^2/2) [(m2/3 + m3) l2^2 sin 2q2 + m3 l2 l3 sin(2q2+q3) + m3 l3^2 sin(2q2+2q3)/3]
+    f3  = -m3 l3 [g c23/2 + l2 qd1^2 (s3 + sin(2q2+q3))/4 + l2 (qd2^2 + qd2 qd3) s3/2
+                  + l3 qd1^2 sin(2q2+2q3)/6]
+
+where ``f = dL/dq`` (see :class:`dtcbf.models.ManipulatorModel`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import ShapeError, ValidationError
+from .manipulator import ManipulatorModel
+
+__all__ = ["ElbowArm3"]
+
+
+def _triple(value: Any, name: str) -> tuple[float, float, float]:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"{name} must be three positive numbers, got {value!r}") from exc
+    if arr.shape != (3,):
+        raise ShapeError(f"{name} has shape {arr.shape}, expected (3,): one value per link")
+    if not (np.isfinite(arr).all() and (arr > 0).all()):
+        raise ValidationError(f"{name} must be positive and finite, got {tuple(arr.tolist())}")
+    a, b, c = arr.tolist()
+    return (a, b, c)
+
+
+@dataclass(frozen=True)
+class ElbowArm3:
+    """The 3-link elbow arm standing in for the unavailable "Appendix of [29]".
+
+    See the module docstring for its geometry and closed forms.
+
+    Args:
+        masses: ``(m1, m2, m3)`` [kg], positive.
+        lengths: ``(l1, l2, l3)`` [m], positive.
+        gravity: ``g`` [m/s^2] along ``-z``, finite and non-negative.
+    """
+
+    masses: tuple[float, float, float] = (30.0, 30.0, 30.0)
+    lengths: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    gravity: float = 9.81
+    _k: tuple[float, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        m1, m2, m3 = _triple(self.masses, "masses")
+        l1, l2, l3 = _triple(self.lengths, "lengths")
+        g = self.gravity
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)):
+            raise ValidationError(f"gravity must be a non-negative number [m/s^2], got {g!r}")
+        g = float(g)
+        if not (math.isfinite(g) and g >= 0.0):
+            raise ValidationError(f"gravity must be finite and non-negative [m/s^2], got {g!r}")
+        object.__setattr__(self, "masses", (m1, m2, m3))
+        object.__setattr__(self, "lengths", (l1, l2, l3))
+        object.__setattr__(self, "gravity", g)
+        i1z = m1 * (l1 / 4.0) ** 2 / 2.0
+        a = (m2 / 3.0 + m3) * l2**2  # coefficient of c2^2 in B11, constant part of B22
+        b = m3 * l2 * l3  # coefficient of c2 c23 in B11, of c3 in B22
+        c = m3 * l3**2 / 3.0  # coefficient of c23^2 in B11, B33
+        g2 = g * (m2 * l2 / 2.0 + m3 * l2)  # gravity torque coefficient of c2
+        g23 = g * m3 * l3 / 2.0  # gravity torque coefficient of c23
+        # constant potential: link 1's centre at l1/2, the shoulder of links 2 and 3 at l1
+        p0 = g * (m1 * l1 / 2.0 + (m2 + m3) * l1)
+        object.__setattr__(self, "_k", (i1z, a, b, c, g2, g23, p0))
+
+    # -- single configuration -------------------------------------------------------------
+
+    @staticmethod
+    def _unpack(q: Any, name: str) -> list[float]:
+        arr = np.asarray(q, dtype=float)
+        if arr.shape != (3,):
+            raise ShapeError(f"{name} has shape {arr.shape}, expected (3,)")
+        return arr.tolist()  # type: ignore[no-any-return]
+
+    def inertia(self, q: Any) -> np.ndarray:
+        """Inertia matrix ``B(q)``, shape ``(3, 3)`` [kg m^2], for ``q`` of shape ``(3,)``."""
+        _, q2, q3 = self._unpack(q, "q")
+        i1z, a, b, c = self._k[:4]
+        c2 = math.cos(q2)
+        c3 = math.cos(q3)
+        c23 = math.cos(q2 + q3)
+        b11 = i1z + a * c2 * c2 + b * c2 * c23 + c * c23 * c23
+        b22 = a + b * c3 + c
+        b23 = 0.5 * b * c3 + c
+        return np.array((b11, 0.0, 0.0, 0.0, b22, b23, 0.0, b23, c)).reshape(3, 3)
+
+    def generalized_force(self, q: Any, qd: Any) -> np.ndarray:
+        """Generalised force ``f = dL/dq``, shape ``(3,)`` [N m]."""
+        _, q2, q3 = self._unpack(q, "q")
+        w1, w2, w3 = self._unpack(qd, "qd")
+        _, a, b, c, g2, g23, _ = self._k
+        s3 = math.sin(q3)
+        c23 = math.cos(q2 + q3)
+        s_a = math.sin(2.0 * q2)
+        s_b = math.sin(2.0 * q2 + q3)
+        s_c = math.sin(2.0 * (q2 + q3))
+        w1s = w1 * w1
+        f2 = -g2 * math.cos(q2) - g23 * c23 - 0.5 * w1s * (a * s_a + b * s_b + c * s_c)
+        f3 = -g23 * c23 - 0.25 * b * w1s * (s3 + s_b) - 0.5 * b * s3 * w2 * (w2 + w3)
+        f3 -= 0.5 * c * w1s * s_c
+        return np.array((0.0, f2, f3))
+
+    def kinetic_energy(self, q: Any, qd: Any) -> float:
+        """Kinetic energy ``1/2 qd^T B(q) qd`` [J]."""
+        w = np.asarray(qd, dtype=float)
+        if w.shape != (3,):
+            raise ShapeError(f"qd has shape {w.shape}, expected (3,)")
+        return 0.5 * float(w @ self.inertia(q) @ w)
+
+    def potential_energy(self, q: Any) -> float:
+        """Gravitational potential ``P(q)`` [J], heights measured from the base of link 1."""
+        _, q2, q3 = self._unpack(q, "q")
+        g2, g23, p0 = self._k[4:]
+        return p0 + g2 * math.sin(q2) + g23 * math.sin(q2 + q3)
+
+    def lagrangian(self, q: Any, qd: Any) -> float:
+        """Lagrangian ``L = kinetic_energy - potential_energy`` [J]."""
+        return self.kinetic_energy(q, qd) - self.potential_energy(q)
+
+    # -- batches --------------------------------------------------------------------------
+
+    @staticmethod
+    def _batch(Q: Any, name: str) -> np.ndarray:
+        arr = np.asarray(Q, dtype=float)
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise ShapeError(f"{name} has shape {arr.shape}, expected (B, 3)")
+        return arr
+
+    def inertia_batch(self, Q: Any) -> np.ndarray:
+        """Inertia matrices for ``Q`` of shape ``(B, 3)``: shape ``(B, 3, 3)``."""
+        Q = self._batch(Q, "Q")
+        i1z, a, b, c = self._k[:4]
+        c2 = np.cos(Q[:, 1])
+        c3 = np.cos(Q[:, 2])
+        c23 = np.cos(Q[:, 1] + Q[:, 2])
+        out = np.zeros((Q.shape[0], 3, 3))
+        out[:, 0, 0] = i1z + c2 * (a * c2 + b * c23) + c * c23 * c23
+        out[:, 1, 1] = (a + c) + b * c3
+        b23 = c + 0.5 * b * c3
+        out[:, 1, 2] = b23
+        out[:, 2, 1] = b23
+        out[:, 2, 2] = c
+        return out
+
+    def force_batch(self, Q: Any, QD: Any) -> np.ndarray:
+        """Generalised forces for ``Q``, ``QD`` of shape ``(B, 3)``: shape ``(B, 3)``."""
+        Q = self._batch(Q, "Q")
+        QD = self._batch(QD, "QD")
+        if QD.shape != Q.shape:
+            raise ShapeError(f"QD has shape {QD.shape}, expected {Q.shape} like Q")
+        _, a, b, c, g2, g23, _ = self._k
+        q2 = Q[:, 1]
+        q3 = Q[:, 2]
+        w1s = QD[:, 0] ** 2
+        w2 = QD[:, 1]
+        s3 = np.sin(q3)
+        c23 = np.cos(q2 + q3)
+        s_b = np.sin(2.0 * q2 + q3)
+        s_c = np.sin(2.0 * (q2 + q3))
+        out = np.zeros_like(Q)
+        out[:, 1] = (
+            -g2 * np.cos(q2) - g23 * c23 - 0.5 * w1s * (a * np.sin(2.0 * q2) + b * s_b + c * s_c)
+        )
+        out[:, 2] = (
+            -g23 * c23
+            - 0.25 * b * w1s * (s3 + s_b)
+            - 0.5 * b * s3 * w2 * (w2 + QD[:, 2])
+            - 0.5 * c * w1s * s_c
+        )
+        return out
+
+    def model(self) -> ManipulatorModel:
+        """This arm as a :class:`ManipulatorModel` (n = 3, with the batch functions)."""
+        m = ", ".join(f"{v:g}" for v in self.masses)
+        ln = ", ".join(f"{v:g}" for v in self.lengths)
+        return ManipulatorModel(
+            3,
+            self.inertia,
+            self.generalized_force,
+            inertia_batch=self.inertia_batch,
+            force_batch=self.force_batch,
+            name=f"ElbowArm3(m=({m}) kg, l=({ln}) m)",
+        )
