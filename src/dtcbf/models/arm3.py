@@ -72,6 +72,14 @@ class ElbowArm3:
     lengths: tuple[float, float, float] = (1.0, 1.0, 1.0)
     gravity: float = 9.81
     _k: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _B_ang: np.ndarray = field(init=False, repr=False, compare=False)
+    _B_lin: np.ndarray = field(init=False, repr=False, compare=False)
+    _B_off: np.ndarray = field(init=False, repr=False, compare=False)
+    _f_ang: np.ndarray = field(init=False, repr=False, compare=False)
+    _f_phase: np.ndarray = field(init=False, repr=False, compare=False)
+    _f_grav: np.ndarray = field(init=False, repr=False, compare=False)
+    _f_w1: np.ndarray = field(init=False, repr=False, compare=False)
+    _f_w23: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         m1, m2, m3 = _triple(self.masses, "masses")
@@ -94,6 +102,38 @@ class ElbowArm3:
         # constant potential: link 1's centre at l1/2, the shoulder of links 2 and 3 at l1
         p0 = g * (m1 * l1 / 2.0 + (m2 + m3) * l1)
         object.__setattr__(self, "_k", (i1z, a, b, c, g2, g23, p0))
+        # Constant matrices of the batch forms (read-only, fixed by the parameters).
+        # inertia: entries (B11, B22, B23, B32, B33) = lin @ cos(ang @ q) + off, with
+        # c2^2 = (1 + cos 2q2)/2, c2 c23 = (cos q3 + cos(2q2+q3))/2, c23^2 = (1 + cos(2q2+2q3))/2
+        B_ang = [[0, 0, 1], [0, 2, 0], [0, 2, 1], [0, 2, 2]]  # q3, 2q2, 2q2+q3, 2q2+2q3
+        B_lin = [
+            [b / 2, a / 2, b / 2, c / 2],
+            [b, 0, 0, 0],
+            [b / 2, 0, 0, 0],
+            [b / 2, 0, 0, 0],
+            [0, 0, 0, 0],
+        ]
+        B_off = [[i1z + (a + c) / 2], [a + c], [c], [c], [c]]
+        # force: sin(ang @ q + phase) has rows cos q2, cos(q2+q3), sin q3, sin 2q2,
+        # sin(2q2+q3), sin(2q2+2q3)
+        f_ang = [[0, 1, 0], [0, 1, 1], [0, 0, 1], [0, 2, 0], [0, 2, 1], [0, 2, 2]]
+        f_phase = [[math.pi / 2], [math.pi / 2], [0], [0], [0], [0]]
+        f_grav = [[0, 0], [-g2, -g23], [0, -g23]]
+        f_w1 = [[0, 0, 0, 0], [0, -a / 2, -b / 2, -c / 2], [-b / 4, 0, -b / 4, -c / 2]]
+        f_w23 = [[0], [0], [-b / 2]]
+        for label, value in (
+            ("_B_ang", B_ang),
+            ("_B_lin", B_lin),
+            ("_B_off", B_off),
+            ("_f_ang", f_ang),
+            ("_f_phase", f_phase),
+            ("_f_grav", f_grav),
+            ("_f_w1", f_w1),
+            ("_f_w23", f_w23),
+        ):
+            arr = np.array(value, dtype=float)
+            arr.flags.writeable = False
+            object.__setattr__(self, label, arr)
 
     # -- single configuration -------------------------------------------------------------
 
@@ -159,47 +199,33 @@ class ElbowArm3:
         return arr
 
     def inertia_batch(self, Q: Any) -> np.ndarray:
-        """Inertia matrices for ``Q`` of shape ``(B, 3)``: shape ``(B, 3, 3)``."""
+        """Inertia matrices for ``Q`` of shape ``(B, 3)``: shape ``(B, 3, 3)``.
+
+        Every entry of ``B`` is affine in ``cos`` of ``q3, 2 q2, 2 q2 + q3, 2 q2 + 2 q3``
+        (product-to-sum), so one ``cos`` and one matrix product give the whole batch.
+        """
         Q = self._batch(Q, "Q")
-        i1z, a, b, c = self._k[:4]
-        c2 = np.cos(Q[:, 1])
-        c3 = np.cos(Q[:, 2])
-        c23 = np.cos(Q[:, 1] + Q[:, 2])
-        out = np.zeros((Q.shape[0], 3, 3))
-        out[:, 0, 0] = i1z + c2 * (a * c2 + b * c23) + c * c23 * c23
-        out[:, 1, 1] = (a + c) + b * c3
-        b23 = c + 0.5 * b * c3
-        out[:, 1, 2] = b23
-        out[:, 2, 1] = b23
-        out[:, 2, 2] = c
-        return out
+        vals = self._B_lin @ np.cos(self._B_ang @ Q.T) + self._B_off
+        out = np.zeros((Q.shape[0], 9))
+        out[:, (0, 4, 5, 7, 8)] = vals.T
+        return out.reshape(-1, 3, 3)
 
     def force_batch(self, Q: Any, QD: Any) -> np.ndarray:
-        """Generalised forces for ``Q``, ``QD`` of shape ``(B, 3)``: shape ``(B, 3)``."""
+        """Generalised forces for ``Q``, ``QD`` of shape ``(B, 3)``: shape ``(B, 3)``.
+
+        ``f`` is linear in ``cos q2, cos(q2+q3)`` (gravity), in ``qd1^2`` times the sines of
+        ``q3, 2 q2, 2 q2 + q3, 2 q2 + 2 q3``, and in ``qd2 (qd2 + qd3) sin q3``.
+        """
         Q = self._batch(Q, "Q")
         QD = self._batch(QD, "QD")
         if QD.shape != Q.shape:
             raise ShapeError(f"QD has shape {QD.shape}, expected {Q.shape} like Q")
-        _, a, b, c, g2, g23, _ = self._k
-        q2 = Q[:, 1]
-        q3 = Q[:, 2]
-        w1s = QD[:, 0] ** 2
+        S = np.sin(self._f_ang @ Q.T + self._f_phase)  # rows: c2, c23, s3, s2q2, s.., s..
+        w1sq = QD[:, 0] ** 2
         w2 = QD[:, 1]
-        s3 = np.sin(q3)
-        c23 = np.cos(q2 + q3)
-        s_b = np.sin(2.0 * q2 + q3)
-        s_c = np.sin(2.0 * (q2 + q3))
-        out = np.zeros_like(Q)
-        out[:, 1] = (
-            -g2 * np.cos(q2) - g23 * c23 - 0.5 * w1s * (a * np.sin(2.0 * q2) + b * s_b + c * s_c)
-        )
-        out[:, 2] = (
-            -g23 * c23
-            - 0.25 * b * w1s * (s3 + s_b)
-            - 0.5 * b * s3 * w2 * (w2 + QD[:, 2])
-            - 0.5 * c * w1s * s_c
-        )
-        return out
+        w23 = w2 * (w2 + QD[:, 2])
+        F = self._f_grav @ S[:2] + (self._f_w1 @ S[2:]) * w1sq + self._f_w23 * (S[2] * w23)
+        return F.T
 
     def model(self) -> ManipulatorModel:
         """This arm as a :class:`ManipulatorModel` (n = 3, with the batch functions)."""

@@ -1,0 +1,254 @@
+"""What every reproduced experiment shares: run summaries, claims, outputs and progress."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._version import __version__
+from ..io import atomic_write, write_json
+from ..simulate import SimulationInterrupted, Trajectory, simulate
+
+__all__ = [
+    "Claim",
+    "ExperimentOutput",
+    "run_summary",
+    "summary_document",
+    "finite_or_none",
+    "progress_bar",
+    "save_figure",
+    "run_with_progress",
+    "format_table",
+    "RunSpec",
+    "execute",
+    "ExperimentInterrupted",
+]
+
+
+def finite_or_none(values: Any) -> Any:
+    """JSON-safe copy: floats that are not finite become ``None`` (JSON has no inf/NaN)."""
+    if isinstance(values, dict):
+        return {k: finite_or_none(v) for k, v in values.items()}
+    if isinstance(values, (list, tuple)):
+        return [finite_or_none(v) for v in values]
+    if isinstance(values, np.ndarray):
+        return finite_or_none(values.tolist())
+    if isinstance(values, (np.floating, float)):
+        v = float(values)
+        return v if math.isfinite(v) else None
+    if isinstance(values, np.integer):
+        return int(values)
+    if isinstance(values, np.bool_):
+        return bool(values)
+    return values
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim of the paper and whether it held in the reproduction, with the evidence."""
+
+    id: int
+    text: str
+    held: bool
+    evidence: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def run_summary(
+    name: str,
+    traj: Trajectory,
+    *,
+    u_min: Sequence[float],
+    u_max: Sequence[float],
+    adaptive: bool,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The ``runs[]`` entry of ``summary.json`` for one trajectory (schema in the README)."""
+    lo = np.asarray(u_min, dtype=float)
+    hi = np.asarray(u_max, dtype=float)
+    infeasible = traj.infeasible_steps
+    mins = {k: float(np.min(v)) for k, v in traj.barriers.items()}
+    max_violation = max([max(0.0, -m) for m in mins.values()], default=0.0)
+    if traj.steps:
+        in_viol = float(max(np.max(lo - traj.u), np.max(traj.u - hi), 0.0))
+    else:
+        in_viol = 0.0
+    times = traj.solve_time * 1e6
+    has_times = bool(traj.steps) and bool(np.any(times > 0))
+    out: dict[str, Any] = {
+        "name": name,
+        "adaptive": bool(adaptive),
+        "steps": traj.steps,
+        "partial": bool(traj.partial),
+        "u_min": finite_or_none(lo),
+        "u_max": finite_or_none(hi),
+        "infeasible_steps": int(infeasible.size),
+        "first_infeasible_step": int(infeasible[0]) if infeasible.size else None,
+        "max_violation": max_violation,
+        "max_input_violation": in_viol,
+        "min_barrier": mins,
+        "solve_time_us": {
+            "median": float(np.median(times)) if has_times else None,
+            "p99": float(np.percentile(times, 99)) if has_times else None,
+        },
+    }
+    if extra:
+        out.update(extra)
+    return finite_or_none(out)
+
+
+def summary_document(
+    experiment: str, config: Any, runs: list[dict[str, Any]], claims: list[Claim], *, partial: bool
+) -> dict[str, Any]:
+    """The whole ``summary.json`` document."""
+    cfg = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    return finite_or_none(
+        {
+            "experiment": experiment,
+            "dtcbf_version": __version__,
+            "partial": bool(partial),
+            "config": cfg,
+            "runs": runs,
+            "claims": [c.to_dict() for c in claims],
+        }
+    )
+
+
+@dataclass
+class ExperimentOutput:
+    """What an experiment wrote: the summary document and the files."""
+
+    summary: dict[str, Any]
+    files: list[Path]
+
+
+def save_figure(fig: Any, path: Path) -> Path:
+    """Save a Matplotlib figure atomically (format from the suffix)."""
+    fmt = path.suffix.lstrip(".")
+    return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=130))
+
+
+def progress_bar(label: str, total: int) -> Callable[[int, int], None] | None:
+    """A tqdm bar on stderr that shows itself only for runs longer than a second."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is in the experiments extra
+        return None
+    bar = tqdm(total=total, desc=label, file=sys.stderr, delay=1.0, leave=False, unit="step")
+
+    def update(done: int, n: int) -> None:
+        bar.update(done - bar.n)
+        if done >= n:
+            bar.close()
+
+    return update
+
+
+def run_with_progress(label: str, steps: int, fn: Callable[[Any], Trajectory]) -> Trajectory:
+    """Run ``fn(progress_callback)``; an interrupt still returns through SimulationInterrupted."""
+    cb = progress_bar(label, steps)
+    try:
+        return fn(cb)
+    except SimulationInterrupted:
+        raise
+    finally:
+        if cb is not None:
+            cb(steps, steps)
+
+
+def format_table(runs: list[dict[str, Any]]) -> str:
+    """A short human-readable table of the runs."""
+    head = f"{'run':<14} {'steps':>6} {'infeasible':>10} {'first':>6} {'max viol':>10} {'max u viol':>10} {'median us':>10}"
+    lines = [head, "-" * len(head)]
+    for r in runs:
+        med = r["solve_time_us"]["median"]
+        first = r["first_infeasible_step"]
+        lines.append(
+            f"{r['name']:<14} {r['steps']:>6} {r['infeasible_steps']:>10} "
+            f"{'-' if first is None else first:>6} {r['max_violation']:>10.3g} "
+            f"{r['max_input_violation']:>10.3g} {'-' if med is None else f'{med:.0f}':>10}"
+        )
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One closed-loop run of an experiment."""
+
+    name: str
+    system: Any
+    filter: Any
+    x0: np.ndarray
+    steps: int
+    nominal: Callable[[int, np.ndarray], Any]
+    u_min: Sequence[float]
+    u_max: Sequence[float]
+    adaptive: bool = False
+    barriers: Sequence[Any] | None = None
+
+
+class ExperimentInterrupted(KeyboardInterrupt):
+    """Ctrl-C during an experiment; what was computed is on disk, marked partial."""
+
+    def __init__(self, files: list[Path]):
+        super().__init__("experiment interrupted; partial results saved")
+        self.files = files
+
+
+def execute(
+    experiment: str,
+    config: Any,
+    specs: list[RunSpec],
+    out: Path,
+    conclude: Callable[[dict[str, Trajectory], Path], tuple[list[Claim], list[Path]]],
+) -> ExperimentOutput:
+    """Run every spec (saving each trajectory as soon as it is done), then ``conclude``.
+
+    ``conclude(trajectories, out_dir)`` returns the claims and the figure files. On Ctrl-C the
+    interrupted run is saved as a partial trajectory, ``summary.json`` is written with
+    ``"partial": true`` for what exists, and :class:`ExperimentInterrupted` is raised.
+    """
+    out = Path(out) / experiment
+    trajs: dict[str, Trajectory] = {}
+    files: list[Path] = []
+
+    def summaries() -> list[dict[str, Any]]:
+        by = {s.name: s for s in specs}
+        return [
+            run_summary(n, tr, u_min=by[n].u_min, u_max=by[n].u_max, adaptive=by[n].adaptive)
+            for n, tr in trajs.items()
+        ]
+
+    for spec in specs:
+        meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
+        try:
+            tr = run_with_progress(
+                f"{experiment} {spec.name}",
+                spec.steps,
+                lambda cb, spec=spec, meta=meta: simulate(
+                    spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
+                    barriers=spec.barriers, progress=cb, meta=meta,
+                ),
+            )  # fmt: skip
+        except SimulationInterrupted as exc:
+            trajs[spec.name] = exc.trajectory
+            files.append(exc.trajectory.save(out / f"{spec.name}.npz"))
+            doc = summary_document(experiment, config, summaries(), [], partial=True)
+            files.append(write_json(out / "summary.json", doc))
+            raise ExperimentInterrupted(files) from exc
+        trajs[spec.name] = tr
+        files.append(tr.save(out / f"{spec.name}.npz"))
+    claims, figures = conclude(trajs, out)
+    files.extend(figures)
+    doc = summary_document(experiment, config, summaries(), claims, partial=False)
+    files.append(write_json(out / "summary.json", doc))
+    return ExperimentOutput(summary=doc, files=files)
