@@ -1,6 +1,7 @@
 """dtcbf: discrete-time control barrier functions, high-order and adaptive (Xiong et al. 2023)."""
 
 from ._version import __version__
+from .adaptive import AdaptiveCBF, GainCLF
 from .barriers import Barrier, box, half_space, joint_limits, lower_limit, upper_limit
 from .blocks import ConstraintBlock
 from .cbf import HighOrderCBF, detect_relative_degree, psi_table
@@ -22,6 +23,8 @@ from .systems import DiscreteSystem, LinearSystem
 
 __all__ = [
     "__version__",
+    "AdaptiveCBF",
+    "GainCLF",
     "Barrier",
     "box",
     "half_space",

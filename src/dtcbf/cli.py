@@ -73,7 +73,10 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str) -> int:
         try:
             result = get(name).run(out, fmt=fmt)
         except ExperimentInterrupted as exc:
-            print(f"\ndtcbf: {name} interrupted; partial results kept in {out / name}", file=sys.stderr)
+            print(
+                f"\ndtcbf: {name} interrupted; partial results kept in {out / name}",
+                file=sys.stderr,
+            )
             for f in exc.files:
                 print(f"  {f}", file=sys.stderr)
             return EXIT_INTERRUPTED

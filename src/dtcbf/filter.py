@@ -433,9 +433,20 @@ class SafetyFilter:
             dead_bad = ~live & (g0 < -self.tol)
             A = Js[live] / norms[live, None]
             b = (Js[live] @ (z / D) - g0[live]) / norms[live] + 0.1 * self.tol
+            if it == 0:
+                # Curvature seen by the wide stencil (one scaled unit): second differences above
+                # rounding level. Affine rows show none.
+                noise = (
+                    64
+                    * np.finfo(float).eps
+                    * (np.abs(g0) + np.abs(second).max(axis=1, initial=0.0))
+                )
+                curved = np.abs(second) > (1e-9 * norms + noise)[:, None]
+                row_curved = curved.any(axis=1)
+                var_curved = curved.any(axis=0)
             Hq = np.diag(Hs)
             if it > 0 and lam_rows is not None:
-                Hq = Hq + self._lagrangian_curvature(x, k, aux, z, D, lam_rows)
+                Hq = Hq + self._lagrangian_curvature(x, k, aux, z, D, lam_rows, var_curved)
             # Quadratic model of the Lagrangian around zeta = z / D: its gradient at zeta is the
             # true cost gradient and its Hessian is Hq (= diag(Hs) on the first, affine pass).
             sol = solve_qp(Hq, fs + (np.diag(Hs) - Hq) @ (z / D), A, b, lbs, ubs)
@@ -454,10 +465,9 @@ class SafetyFilter:
             g_pred = g0 + J @ (z_new - z)
             scale_rows = np.where(live, norms, 1.0)
             lin_err = np.abs(g_true - g_pred) / scale_rows
-            curv = np.max(np.abs(second), axis=1, initial=0.0) / scale_rows
             step = np.max(np.abs((z_new - z) / D), initial=0.0)
             z = z_new
-            if np.all(lin_err <= 1e-9) and (np.all(curv <= 1e-9) or step <= 1e-9):
+            if np.all(lin_err <= 1e-9) and (not row_curved.any() or step <= 1e-9):
                 converged = True
                 break
             h = D * 1e-5  # refine: narrow stencil for the nonlinear iterations
@@ -486,24 +496,32 @@ class SafetyFilter:
         return result
 
     # -- SQP helpers ------------------------------------------------------------------------
-    def _lagrangian_curvature(self, x, k, aux, z, D, lam) -> np.ndarray:
-        """``-sum_j lam_j Hess g_j`` in scaled variables, made positive semidefinite."""
+    def _lagrangian_curvature(self, x, k, aux, z, D, lam, curved) -> np.ndarray:
+        """``-sum_j lam_j Hess g_j`` in scaled variables, made positive semidefinite.
+
+        Only the Hessian columns of the ``curved`` variables (those whose second differences
+        did not vanish) are computed, by differencing the rows' Jacobians.
+        """
         nz = self.nz
         active = np.flatnonzero(lam > 0)
         Hc = np.zeros((nz, nz))
-        if active.size == 0:
+        C = np.flatnonzero(curved)
+        if active.size == 0 or C.size == 0:
             return Hc
         eps = 1e-4
-        cols = []
-        for i in range(nz):
+        cols = {}
+        for i in C:
             e = np.zeros(nz)
             e[i] = eps * D[i]
             _, Jp, _, _ = self._linearise(x, k, aux, z + e, D * 1e-5)
             _, Jm, _, _ = self._linearise(x, k, aux, z - e, D * 1e-5)
-            cols.append((Jp - Jm) / (2 * eps))  # d J / d zeta_i  in (rows, z) units
+            cols[i] = (Jp - Jm) / (2 * eps) * D[None, :]  # d/dzeta_i of grad_zeta g, (rows, nz)
         for j in active:
-            Hj = np.array([c[j] * D for c in cols])  # (nz, nz) in scaled variables
-            Hj = 0.5 * (Hj + Hj.T)
+            M = np.zeros((nz, nz))
+            for i in C:
+                M[i] = cols[i][j]
+            Hj = M + M.T
+            Hj[np.ix_(C, C)] *= 0.5
             Hc -= lam[j] * Hj
         w, V = np.linalg.eigh(Hc)
         return (V * np.maximum(w, 0.0)) @ V.T

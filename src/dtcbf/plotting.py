@@ -17,7 +17,9 @@ from .simulate import Trajectory
 __all__ = ["new_figure", "plot_states", "plot_inputs"]
 
 
-def new_figure(nrows: int, *, ncols: int = 1, height: float = 2.2, width: float = 7.5) -> tuple[Any, np.ndarray]:
+def new_figure(
+    nrows: int, *, ncols: int = 1, height: float = 2.2, width: float = 7.5
+) -> tuple[Any, np.ndarray]:
     """A figure with a column of shared-x axes; returns ``(fig, axes)`` (axes as a flat array)."""
     try:
         from matplotlib.figure import Figure

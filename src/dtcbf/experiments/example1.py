@@ -59,7 +59,9 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
 
     # The first-order DT-CBF of Definition 5 must be rejected: eq. (15) has no u in it.
     try:
-        SafetyFilter(system, [HighOrderCBF(barrier, gammas=(cfg.gamma1,))]).check_relative_degree(x0)
+        SafetyFilter(system, [HighOrderCBF(barrier, gammas=(cfg.gamma1,))]).check_relative_degree(
+            x0
+        )
         raised, detected = False, None
     except RelativeDegreeError as exc:
         raised, detected = True, exc.detected

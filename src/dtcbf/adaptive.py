@@ -1,0 +1,326 @@
+"""Adaptive discrete-time CBFs (paper Section IV, eq. (22)-(25), Definition 8, problem (31)).
+
+For a barrier ``h`` of relative degree ``m`` the class-K terms carry time-varying gains:
+
+    psi_0 = h,   psi_j(x_k, Gamma_k) = Delta psi_{j-1} + gamma_j(k) * alpha_j(psi_{j-1}),
+
+Gains ``gamma_1 .. gamma_{m-1}`` are outputs of auxiliary chains (22)
+
+    gamma_{i,1}(k+1) = gamma_{i,1}(k) + gamma_{i,2}(k), ..., gamma_{i,m-i}(k+1) = gamma_{i,m-i}(k) + v_i(k)
+
+so ``gamma_i = gamma_{i,1}`` has relative degree ``m - i`` in the virtual input ``v_i``;
+``gamma_m`` is a decision variable in ``(0, 1)``. Inside ``psi_m(x_k, Gamma_k)`` the gain
+``gamma_j`` is read at ``k + i`` (``i = 0..m-j``) along the auxiliary rollout, where ``v_j``
+appears exactly once (at ``i = m - j``); for linear ``alpha_j`` the row is therefore affine in
+``(u, v, gamma_m)``.
+
+The per-step decision variables added by one :class:`AdaptiveCBF` are, in order,
+``v_1 .. v_{m-1}``, ``gamma_m`` and (with a gain CLF) one slack ``delta_i`` per CLF. Its rows:
+
+* (25)/(31b): ``psi_m(x_k, Gamma_k) >= 0``;
+* (31c): for each ``i < m`` the high-order DT-CBFs ``H_lo = gamma_i - gamma_min`` and
+  ``H_hi = gamma_max - gamma_i`` of relative degree ``m - i`` on the auxiliary chain, with
+  linear gains ``beta_lo`` and ``beta_hi``;
+* (31d): optionally ``V_i(gamma_i(k+1)) - V_i(gamma_i(k)) + c3 rho <= delta_i`` with
+  ``V_i = (gamma_i - gamma_i*)^2`` and ``rho = gamma_i(k)^2`` (the paper's literal
+  ``c3 ||gamma_1k||^2``, ``rate="literal"``) or ``rho = V_i`` (``rate="value"``).
+
+Cost (31a): ``P2 sum v_i^2 + P3 sum delta_i^2 + P4 (gamma_m - gamma_m*)^2`` (``P1`` is the
+filter's ``input_weight``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .barriers import Barrier
+from .blocks import ConstraintBlock
+from .cbf import detect_relative_degree, psi_table
+from .classk import ClassK
+from .errors import ClassKError, RelativeDegreeError, ValidationError
+
+__all__ = ["AdaptiveCBF", "GainCLF"]
+
+
+def _in_unit(value: Any, name: str, *, closed: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+    ok = (0.0 <= v <= 1.0) if closed else (0.0 < v < 1.0)
+    if not np.isfinite(v) or not ok:
+        raise ValidationError(
+            f"{name} = {value!r}; it must lie in {'[0, 1]' if closed else '(0, 1)'}"
+        )
+    return v
+
+
+def _nonneg(value: Any, name: str, *, positive: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+    if not np.isfinite(v) or v < 0 or (positive and v == 0):
+        raise ValidationError(
+            f"{name} = {value!r}; it must be a finite number {'> 0' if positive else '>= 0'}"
+        )
+    return v
+
+
+@dataclass(frozen=True)
+class GainCLF:
+    """DT-CLF on the adaptive gains, eq. (31d): ``V_i = (gamma_i - target_i)^2``.
+
+    Args:
+        targets: ``gamma_i*`` for ``i = 1..m-1`` (a number applies to all).
+        c3: decrease rate.
+        weight: ``P3`` on each slack ``delta_i``.
+        rate: ``"literal"`` (``c3 gamma_i(k)^2``, the paper's text) or ``"value"`` (``c3 V_i``).
+    """
+
+    targets: Any = 0.8
+    c3: float = 1.0
+    weight: float = 1.0
+    rate: str = "literal"
+
+    def __post_init__(self) -> None:
+        if self.rate not in ("literal", "value"):
+            raise ValidationError(
+                f"rate = {self.rate!r}; use 'literal' (c3 gamma^2) or 'value' (c3 V)"
+            )
+        _nonneg(self.c3, "GainCLF c3", positive=True)
+        _nonneg(self.weight, "GainCLF weight", positive=True)
+
+
+class AdaptiveCBF(ConstraintBlock):
+    """An adaptive DT-CBF of relative degree ``m`` (Definition 8); see the module docstring.
+
+    Args:
+        barrier: the barrier ``h``.
+        relative_degree: ``m >= 1``.
+        gamma0: initial gains ``gamma_1(0) .. gamma_{m-1}(0)`` (a number applies to all).
+        gamma_m_target: ``gamma_m*`` in the cost term ``P4 (gamma_m - gamma_m*)^2``.
+        gamma_min, gamma_max: the gains are kept in ``[gamma_min, gamma_max]`` (inside (0, 1)).
+        gamma_m_bounds: bounds of the decision variable ``gamma_m`` (strict (0, 1) read as
+            ``[1e-6, 1 - 1e-6]`` by default).
+        betas: ``(beta_lo, beta_hi)`` of the DT-CBFs (31c) on the auxiliary chains.
+        alphas: base class-K functions ``alpha_1..alpha_m`` multiplied by the gains (default
+            the identity, i.e. linear class-K with gain ``gamma_j``); each needs ``alpha(r) <= r``.
+        clf: optional :class:`GainCLF` (31d).
+        v_weight: ``P2``.
+        gamma_m_weight: ``P4``.
+        name: label.
+    """
+
+    def __init__(
+        self,
+        barrier: Barrier,
+        relative_degree: int,
+        *,
+        gamma0: Any = 0.8,
+        gamma_m_target: float = 0.05,
+        gamma_min: float = 1e-3,
+        gamma_max: float = 1.0 - 1e-3,
+        gamma_m_bounds: tuple[float, float] = (1e-6, 1.0 - 1e-6),
+        betas: tuple[float, float] = (0.2, 0.5),
+        alphas: Sequence[Any] | None = None,
+        clf: GainCLF | None = None,
+        v_weight: float = 1.0,
+        gamma_m_weight: float = 1.0,
+        name: str | None = None,
+    ) -> None:
+        if not isinstance(barrier, Barrier):
+            raise ValidationError(f"barrier must be a Barrier, got {barrier!r}")
+        m = relative_degree
+        if not isinstance(m, (int, np.integer)) or isinstance(m, bool) or m < 1:
+            raise ValidationError(f"relative_degree = {m!r}; it must be an integer >= 1")
+        self.barrier = barrier
+        self.name = name or barrier.name
+        self.m = int(m)
+        self.gamma_min = _in_unit(gamma_min, "gamma_min")
+        self.gamma_max = _in_unit(gamma_max, "gamma_max")
+        if self.gamma_min >= self.gamma_max:
+            raise ValidationError(f"gamma_min = {gamma_min} must be below gamma_max = {gamma_max}")
+        g0 = np.broadcast_to(np.asarray(gamma0, dtype=float), (self.m - 1,)).copy()
+        for i, g in enumerate(g0):
+            if not self.gamma_min <= g <= self.gamma_max:
+                raise ValidationError(
+                    f"gamma0[{i}] = {g} is outside [gamma_min, gamma_max] = "
+                    f"[{self.gamma_min}, {self.gamma_max}]"
+                )
+        self.gamma0 = g0
+        lo, hi = (float(b) for b in gamma_m_bounds)
+        if not (0.0 < lo < hi < 1.0):
+            raise ValidationError(
+                f"gamma_m_bounds = {gamma_m_bounds}; need 0 < low < high < 1 (gamma_m in (0, 1))"
+            )
+        self.gamma_m_bounds = (lo, hi)
+        self.gamma_m_target = _in_unit(gamma_m_target, "gamma_m_target")
+        self.betas = (
+            _in_unit(betas[0], "betas[0]", closed=True),
+            _in_unit(betas[1], "betas[1]", closed=True),
+        )
+        if min(self.betas) <= 0:
+            raise ClassKError(f"betas = {betas}; each beta must lie in (0, 1]")
+        if alphas is None:
+            self.alphas = tuple(
+                ClassK(lambda r: r, name="identity", linear_gain=1.0) for _ in range(self.m)
+            )
+        else:
+            if len(alphas) != self.m:
+                raise ValidationError(f"alphas has {len(alphas)} entries, expected m = {self.m}")
+            self.alphas = tuple(
+                a if isinstance(a, ClassK) else ClassK(a, name=f"alpha_{i + 1} of {self.name}")
+                for i, a in enumerate(alphas)
+            )
+        self.clf = clf
+        if clf is not None:
+            self.clf_targets = np.broadcast_to(
+                np.asarray(clf.targets, dtype=float), (self.m - 1,)
+            ).copy()
+        self.v_weight = _nonneg(v_weight, "v_weight", positive=True)
+        self.gamma_m_weight = _nonneg(gamma_m_weight, "gamma_m_weight", positive=True)
+
+    # -- layout -----------------------------------------------------------------------------
+    @property
+    def relative_degree(self) -> int:
+        return self.m
+
+    @property
+    def horizon(self) -> int:
+        return self.m
+
+    @property
+    def _n_clf(self) -> int:
+        return (self.m - 1) if self.clf is not None else 0
+
+    @property
+    def n_extra(self) -> int:
+        return (self.m - 1) + 1 + self._n_clf
+
+    @property
+    def extra_names(self) -> list[str]:
+        n = self.name
+        out = [f"v{i + 1}[{n}]" for i in range(self.m - 1)] + [f"gamma{self.m}[{n}]"]
+        return out + [f"delta{i + 1}[{n}]" for i in range(self._n_clf)]
+
+    def extra_spec(self) -> dict[str, np.ndarray]:
+        m1, nc = self.m - 1, self._n_clf
+        lo, hi = self.gamma_m_bounds
+        inf = np.inf
+        w_delta = self.clf.weight if self.clf is not None else 1.0
+        return {
+            "lower": np.concatenate([np.full(m1, -inf), [lo], np.full(nc, -inf)]),
+            "upper": np.concatenate([np.full(m1, inf), [hi], np.full(nc, inf)]),
+            "weight": np.concatenate(
+                [np.full(m1, self.v_weight), [self.gamma_m_weight], np.full(nc, w_delta)]
+            ),
+            "target": np.concatenate([np.zeros(m1), [self.gamma_m_target], np.zeros(nc)]),
+            "scale": np.concatenate([np.full(m1, 0.1), [1.0], np.ones(nc)]),
+        }
+
+    @property
+    def row_names(self) -> list[str]:
+        n, m = self.name, self.m
+        out = [f"psi{m}[{n}]"]
+        for i in range(1, m):
+            out += [f"gamma{i}_min[{n}]", f"gamma{i}_max[{n}]"]
+        out += [f"clf_gamma{i + 1}[{n}]" for i in range(self._n_clf)]
+        return out
+
+    # -- auxiliary state --------------------------------------------------------------------
+    def initial_aux(self) -> tuple[np.ndarray, ...]:
+        """Chain states ``(gamma_{i,1}, ..., gamma_{i,m-i})`` for ``i = 1..m-1``."""
+        return tuple(
+            np.concatenate([[self.gamma0[i - 1]], np.zeros(self.m - i - 1)])
+            for i in range(1, self.m)
+        )
+
+    def next_aux(self, aux: tuple[np.ndarray, ...], extras: np.ndarray) -> tuple[np.ndarray, ...]:
+        return tuple(
+            self._chain_step(s[None, :], np.array([extras[i]]))[0] for i, s in enumerate(aux)
+        )
+
+    @staticmethod
+    def _chain_step(S: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """One step of chain (22) for a batch: ``S (B, n)``, ``v (B,)``."""
+        out = S.copy()
+        out[:, :-1] += S[:, 1:]
+        out[:, -1] += v
+        return out
+
+    def _gain_paths(self, aux: tuple[np.ndarray, ...], V: np.ndarray) -> list[np.ndarray]:
+        """``gamma_i(k + t)`` for ``t = 0..m-i`` per candidate, for ``i = 1..m-1``: ``(m-i+1, B)``."""
+        B = V.shape[0]
+        paths = []
+        for i in range(1, self.m):
+            S = np.broadcast_to(aux[i - 1], (B, self.m - i)).copy()
+            rows = [S[:, 0].copy()]
+            for _ in range(self.m - i):
+                S = self._chain_step(S, V[:, i - 1])
+                rows.append(S[:, 0].copy())
+            paths.append(np.array(rows))
+        return paths
+
+    # -- rows -------------------------------------------------------------------------------
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+        m = self.m
+        B = extras.shape[0]
+        V = extras[:, : m - 1]
+        gm = extras[:, m - 1]
+        paths = self._gain_paths(aux, V)
+        hs = self.barrier.batch(xs[: m + 1])
+        gains = [p for p in paths] + [gm[None, :]]
+        out = [psi_table(hs, self.alphas, gains)[-1][0]]
+        b_lo, b_hi = self.betas
+        for i in range(1, m):
+            p = paths[i - 1]  # gamma_i along t = 0..m-i, relative degree m-i in v_i
+            n = m - i
+            lo = psi_table(p - self.gamma_min, [_lin(b_lo)] * n)[-1][0]
+            hi = psi_table(self.gamma_max - p, [_lin(b_hi)] * n)[-1][0]
+            out += [lo, hi]
+        if self.clf is not None:
+            deltas = extras[:, m:]
+            for i in range(1, m):
+                p = paths[i - 1]
+                # gamma_i one step ahead: reached through the chain, v_i only if m - i == 1
+                g_now, g_next = p[0], p[1]
+                tgt = self.clf_targets[i - 1]
+                v_now = (g_now - tgt) ** 2
+                rho = g_now**2 if self.clf.rate == "literal" else v_now
+                out.append(deltas[:, i - 1] - ((g_next - tgt) ** 2 - v_now + self.clf.c3 * rho))
+        return np.array(out).T.reshape(B, -1)
+
+    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+        hs = self.barrier.batch(xs[:1])
+        out = {self.name: float(hs[0, 0])}
+        for i in range(1, self.m):
+            out[f"gamma{i}[{self.name}]"] = float(aux[i - 1][0])
+        return out
+
+    def check_relative_degree(
+        self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0
+    ) -> None:
+        m = self.m
+        det = detect_relative_degree(
+            system, self.barrier, x, k, max_degree=max(m, system.nx) + 1, input_scale=input_scale
+        )
+        if det != m:
+            raise RelativeDegreeError(
+                f"barrier {self.name!r} has relative degree {det} for {system.name}, but the "
+                f"AdaptiveCBF was built with relative_degree={m}; use relative_degree={det}",
+                declared=m,
+                detected=det,
+                barrier=self.name,
+            )
+
+    def __repr__(self) -> str:
+        return f"AdaptiveCBF({self.name!r}, m={self.m})"
+
+
+def _lin(beta: float) -> ClassK:
+    return ClassK(lambda r: beta * r, name="beta", linear_gain=beta)
