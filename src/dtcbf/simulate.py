@@ -36,6 +36,7 @@ class Trajectory:
         status: per-step status names ``(N,)``.
         policy: per-step policy that produced ``u`` ``(N,)``.
         solve_time: per-step filter time [s] ``(N,)`` (zeros without a filter).
+        diagnosis: per-step diagnosis text of infeasible or failed steps (``""`` otherwise).
         barriers: ``h(x_k)`` for each recorded barrier, ``(N + 1,)`` each.
         values: per-step named values from the filter's report (ψ's, V, adaptive gains) ``(N,)``.
         constraints: per-step value of every constraint row at the applied input ``(N,)``.
@@ -53,6 +54,7 @@ class Trajectory:
     status: np.ndarray
     policy: np.ndarray
     solve_time: np.ndarray
+    diagnosis: np.ndarray
     barriers: dict[str, np.ndarray] = field(default_factory=dict)
     values: dict[str, np.ndarray] = field(default_factory=dict)
     constraints: dict[str, np.ndarray] = field(default_factory=dict)
@@ -79,6 +81,7 @@ class Trajectory:
             "t": self.t, "x": self.x, "u": self.u, "u_nom": self.u_nom,
             "feasible": self.feasible, "status": self.status.astype(str),
             "policy": self.policy.astype(str), "solve_time": self.solve_time,
+            "diagnosis": self.diagnosis.astype(str),
         }  # fmt: skip
         for g in self._GROUPS:
             for name, arr in getattr(self, g).items():
@@ -102,6 +105,7 @@ class Trajectory:
                 t=data["t"], x=data["x"], u=data["u"], u_nom=data["u_nom"],
                 feasible=data["feasible"].astype(bool), status=data["status"],
                 policy=data["policy"], solve_time=data["solve_time"],
+                diagnosis=data["diagnosis"] if "diagnosis" in data.files else np.full(data["u"].shape[0], ""),
                 partial=bool(meta.pop("partial", False)), meta=meta, **groups,
             )  # fmt: skip
 
@@ -190,6 +194,7 @@ def simulate(
     feas = np.ones(N, dtype=bool)
     status = np.full(N, "", dtype=object)
     policy = np.full(N, "", dtype=object)
+    notes = np.full(N, "", dtype=object)
     times = np.zeros(N)
     values: dict[str, np.ndarray] = {}
     rows: dict[str, np.ndarray] = {}
@@ -209,6 +214,7 @@ def simulate(
         return Trajectory(
             t=np.arange(n + 1) * dt, x=xs, u=U[:n], u_nom=Un[:n], feasible=feas[:n],
             status=status[:n].astype(str), policy=policy[:n].astype(str), solve_time=times[:n],
+            diagnosis=notes[:n].astype(str),
             barriers={b.name: b.batch(xs) for b in bars},
             values={k_: v[:n] for k_, v in values.items()},
             constraints={k_: v[:n] for k_, v in rows.items()},
@@ -234,6 +240,7 @@ def simulate(
                 feas[k] = res.feasible
                 status[k], policy[k] = res.status.value, res.policy
                 times[k] = res.solve_time
+                notes[k] = res.diagnosis or ""
                 record(values, k, res.report)
                 record(rows, k, res.constraints)
                 record(extras, k, res.extras)

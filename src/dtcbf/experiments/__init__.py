@@ -12,6 +12,8 @@ __all__ = ["REGISTRY", "get"]
 
 REGISTRY: dict[str, str] = {
     "example1": "dtcbf.experiments.example1",
+    "hocbf": "dtcbf.experiments.hocbf",
+    "adaptive": "dtcbf.experiments.adaptive",
 }
 
 

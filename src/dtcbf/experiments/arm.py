@@ -1,0 +1,103 @@
+"""The paper's manipulator set-up (Sec. V-C), shared by the ``hocbf`` and ``adaptive`` experiments.
+
+The arm is the documented stand-in of SPEC.md §1 (:class:`dtcbf.models.ElbowArm3`): the
+paper's own parameters (the "Appendix of [29]") are unavailable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import pi
+
+import numpy as np
+
+from ..barriers import Barrier, lower_limit, upper_limit
+from ..models import ElbowArm3, discrete_manipulator
+
+__all__ = [
+    "ArmSetup",
+    "reference",
+    "reference_velocity",
+    "build_system",
+    "initial_state",
+    "pd_nominal",
+    "limit_barrier",
+]
+
+
+@dataclass(frozen=True)
+class ArmSetup:
+    """Sec. V-C: sampling time, reference, PD gains, joint limits and torque bounds."""
+
+    T: float = 0.01  # [s]
+    steps: int = 2000  # 20 s; the paper does not give the duration
+    masses: tuple[float, float, float] = (30.0, 30.0, 30.0)  # [kg]
+    lengths: tuple[float, float, float] = (1.0, 1.0, 1.0)  # [m]
+    gravity: float = 9.81  # [m/s^2]
+    a_policy: str = "unit"  # a_k of eq. (27): "unit" or "reference-ratio"
+    ratio_threshold: float = 1e-3  # [rad/s], for "reference-ratio"
+    kp: tuple[float, float, float] = (5000.0, 6000.0, 4000.0)
+    kd: tuple[float, float, float] = (300.0, 500.0, 100.0)
+    q_min: tuple[float, float, float] = (-pi, -pi / 8, -5 * pi / 12)  # [rad]
+    q_max: tuple[float, float, float] = (3 * pi / 5, 3 * pi / 4, pi)  # [rad]
+    u_min: tuple[float, float, float] = (-1000.0, -1600.0, -800.0)  # [N m]
+    u_max: tuple[float, float, float] = (800.0, 1400.0, 1000.0)  # [N m]
+
+
+def reference(t: np.ndarray | float) -> np.ndarray:
+    """``r(t) = [2pi/3 sin t, pi/2 sin(0.65 t) + pi/3, pi/2 cos(1.5 t)]`` [rad]; ``(..., 3)``."""
+    t = np.asarray(t, dtype=float)
+    return np.stack(
+        [2 * pi / 3 * np.sin(t), pi / 2 * np.sin(0.65 * t) + pi / 3, pi / 2 * np.cos(1.5 * t)],
+        axis=-1,
+    )
+
+
+def reference_velocity(t: np.ndarray | float) -> np.ndarray:
+    """``dr/dt`` [rad/s]; ``(..., 3)``."""
+    t = np.asarray(t, dtype=float)
+    return np.stack(
+        [2 * pi / 3 * np.cos(t), 0.65 * pi / 2 * np.cos(0.65 * t), -1.5 * pi / 2 * np.sin(1.5 * t)],
+        axis=-1,
+    )
+
+
+def build_system(setup: ArmSetup):
+    """The discrete manipulator (27)/(28) of the stand-in arm."""
+    arm = ElbowArm3(masses=setup.masses, lengths=setup.lengths, gravity=setup.gravity)
+    return discrete_manipulator(
+        arm.model(),
+        T=setup.T,
+        a=setup.a_policy,
+        reference_velocity=reference_velocity if setup.a_policy == "reference-ratio" else None,
+        ratio_threshold=setup.ratio_threshold,
+        name="3-link arm (stand-in)",
+    )
+
+
+def initial_state() -> np.ndarray:
+    """``q(0) = r(0)``, ``qd(0) = dr/dt(0)``."""
+    return np.concatenate([reference(0.0), reference_velocity(0.0)])
+
+
+def pd_nominal(setup: ArmSetup):
+    """``u_nom = Kp (r(t_k) - q_k) + Kd (dr(t_k) - qd_k)``."""
+    kp = np.asarray(setup.kp)
+    kd = np.asarray(setup.kd)
+    T = setup.T
+
+    def nominal(k: int, x: np.ndarray) -> np.ndarray:
+        t = k * T
+        return kp * (reference(t) - x[:3]) + kd * (reference_velocity(t) - x[3:])
+
+    return nominal
+
+
+def limit_barrier(name: str, setup: ArmSetup) -> Barrier:
+    """``h_i = q_i,max - q_i`` or ``b_i = q_i - q_i,min`` (eq. (29)) by the paper's name."""
+    kind, i = name[0], int(name[1:]) - 1
+    if kind == "h":
+        return upper_limit(i, setup.q_max[i], name=name)
+    if kind == "b":
+        return lower_limit(i, setup.q_min[i], name=name)
+    raise ValueError(f"unknown joint-limit barrier {name!r}; use h1..h3 or b1..b3")

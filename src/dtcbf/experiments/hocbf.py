@@ -1,0 +1,130 @@
+"""Sec. V-D (Figs. 1-2): high-order DT-CBFs keep the 3-link arm within its joint limits.
+
+Barriers (29) ``h1, h2, b2, b3`` of relative degree 2 with linear class-K gains, torque bounds,
+problem (19) without the CLF. Also runs the PD loop unfiltered for comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..cbf import HighOrderCBF
+from ..filter import SafetyFilter
+from ..plotting import plot_inputs, plot_states
+from ..simulate import Trajectory
+from .arm import ArmSetup, build_system, initial_state, limit_barrier, pd_nominal, reference
+from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
+
+NAME = "hocbf"
+DESCRIPTION = "Sec. V-D (Figs. 1-2): joint limits of the 3-link arm by high-order DT-CBFs"
+
+# Active-constraint threshold on a row value psi_2 (rad) for the claim about u vs u_nom.
+ACTIVE_TOL = 1e-8
+# The paper says "most of the time"; we read that as at least this share of the active steps.
+MOST = 0.9
+
+
+@dataclass(frozen=True)
+class Config:
+    arm: ArmSetup = field(default_factory=ArmSetup)
+    gammas: dict[str, tuple[float, float]] = field(
+        default_factory=lambda: {
+            "h1": (0.9, 0.1),
+            "h2": (0.9, 0.1),
+            "b2": (0.2, 0.8),
+            "b3": (0.2, 0.8),
+        }
+    )
+
+
+def make_filter(cfg: Config, system) -> SafetyFilter:
+    cbfs = [HighOrderCBF(limit_barrier(n, cfg.arm), gammas=g) for n, g in cfg.gammas.items()]
+    return SafetyFilter(system, cbfs, u_min=cfg.arm.u_min, u_max=cfg.arm.u_max)
+
+
+def _direction_evidence(tr: Trajectory) -> tuple[bool, str]:
+    """When an upper (lower) joint constraint is active, is u_i below (above) u_nom_i?"""
+    parts, ok = [], True
+    for name, row in tr.constraints.items():
+        bar = name[name.index("[") + 1 : -1]
+        i = int(bar[1:]) - 1
+        active = np.abs(row) <= ACTIVE_TOL
+        n = int(active.sum())
+        if n == 0:
+            parts.append(f"{bar}: never active")
+            continue
+        du = tr.u[active, i] - tr.u_nom[active, i]
+        good = int(np.sum(du <= 0)) if bar[0] == "h" else int(np.sum(du >= 0))
+        ok = ok and good >= MOST * n
+        parts.append(
+            f"{bar}: u{i + 1} {'<=' if bar[0] == 'h' else '>='} u_nom{i + 1} at {good}/{n} active steps"
+        )
+    return ok, "; ".join(parts)
+
+
+def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
+    cfg = config or Config()
+    a = cfg.arm
+    system = build_system(a)
+    flt = make_filter(cfg, system)
+    x0, nominal = initial_state(), pd_nominal(a)
+    barriers = [b.barrier for b in flt.blocks]
+    bounds = dict(u_min=a.u_min, u_max=a.u_max)
+    specs = [
+        RunSpec("hocbf", system, flt, x0, a.steps, nominal, **bounds),
+        RunSpec("unfiltered", system, None, x0, a.steps, nominal, barriers=barriers, **bounds),
+    ]
+
+    def conclude(trajs: dict[str, Trajectory], out_dir: Path):
+        h, free = trajs["hocbf"], trajs["unfiltered"]
+        mins = {k: float(v.min()) for k, v in h.barriers.items()}
+        lo, hi = np.asarray(a.u_min), np.asarray(a.u_max)
+        u_viol = float(max(np.max(lo - h.u), np.max(h.u - hi), 0.0))
+        joints_ok = all(v >= -1e-9 for v in mins.values())
+        direction_ok, direction = _direction_evidence(h)
+        claims = [
+            Claim(
+                1,
+                "V-D: all four joint constraints and all torque bounds hold at every step.",
+                bool(joints_ok and u_viol <= 0.0),
+                "min barrier over 2000 steps: "
+                + ", ".join(f"{k} = {v:.3g}" for k, v in mins.items())
+                + f"; max torque-bound violation {u_viol:.3g} N m; unfiltered PD: "
+                + ", ".join(f"{k} = {v.min():.3g}" for k, v in free.barriers.items()),
+            ),
+            Claim(
+                2,
+                "V-D: the filter stays feasible at every step.",
+                bool(h.feasible.all()),
+                f"{int((~h.feasible).sum())} infeasible steps of {h.steps}"
+                + (
+                    f", first at k = {int(h.infeasible_steps[0])}"
+                    if h.infeasible_steps.size
+                    else ""
+                ),
+            ),
+            Claim(
+                3,
+                "V-D: when an upper (lower) joint constraint is active, u is pulled below (above) u_nom "
+                f"'most of the time' (read as at least {MOST:.0%} of the active steps, |psi2| <= {ACTIVE_TOL:g}).",
+                direction_ok,
+                direction,
+            ),
+        ]
+        labels = ["q1 [rad]", "q2 [rad]", "q3 [rad]"]
+        fig = plot_states(
+            h, [0, 1, 2], labels=labels, reference=reference, lower=a.q_min, upper=a.q_max,
+            title="Fig. 1: joint angles with high-order DT-CBFs (stand-in arm)",
+        )  # fmt: skip
+        files = [save_figure(fig, out_dir / f"fig1_joint_angles.{fmt}")]
+        fig = plot_inputs(
+            h, labels=["u1 [N m]", "u2 [N m]", "u3 [N m]"], lower=a.u_min, upper=a.u_max,
+            title="Fig. 2: torques with high-order DT-CBFs (stand-in arm)",
+        )  # fmt: skip
+        files.append(save_figure(fig, out_dir / f"fig2_torques.{fmt}"))
+        return claims, files
+
+    return execute(NAME, cfg, specs, Path(out), conclude)
