@@ -103,24 +103,22 @@ class ElbowArm3:
         p0 = g * (m1 * l1 / 2.0 + (m2 + m3) * l1)
         object.__setattr__(self, "_k", (i1z, a, b, c, g2, g23, p0))
         # Constant matrices of the batch forms (read-only, fixed by the parameters).
-        # inertia: entries (B11, B22, B23, B32, B33) = lin @ cos(ang @ q) + off, with
-        # c2^2 = (1 + cos 2q2)/2, c2 c23 = (cos q3 + cos(2q2+q3))/2, c23^2 = (1 + cos(2q2+2q3))/2
-        B_ang = [[0, 0, 1], [0, 2, 0], [0, 2, 1], [0, 2, 2]]  # q3, 2q2, 2q2+q3, 2q2+2q3
-        B_lin = [
-            [b / 2, a / 2, b / 2, c / 2],
-            [b, 0, 0, 0],
-            [b / 2, 0, 0, 0],
-            [b / 2, 0, 0, 0],
-            [0, 0, 0, 0],
-        ]
-        B_off = [[i1z + (a + c) / 2], [a + c], [c], [c], [c]]
-        # force: sin(ang @ q + phase) has rows cos q2, cos(q2+q3), sin q3, sin 2q2,
+        # inertia: B.flat = cos(q @ ang) @ lin + off, with c2^2 = (1 + cos 2q2)/2,
+        # c2 c23 = (cos q3 + cos(2q2+q3))/2 and c23^2 = (1 + cos(2q2+2q3))/2
+        B_ang = np.array([[0, 0, 1], [0, 2, 0], [0, 2, 1], [0, 2, 2]]).T
+        B_lin = np.zeros((4, 9))
+        B_lin[:, 0] = (b / 2, a / 2, b / 2, c / 2)  # B11
+        B_lin[0, 4] = b  # B22
+        B_lin[0, 5] = B_lin[0, 7] = b / 2  # B23 = B32
+        B_off = np.zeros(9)
+        B_off[[0, 4, 5, 7, 8]] = (i1z + (a + c) / 2, a + c, c, c, c)
+        # force: sin(q @ ang + phase) has columns cos q2, cos(q2+q3), sin q3, sin 2q2,
         # sin(2q2+q3), sin(2q2+2q3)
-        f_ang = [[0, 1, 0], [0, 1, 1], [0, 0, 1], [0, 2, 0], [0, 2, 1], [0, 2, 2]]
-        f_phase = [[math.pi / 2], [math.pi / 2], [0], [0], [0], [0]]
-        f_grav = [[0, 0], [-g2, -g23], [0, -g23]]
-        f_w1 = [[0, 0, 0, 0], [0, -a / 2, -b / 2, -c / 2], [-b / 4, 0, -b / 4, -c / 2]]
-        f_w23 = [[0], [0], [-b / 2]]
+        f_ang = np.array([[0, 1, 0], [0, 1, 1], [0, 0, 1], [0, 2, 0], [0, 2, 1], [0, 2, 2]]).T
+        f_phase = [math.pi / 2, math.pi / 2, 0, 0, 0, 0]
+        f_grav = np.array([[0, -g2, 0], [0, -g23, -g23]])
+        f_w1 = np.array([[0, 0, -b / 4], [0, -a / 2, 0], [0, -b / 2, -b / 4], [0, -c / 2, -c / 2]])
+        f_w23 = [0, 0, -b / 2]
         for label, value in (
             ("_B_ang", B_ang),
             ("_B_lin", B_lin),
@@ -202,13 +200,11 @@ class ElbowArm3:
         """Inertia matrices for ``Q`` of shape ``(B, 3)``: shape ``(B, 3, 3)``.
 
         Every entry of ``B`` is affine in ``cos`` of ``q3, 2 q2, 2 q2 + q3, 2 q2 + 2 q3``
-        (product-to-sum), so one ``cos`` and one matrix product give the whole batch.
+        (product to sum), so one ``cos`` and one matrix product give the whole batch.
         """
         Q = self._batch(Q, "Q")
-        vals = self._B_lin @ np.cos(self._B_ang @ Q.T) + self._B_off
-        out = np.zeros((Q.shape[0], 9))
-        out[:, (0, 4, 5, 7, 8)] = vals.T
-        return out.reshape(-1, 3, 3)
+        flat = np.cos(Q @ self._B_ang) @ self._B_lin + self._B_off
+        return flat.reshape(-1, 3, 3)
 
     def force_batch(self, Q: Any, QD: Any) -> np.ndarray:
         """Generalised forces for ``Q``, ``QD`` of shape ``(B, 3)``: shape ``(B, 3)``.
@@ -220,12 +216,16 @@ class ElbowArm3:
         QD = self._batch(QD, "QD")
         if QD.shape != Q.shape:
             raise ShapeError(f"QD has shape {QD.shape}, expected {Q.shape} like Q")
-        S = np.sin(self._f_ang @ Q.T + self._f_phase)  # rows: c2, c23, s3, s2q2, s.., s..
-        w1sq = QD[:, 0] ** 2
-        w2 = QD[:, 1]
-        w23 = w2 * (w2 + QD[:, 2])
-        F = self._f_grav @ S[:2] + (self._f_w1 @ S[2:]) * w1sq + self._f_w23 * (S[2] * w23)
-        return F.T
+        # columns: cos q2, cos(q2+q3), sin q3, sin 2q2, sin(2q2+q3), sin(2q2+2q3)
+        S = np.sin(Q @ self._f_ang + self._f_phase)
+        w1sq = QD[:, :1] ** 2
+        w2 = QD[:, 1:2]
+        w23 = w2 * (w2 + QD[:, 2:])
+        return (
+            S[:, :2] @ self._f_grav
+            + (S[:, 2:] @ self._f_w1) * w1sq
+            + (S[:, 2:3] * w23) * self._f_w23
+        )
 
     def model(self) -> ManipulatorModel:
         """This arm as a :class:`ManipulatorModel` (n = 3, with the batch functions)."""

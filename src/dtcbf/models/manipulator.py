@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import KW_ONLY, dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from scipy.linalg import lapack
@@ -230,6 +230,7 @@ class DiscreteManipulator(DiscreteSystem):
             nu=n,
             step_batch=self._step_batch_impl,
             control_affine=self._control_affine_impl,
+            dt=self.T,
             name=name if name is not None else f"discrete {model.name}",
         )
 
@@ -252,8 +253,7 @@ class DiscreteManipulator(DiscreteSystem):
                     "the slope policy must return one factor per joint"
                 )
             return out
-        rv = self.reference_velocity
-        assert rv is not None  # guaranteed by __init__
+        rv = cast(Callable[[float], Any], self.reference_velocity)  # set, by __init__
         r0 = np.asarray(rv(k * self.T), dtype=float)
         r1 = np.asarray(rv((k + 1) * self.T), dtype=float)
         if r0.shape != (n,) or r1.shape != (n,):
@@ -344,20 +344,21 @@ class DiscreteManipulator(DiscreteSystem):
             raise ShapeError(f"U has shape {U.shape}, expected ({X.shape[0]}, {n})")
         Q = X[:, :n]
         QD = X[:, n:]
-        TQD = self.T * QD
-        Q1 = Q + (TQD if self._unit else self.a(k) * TQD)
-        P = np.einsum("bij,bj->bi", self._inertia_many(Q), QD)
-        P += self.T * (self._force_many(Q, QD) + U)
+        out = np.empty_like(X)
+        Q1 = out[:, :n]
+        np.multiply(QD, self.T if self._unit else self.T * self.a(k), out=Q1)
+        Q1 += Q
+        P = self._inertia_many(Q) @ QD[:, :, None]  # (B, n, 1)
+        F = self._force_many(Q, QD) + U
+        F *= self.T
+        P[:, :, 0] += F
         try:
-            QD1 = np.linalg.solve(self._inertia_many(Q1), P[..., None])[..., 0]
+            out[:, n:] = np.linalg.solve(self._inertia_many(Q1), P)[:, :, 0]
         except np.linalg.LinAlgError as exc:
             raise ValidationError(
                 f"{self.model.name}: the inertia matrix B(q) is singular for some row of the "
                 "batch; B(q) must be positive definite"
             ) from exc
-        out = np.empty_like(X)
-        out[:, :n] = Q1
-        out[:, n:] = QD1
         return out
 
     def __repr__(self) -> str:
