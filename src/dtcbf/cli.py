@@ -47,14 +47,53 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--format", default="png", choices=["png", "pdf", "svg"], help="figure format (default png)"
     )
+    rep.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a setting (JSON value), e.g. --set arm.steps=500 --set p1_reading='\"exp(-8)\"'",
+    )
+    rep.add_argument(
+        "--config", type=Path, help="JSON file of settings to override (applied before --set)"
+    )
     sub.add_parser("list", help="list the experiments")
+    show = sub.add_parser("config", help="print an experiment's default settings as JSON")
+    show.add_argument("experiment", choices=list(REGISTRY))
     return p
 
 
-def _reproduce(names: Sequence[str], out: Path, fmt: str) -> int:
-    from .errors import DTCBFError
+def _load_overrides(config_file: Path | None, items: Sequence[str]) -> dict:
+    import json
+
+    from .errors import ConfigError
+    from .experiments.common import parse_assignments
+
+    data: dict = {}
+    if config_file is not None:
+        try:
+            data = json.loads(config_file.read_text())
+        except OSError as exc:
+            raise ConfigError(f"--config {config_file}: cannot read it ({exc.strerror})") from exc
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"--config {config_file}: not valid JSON ({exc})") from exc
+        if not isinstance(data, dict):
+            raise ConfigError(f"--config {config_file}: expected a JSON object of settings")
+
+    def merge(a: dict, b: dict) -> dict:
+        out = dict(a)
+        for k, v in b.items():
+            out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        return out
+
+    return merge(data, parse_assignments(items))
+
+
+def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> int:
+    from .errors import ConfigError, DTCBFError, ValidationError
     from .experiments import get
-    from .experiments.common import ExperimentInterrupted, format_table
+    from .experiments.common import ExperimentInterrupted, apply_overrides, format_table
 
     try:
         import matplotlib  # noqa: F401
@@ -67,11 +106,21 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str) -> int:
     if out.exists() and not out.is_dir():
         print(f"dtcbf: error: --out {out} exists and is not a folder", file=sys.stderr)
         return EXIT_USAGE
+    configs = {}
+    for name in names:
+        module = get(name)
+        try:
+            configs[name] = (
+                apply_overrides(module.Config(), overrides) if overrides else module.Config()
+            )
+        except ConfigError as exc:
+            print(f"dtcbf: error: {name}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     status = EXIT_OK
     for name in names:
         t0 = time.perf_counter()
         try:
-            result = get(name).run(out, fmt=fmt)
+            result = get(name).run(out, config=configs[name], fmt=fmt)
         except ExperimentInterrupted as exc:
             print(
                 f"\ndtcbf: {name} interrupted; partial results kept in {out / name}",
@@ -83,6 +132,9 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str) -> int:
         except KeyboardInterrupt:
             print(f"\ndtcbf: {name} interrupted", file=sys.stderr)
             return EXIT_INTERRUPTED
+        except ValidationError as exc:
+            print(f"dtcbf: error: {name}: invalid configuration: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         except (DTCBFError, OSError, ValueError, ArithmeticError) as exc:
             print(f"dtcbf: {name} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
             status = EXIT_FAILED
@@ -98,6 +150,13 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:  # e.g. piped into head
+        return EXIT_OK
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command is None:
         _parser().print_help()
@@ -108,10 +167,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in REGISTRY:
             print(f"{name:<10} {getattr(get(name), 'DESCRIPTION', '')}")
         return EXIT_OK
+    if args.command == "config":
+        import dataclasses
+        import json
+
+        from .experiments import get
+        from .experiments.common import finite_or_none
+
+        cfg = get(args.experiment).Config()
+        print(json.dumps(finite_or_none(dataclasses.asdict(cfg)), indent=2))
+        return EXIT_OK
+    from .errors import ConfigError
     from .experiments import REGISTRY
 
     names = list(REGISTRY) if args.experiment == "all" else [args.experiment]
-    return _reproduce(names, args.out, args.format)
+    try:
+        overrides = _load_overrides(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"dtcbf: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return _reproduce(names, args.out, args.format, overrides)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -401,10 +401,13 @@ class SafetyFilter:
         aux = self.aux if aux is None else tuple(aux)
         nu = self.system.nu
         lower, upper, weight, target, z0, D = self._setup(x, u_nom)
-        # Cost in scaled variables zeta = z / D.
+        # Cost in scaled variables zeta = z / D, divided by its largest curvature (the minimiser
+        # is unchanged): 2 w D^2 reaches 1e11 for |u| ~ 3e5, where DAQP declares feasible QPs
+        # infeasible.
         Hs = 2.0 * weight * D**2
-        Hs = np.maximum(Hs, 1e-12 * max(Hs.max(initial=0.0), 1.0))
-        fs = -2.0 * weight * D * target
+        cost_scale = max(Hs.max(initial=0.0), 1e-300)
+        Hs = np.maximum(Hs / cost_scale, 1e-12)
+        fs = -2.0 * weight * D * target / cost_scale
         lbs, ubs = lower / D, upper / D
 
         iterations = 0
@@ -587,8 +590,9 @@ class SafetyFilter:
                 ),
             )
         s = sol1.z[nz:]
-        Hs = np.diag(np.maximum(2.0 * weight * D**2, 1e-12))
-        fs = -2.0 * weight * D * target
+        cost_scale = max(np.max(2.0 * weight * D**2, initial=0.0), 1e-300)
+        Hs = np.diag(np.maximum(2.0 * weight * D**2 / cost_scale, 1e-12))
+        fs = -2.0 * weight * D * target / cost_scale
         sol2 = solve_qp(Hs, fs, A, b - s - 1e-12 * (1 + np.abs(b)), lbs, ubs)
         zeta = sol2.z if sol2.status == "optimal" else sol1.z[:nz]
         z = zeta * D

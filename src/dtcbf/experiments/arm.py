@@ -12,6 +12,7 @@ from math import pi
 import numpy as np
 
 from ..barriers import Barrier, lower_limit, upper_limit
+from ..errors import ConfigError
 from ..models import ElbowArm3, discrete_manipulator
 
 __all__ = [
@@ -42,6 +43,21 @@ class ArmSetup:
     q_max: tuple[float, float, float] = (3 * pi / 5, 3 * pi / 4, pi)  # [rad]
     u_min: tuple[float, float, float] = (-1000.0, -1600.0, -800.0)  # [N m]
     u_max: tuple[float, float, float] = (800.0, 1400.0, 1000.0)  # [N m]
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.T) and self.T > 0):
+            raise ConfigError(f"arm.T = {self.T!r}; the sampling time must be > 0")
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ConfigError(f"arm.steps = {self.steps!r}; it must be an integer >= 1")
+        if self.a_policy not in ("unit", "reference-ratio"):
+            raise ConfigError(f"arm.a_policy = {self.a_policy!r}; use 'unit' or 'reference-ratio'")
+        for lo_name, hi_name in (("q_min", "q_max"), ("u_min", "u_max")):
+            lo, hi = np.asarray(getattr(self, lo_name)), np.asarray(getattr(self, hi_name))
+            if lo.shape != (3,) or hi.shape != (3,) or np.any(lo > hi):
+                raise ConfigError(
+                    f"arm.{lo_name} = {getattr(self, lo_name)} and arm.{hi_name} = "
+                    f"{getattr(self, hi_name)} must be 3 numbers each with {lo_name} <= {hi_name}"
+                )
 
 
 def reference(t: np.ndarray | float) -> np.ndarray:

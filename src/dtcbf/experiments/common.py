@@ -29,6 +29,8 @@ __all__ = [
     "RunSpec",
     "execute",
     "ExperimentInterrupted",
+    "apply_overrides",
+    "parse_assignments",
 ]
 
 
@@ -252,3 +254,98 @@ def execute(
     doc = summary_document(experiment, config, summaries(), claims, partial=False)
     files.append(write_json(out / "summary.json", doc))
     return ExperimentOutput(summary=doc, files=files)
+
+
+def _coerce(current: Any, value: Any, key: str) -> Any:
+    from ..errors import ConfigError
+
+    if dataclasses.is_dataclass(current):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} is a group of settings; give an object, got {value!r}")
+        return apply_overrides(current, value, prefix=f"{key}.")
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r}; expected true or false")
+        return value
+    if isinstance(current, (int, float)) and not isinstance(current, bool):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} = {value!r}; expected a number like {current!r}")
+        if isinstance(current, int) and not isinstance(current, bool):
+            if float(value) != int(value):
+                raise ConfigError(f"{key} = {value!r}; expected an integer")
+            return int(value)
+        if not math.isfinite(float(value)):
+            raise ConfigError(f"{key} = {value!r}; expected a finite number")
+        return float(value)
+    if isinstance(current, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} = {value!r}; expected a string like {current!r}")
+        return value
+    if isinstance(current, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} = {value!r}; expected a list like {list(current)!r}")
+        if current and len(value) != len(current) and not key.endswith("u1_mins"):
+            raise ConfigError(f"{key} has {len(value)} entries, expected {len(current)}")
+        template = current[0] if current else 0.0
+        return tuple(_coerce(template, v, f"{key}[{i}]") for i, v in enumerate(value))
+    if isinstance(current, dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} = {value!r}; expected an object like {current!r}")
+        out = dict(current)
+        for k, v in value.items():
+            if k not in current:
+                raise ConfigError(f"{key}.{k} is not a known entry; known: {', '.join(current)}")
+            out[k] = _coerce(current[k], v, f"{key}.{k}")
+        return out
+    return value
+
+
+def apply_overrides(config: Any, overrides: dict[str, Any], *, prefix: str = "") -> Any:
+    """A copy of the frozen ``config`` with ``overrides`` applied (nested groups as dicts).
+
+    Raises:
+        ConfigError: for an unknown key or a value of the wrong type, naming the key.
+    """
+    from ..errors import ConfigError
+
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"configuration must be an object of settings, got {overrides!r}")
+    fields = {f.name for f in dataclasses.fields(config)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in fields:
+            raise ConfigError(
+                f"{prefix}{key} is not a setting of this experiment; known: {', '.join(sorted(fields))}"
+            )
+        changes[key] = _coerce(getattr(config, key), value, f"{prefix}{key}")
+    try:
+        return dataclasses.replace(config, **changes)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid configuration: {exc}") from exc
+
+
+def parse_assignments(items: Sequence[str]) -> dict[str, Any]:
+    """``["arm.steps=200", "u1_mins=[-400]"]`` -> nested dict; values are JSON (or bare strings)."""
+    import json
+
+    from ..errors import ConfigError
+
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set arm.steps=200")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"--set {item!r}: empty part in the key {key!r}")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {p} is set both as a value and as a group")
+        node[parts[-1]] = value
+    return out

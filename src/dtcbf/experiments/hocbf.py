@@ -90,7 +90,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
                 1,
                 "V-D: all four joint constraints and all torque bounds hold at every step.",
                 bool(joints_ok and u_viol <= 0.0),
-                "min barrier over 2000 steps: "
+                f"min barrier over {h.steps} steps: "
                 + ", ".join(f"{k} = {v:.3g}" for k, v in mins.items())
                 + f"; max torque-bound violation {u_viol:.3g} N m; unfiltered PD: "
                 + ", ".join(f"{k} = {v.min():.3g}" for k, v in free.barriers.items()),
