@@ -1,0 +1,163 @@
+"""Tries to break the filter: extreme scales, nearly degenerate rows, solver trouble.
+
+The invariant under test: ``feasible=True`` is reported only when every hard constraint holds
+at the returned input (checked here independently of the library's own evaluation), and a
+step that is not solved is never reported feasible.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import event, given, settings
+from hypothesis import strategies as st
+
+import dtcbf
+from dtcbf.filter import Status
+from dtcbf.solvers import QPSolution
+
+EPS = np.finfo(float).eps
+
+
+def _psi_m(A, B, c, d, gammas, x, u):
+    """psi_m(x_k) of eq. (16) for h(x) = c.x + d and linear gains, written out directly."""
+    m = len(gammas)
+    xs = [x]
+    for _ in range(m):
+        xs.append(A @ xs[-1] + B @ u)
+    table = [np.array([c @ xi + d for xi in xs])]
+    for g in gammas:
+        prev = table[-1]
+        table.append(prev[1:] - prev[:-1] + g * prev[:-1])
+    magnitude = max(abs(c) @ abs(xi) + abs(d) for xi in xs)
+    return float(table[-1][0]), magnitude
+
+
+@st.composite
+def instances(draw):
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    m = draw(st.integers(1, 3))
+    nx = draw(st.integers(m, 4))
+    nu = draw(st.integers(1, 2))
+    sx = 10.0 ** draw(st.integers(-9, 9))  # state scale
+    su = 10.0 ** draw(st.integers(-9, 9))  # input scale
+    # chain structure: the output c.x = x_0 sees u first after m steps
+    A = np.eye(nx)
+    for i in range(nx - 1):
+        A[i, i + 1] = rng.uniform(0.05, 0.5) * draw(st.sampled_from([1.0, -1.0]))
+    B = np.zeros((nx, nu))
+    B[m - 1 :, :] = rng.standard_normal((nx - m + 1, nu))
+    degenerate = draw(st.booleans())
+    if degenerate:  # a nearly degenerate row: the input barely reaches the output
+        B *= 10.0 ** draw(st.integers(-13, -8))
+    B *= sx / su
+    c = np.zeros(nx)
+    c[0] = -1.0
+    d = sx * rng.uniform(0.1, 2.0)  # h = d - x_0
+    gammas = tuple(float(g) for g in rng.uniform(0.05, 1.0, m))
+    x = sx * rng.uniform(-1.0, 1.0, nx)
+    lo = -su * rng.uniform(0.1, 3.0, nu)
+    hi = su * rng.uniform(0.1, 3.0, nu)
+    if draw(st.booleans()):
+        lo[:] = -np.inf
+        hi[:] = np.inf
+    u_nom = su * rng.uniform(-10.0, 10.0, nu)
+    return A, B, c, d, gammas, x, lo, hi, u_nom
+
+
+@settings(max_examples=3000, deadline=None)
+@given(instances(), st.sampled_from(["least-violation", "nominal-clipped"]))
+def test_feasible_only_when_every_constraint_holds(inst, policy):
+    A, B, c, d, gammas, x, lo, hi, u_nom = inst
+    system = dtcbf.LinearSystem(A, B)
+    barrier = dtcbf.Barrier(lambda z: c @ z + d, fn_batch=lambda Z: Z @ c + d, name="h")
+    flt = dtcbf.SafetyFilter(
+        system, [dtcbf.HighOrderCBF(barrier, gammas=gammas)], u_min=lo, u_max=hi,
+        infeasible=policy, check_relative_degree=False,
+    )  # fmt: skip
+    res = flt.solve(x, u_nom)
+    assert np.isfinite(res.u).all(), "the filter must always return a finite input"
+    assert res.feasible == (res.status is Status.SOLVED), "feasible iff solved"
+    if not res.feasible:
+        event("infeasible")
+        assert res.diagnosis, "an infeasible step must say why"
+        return
+    event(
+        "feasible, constraint active"
+        if not np.allclose(res.u, np.clip(u_nom, lo, hi))
+        else "feasible, inactive"
+    )
+    assert np.all(res.u >= lo) and np.all(res.u <= hi), "a feasible u is within its bounds"
+    psi, magnitude = _psi_m(A, B, c, d, gammas, x, res.u)
+    # the library's per-row tolerance plus the rounding of evaluating psi at this magnitude
+    allowed = res.tol[0] + 1e3 * EPS * magnitude
+    assert psi >= -allowed, f"psi_m = {psi} < -{allowed} but the step was reported feasible"
+
+
+@settings(max_examples=300, deadline=None)
+@given(instances())
+def test_raise_policy_raises_exactly_when_infeasible(inst):
+    A, B, c, d, gammas, x, lo, hi, u_nom = inst
+    system = dtcbf.LinearSystem(A, B)
+    barrier = dtcbf.Barrier(lambda z: c @ z + d, name="h")
+    cbf = dtcbf.HighOrderCBF(barrier, gammas=gammas)
+    kw = dict(u_min=lo, u_max=hi, check_relative_degree=False)
+    soft = dtcbf.SafetyFilter(system, [cbf], **kw).solve(x, u_nom)
+    hard = dtcbf.SafetyFilter(system, [cbf], infeasible="raise", **kw)
+    if soft.feasible:
+        res = hard.solve(x, u_nom)
+        np.testing.assert_allclose(res.u, soft.u, rtol=0, atol=0, err_msg="same problem, same u")
+    else:
+        with pytest.raises(dtcbf.InfeasibleError) as info:
+            hard.solve(x, u_nom)
+        assert info.value.result is not None and not info.value.result.feasible
+
+
+def test_infeasible_diagnosis_names_the_conflict():
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.0], [0.1]])
+    system = dtcbf.LinearSystem(A, B)
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="M-y"), gammas=(0.5, 0.5))
+    flt = dtcbf.SafetyFilter(system, [cbf], u_min=[-1.0], u_max=[1.0])
+    res = flt.solve([0.99, 2.0], [0.0])  # too fast to stop with |u| <= 1
+    assert not res.feasible and res.status is Status.INFEASIBLE
+    assert res.policy == "least-violation"
+    assert "psi2[M-y] needs u1 <= " in res.diagnosis and "but u1_min = -1" in res.diagnosis
+    assert res.u[0] == pytest.approx(-1.0), "least violation pushes u to the bound"
+    assert "least-violation" in res.message and "infeasible" in res.message
+
+
+def test_degenerate_row_decided_without_solver():
+    """A row that no longer depends on u and is violated: infeasible, said so."""
+    system = dtcbf.DiscreteSystem(lambda x, u, k: np.array([x[0] + 0.0 * u[0]]), nx=1, nu=1)
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.5,))
+    flt = dtcbf.SafetyFilter(system, [cbf], u_min=[-1.0], u_max=[1.0], check_relative_degree=False)
+    res = flt.solve([1.5], [0.0])
+    assert not res.feasible
+    assert "does not depend on the decision variables" in res.diagnosis
+    ok = flt.solve([0.5], [0.3])  # same degenerate row, satisfied: the step is fine
+    assert ok.feasible and ok.u[0] == pytest.approx(0.3)
+
+
+def test_solver_failure_is_never_feasible(monkeypatch):
+    import dtcbf.filter as filt
+
+    def broken(H, f, A, b, lb, ub, **kw):
+        return QPSolution(z=np.zeros(f.shape[0]), status="failed", lam=np.zeros(0),
+                          iterations=0, flag=-4, message="DAQP: iteration limit reached")  # fmt: skip
+
+    monkeypatch.setattr(filt, "solve_qp", broken)
+    system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))
+    res = dtcbf.SafetyFilter(system, [cbf]).solve([0.0], [0.1])
+    assert res.status is Status.SOLVER_FAILURE and not res.feasible
+    assert "iteration limit" in res.diagnosis
+
+
+def test_nan_from_the_system_is_an_error_not_a_result():
+    system = dtcbf.DiscreteSystem(lambda x, u, k: x + np.sqrt(u - 1.0), nx=1, nu=1)
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))
+    flt = dtcbf.SafetyFilter(system, [cbf], check_relative_degree=False)
+    with pytest.raises(dtcbf.ValidationError, match="not finite"):
+        with np.errstate(invalid="ignore"):
+            flt.solve([0.0], [0.0])
