@@ -88,7 +88,7 @@ class Trajectory:
                 arrays[f"{g}/{name}"] = arr
         meta = dict(self.meta, partial=bool(self.partial))
         arrays["meta"] = np.array(json.dumps(meta))
-        return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+        return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))  # type: ignore[arg-type]
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Trajectory:
@@ -142,7 +142,8 @@ class SimulationInterrupted(KeyboardInterrupt):
 def _barriers_of(flt: SafetyFilter | None) -> list[Barrier]:
     if flt is None:
         return []
-    return [b.barrier for b in flt.blocks if isinstance(getattr(b, "barrier", None), Barrier)]
+    bars = [getattr(b, "barrier", None) for b in flt.blocks]
+    return [b for b in bars if isinstance(b, Barrier)]
 
 
 def simulate(

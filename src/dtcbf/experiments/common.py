@@ -112,7 +112,11 @@ def summary_document(
     experiment: str, config: Any, runs: list[dict[str, Any]], claims: list[Claim], *, partial: bool
 ) -> dict[str, Any]:
     """The whole ``summary.json`` document."""
-    cfg = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    cfg = (
+        dataclasses.asdict(config)
+        if dataclasses.is_dataclass(config) and not isinstance(config, type)
+        else dict(config)
+    )
     return finite_or_none(
         {
             "experiment": experiment,
@@ -206,6 +210,16 @@ class ExperimentInterrupted(KeyboardInterrupt):
         self.files = files
 
 
+def _runner(spec: RunSpec, meta: dict[str, Any]) -> Callable[[Any], Trajectory]:
+    def run(progress: Any) -> Trajectory:
+        return simulate(
+            spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
+            barriers=spec.barriers, progress=progress, meta=meta,
+        )  # fmt: skip
+
+    return run
+
+
 def execute(
     experiment: str,
     config: Any,
@@ -233,14 +247,7 @@ def execute(
     for spec in specs:
         meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
         try:
-            tr = run_with_progress(
-                f"{experiment} {spec.name}",
-                spec.steps,
-                lambda cb, spec=spec, meta=meta: simulate(
-                    spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
-                    barriers=spec.barriers, progress=cb, meta=meta,
-                ),
-            )  # fmt: skip
+            tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
         except SimulationInterrupted as exc:
             trajs[spec.name] = exc.trajectory
             files.append(exc.trajectory.save(out / f"{spec.name}.npz"))

@@ -68,10 +68,10 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
 
     cbf = HighOrderCBF(barrier, gammas=(cfg.gamma1, cfg.gamma2))
     flt = SafetyFilter(system, [cbf], u_min=[cfg.u_min], u_max=[cfg.u_max])
-    bounds = dict(u_min=[cfg.u_min], u_max=[cfg.u_max])
+    lo, hi = [cfg.u_min], [cfg.u_max]
     specs = [
-        RunSpec("hocbf", system, flt, x0, cfg.steps, nominal, **bounds),
-        RunSpec("unfiltered", system, None, x0, cfg.steps, nominal, barriers=[barrier], **bounds),
+        RunSpec("hocbf", system, flt, x0, cfg.steps, nominal, u_min=lo, u_max=hi),
+        RunSpec("unfiltered", system, None, x0, cfg.steps, nominal, lo, hi, barriers=[barrier]),
     ]
 
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):

@@ -71,11 +71,12 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     system = build_system(a)
     flt = make_filter(cfg, system)
     x0, nominal = initial_state(), pd_nominal(a)
-    barriers = [b.barrier for b in flt.blocks]
-    bounds = dict(u_min=a.u_min, u_max=a.u_max)
+    barriers = [limit_barrier(n, a) for n in cfg.gammas]
     specs = [
-        RunSpec("hocbf", system, flt, x0, a.steps, nominal, **bounds),
-        RunSpec("unfiltered", system, None, x0, a.steps, nominal, barriers=barriers, **bounds),
+        RunSpec("hocbf", system, flt, x0, a.steps, nominal, a.u_min, a.u_max),
+        RunSpec(
+            "unfiltered", system, None, x0, a.steps, nominal, a.u_min, a.u_max, barriers=barriers
+        ),
     ]
 
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
