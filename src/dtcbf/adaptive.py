@@ -71,6 +71,17 @@ def _nonneg(value: Any, name: str, *, positive: bool = False) -> float:
     return v
 
 
+def _per_gain(value: Any, n: int, name: str) -> np.ndarray:
+    """One number per gain ``gamma_1 .. gamma_n`` (a number applies to all)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+        return np.broadcast_to(arr, (n,)).copy()
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(
+            f"{name} = {value!r}; give a number or one per gain, m - 1 = {n} numbers"
+        ) from exc
+
+
 @dataclass(frozen=True)
 class GainCLF:
     """DT-CLF on the adaptive gains, eq. (31d): ``V_i = (gamma_i - target_i)^2``.
@@ -145,7 +156,7 @@ class AdaptiveCBF(ConstraintBlock):
         self.gamma_max = _in_unit(gamma_max, "gamma_max")
         if self.gamma_min >= self.gamma_max:
             raise ValidationError(f"gamma_min = {gamma_min} must be below gamma_max = {gamma_max}")
-        g0 = np.broadcast_to(np.asarray(gamma0, dtype=float), (self.m - 1,)).copy()
+        g0 = _per_gain(gamma0, self.m - 1, "gamma0")
         for i, g in enumerate(g0):
             if not self.gamma_min <= g <= self.gamma_max:
                 raise ValidationError(
@@ -179,9 +190,7 @@ class AdaptiveCBF(ConstraintBlock):
             )
         self.clf = clf
         if clf is not None:
-            self.clf_targets = np.broadcast_to(
-                np.asarray(clf.targets, dtype=float), (self.m - 1,)
-            ).copy()
+            self.clf_targets = _per_gain(clf.targets, self.m - 1, "GainCLF targets")
         self.v_weight = _nonneg(v_weight, "v_weight", positive=True)
         self.gamma_m_weight = _nonneg(gamma_m_weight, "gamma_m_weight", positive=True)
 

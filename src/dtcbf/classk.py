@@ -44,6 +44,14 @@ class ClassK:
             raise ClassKError(f"{name} must be callable r -> alpha(r), got {fn!r}")
         self.fn = fn
         self.name = name
+        if linear_gain is not None:
+            g = float(linear_gain)
+            if not np.isfinite(g) or not 0.0 < g <= 1.0:
+                raise ClassKError(
+                    f"{name}: linear_gain = {linear_gain!r} is outside (0, 1]; a discrete-time "
+                    "CBF needs alpha(r) = gamma r < r for r > 0 (Remark 2: 0 < gamma <= 1)"
+                )
+            linear_gain = g
         self.linear_gain = linear_gain
         if linear_gain is None:
             self._check()

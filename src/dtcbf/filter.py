@@ -147,6 +147,17 @@ class FilterResult:
         return text if self.diagnosis is None else f"{text}. {self.diagnosis}"
 
 
+def _as_list(value: Any) -> list[Any]:
+    """One block or an iterable of blocks as a list (anything else as a one-item list, so that
+    :func:`_check_blocks` names it instead of ``list()`` raising a bare ``TypeError``)."""
+    if isinstance(value, ConstraintBlock):
+        return [value]
+    try:
+        return list(value)
+    except TypeError:
+        return [value]
+
+
 def _check_blocks(blocks: Sequence[Any], label: str) -> list[ConstraintBlock]:
     out = []
     for i, b in enumerate(blocks):
@@ -204,12 +215,9 @@ class SafetyFilter:
             )
         self.system = system
         nu = system.nu
-        if isinstance(cbfs, ConstraintBlock):
-            cbfs = [cbfs]
-        clfs: list[Any] = (
-            [] if clf is None else ([clf] if isinstance(clf, ConstraintBlock) else list(clf))
+        self.blocks = _check_blocks(_as_list(cbfs), "cbfs") + _check_blocks(
+            [] if clf is None else _as_list(clf), "clf"
         )
-        self.blocks = _check_blocks(list(cbfs), "cbfs") + _check_blocks(clfs, "clf")
         if not self.blocks and u_min is None and u_max is None:
             raise ValidationError(
                 "the filter has no constraint: pass cbfs=[...], clf=..., or input bounds"
@@ -419,6 +427,11 @@ class SafetyFilter:
         lam_rows: np.ndarray | None = None
         norms: np.ndarray | None = None
         converged = False
+        curvature_known = False
+        row_curved = np.zeros(self.n_rows, dtype=bool)
+        var_curved = np.zeros(self.nz, dtype=bool)
+        qp_infeasible = False
+        stalled = False
         for it in range(self.max_iter):
             g0, J, second, _ = self._linearise(x, k, aux, z, h)
             if not np.isfinite(g0).all():
@@ -436,7 +449,8 @@ class SafetyFilter:
             dead_bad = ~live & (g0 < -self.tol)
             A = Js[live] / norms[live, None]
             b = (Js[live] @ (z / D) - g0[live]) / norms[live] + 0.1 * self.tol
-            if it == 0:
+            if not curvature_known:  # first pass with finite differences (normally it == 0)
+                curvature_known = True
                 # Curvature seen by the wide stencil (one scaled unit): second differences above
                 # rounding level. Affine rows show none.
                 noise = (
@@ -454,8 +468,13 @@ class SafetyFilter:
             # true cost gradient and its Hessian is Hq (= diag(Hs) on the first, affine pass).
             sol = solve_qp(Hq, fs + (np.diag(Hs) - Hq) @ (z / D), A, b, lbs, ubs)
             iterations += 1
-            if sol.status == "infeasible" or dead_bad.any():
+            if dead_bad.any() or (sol.status == "infeasible" and not row_curved[live].any()):
                 status = Status.INFEASIBLE
+                break
+            if sol.status == "infeasible":
+                # Only the linearisation of curved rows is infeasible: not a proof; let the
+                # NLP fallback search the true rows.
+                qp_infeasible = True
                 break
             if sol.status != "optimal":
                 status = Status.SOLVER_FAILURE
@@ -473,11 +492,19 @@ class SafetyFilter:
             if np.all(lin_err <= 1e-9) and (not row_curved.any() or step <= 1e-9):
                 converged = True
                 break
+            stalled = bool(np.all(lin_err <= 1e-9) and step <= 1e-7)
             h = D * 1e-5  # refine: narrow stencil for the nonlinear iterations
+        if status is Status.SOLVED and not converged and stalled and not qp_infeasible:
+            # max_iter reached with steps at the noise floor of the finite-difference Jacobians
+            # (~1e-9 scaled): accept, rather than restart SLSQP at the optimum (it then fails
+            # its line search and the step was flagged a solver failure).
+            converged = True
         if status is Status.SOLVED and not converged:
             z, ok, msg = self._fallback_nlp(x, k, aux, z, lower, upper, weight, target, D)
             iterations += 1
-            if not ok:
+            if not ok and qp_infeasible:
+                status = Status.INFEASIBLE
+            elif not ok:
                 status = Status.SOLVER_FAILURE
                 diagnosis = msg
         if status is Status.INFEASIBLE:
@@ -614,7 +641,9 @@ class SafetyFilter:
                     )
                 continue
             # best value of c + a z over the box
-            best = c[j] + np.sum(np.where(a > 0, a * upper, a * lower))
+            # (a variable the row does not read contributes 0, even with an infinite bound)
+            with np.errstate(invalid="ignore"):
+                best = c[j] + np.sum(np.where(a > 0, a * upper, np.where(a < 0, a * lower, 0.0)))
             if not np.isfinite(best):
                 continue
             if best < -self.tol * np.linalg.norm(a * D):
