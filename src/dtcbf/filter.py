@@ -190,7 +190,7 @@ class SafetyFilter:
             depend on the decision variables.
         input_scale: scaling ``D`` of the inputs; default half the bound range where both
             bounds are finite, else ``max(1, |u_nom|)``.
-        max_iter: SQP iteration limit for nonlinear rows.
+        max_iter: SQP iteration limit for nonlinear rows (0: skip SQP, solve by SLSQP).
         check_relative_degree: verify each CBF's relative degree on the first solve.
     """
 
@@ -246,6 +246,14 @@ class SafetyFilter:
         if not np.isfinite(t) or t <= 0:
             raise ValidationError(f"tol = {tol!r}; it must be a finite number > 0")
         self.tol = t
+        if (
+            not isinstance(max_iter, (int, np.integer))
+            or isinstance(max_iter, bool)
+            or max_iter < 0
+        ):
+            raise ValidationError(
+                f"max_iter = {max_iter!r}; it must be an integer >= 0 (0 goes straight to SLSQP)"
+            )
         self.max_iter = int(max_iter)
         if input_scale is not None:
             s = as_vector(input_scale, "input_scale", nu)
@@ -282,7 +290,7 @@ class SafetyFilter:
             r += len(b.row_names)
         self.n_rows = r
         self.horizon = max([b.horizon for b in self.blocks], default=0)
-        self._delta_idx = [i for i, n in enumerate(self.var_names) if n.startswith("delta[")]
+        self._delta_idx = [i for i, n in enumerate(self.var_names) if n.startswith("delta")]
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -406,7 +414,15 @@ class SafetyFilter:
         x, u_nom = self._inputs(x, u_nom)
         if self._check_rd and not self._rd_checked:
             self.check_relative_degree(x, k)
-        aux = self.aux if aux is None else tuple(aux)
+        if aux is None:
+            aux = self.aux
+        else:
+            aux = tuple(aux)
+            if len(aux) != len(self.blocks):
+                raise ValidationError(
+                    f"aux has {len(aux)} entries, expected {len(self.blocks)} (one per block, "
+                    f"in the order {[b.name for b in self.blocks]}; use filter.aux as a template)"
+                )
         nu = self.system.nu
         lower, upper, weight, target, z0, D = self._setup(x, u_nom)
         # Cost in scaled variables zeta = z / D, divided by its largest curvature (the minimiser
@@ -432,6 +448,7 @@ class SafetyFilter:
         var_curved = np.zeros(self.nz, dtype=bool)
         qp_infeasible = False
         stalled = False
+        evaluated: tuple[np.ndarray, np.ndarray] | None = None
         for it in range(self.max_iter):
             g0, J, second, _ = self._linearise(x, k, aux, z, h)
             if not np.isfinite(g0).all():
@@ -472,9 +489,15 @@ class SafetyFilter:
                 status = Status.INFEASIBLE
                 break
             if sol.status == "infeasible":
-                # Only the linearisation of curved rows is infeasible: not a proof; let the
-                # NLP fallback search the true rows.
-                qp_infeasible = True
+                # The linearisation of curved rows is not a proof of infeasibility, but the
+                # affine rows alone are: check them first, then let the NLP search the true rows.
+                flat = ~row_curved[live]
+                only_affine = solve_qp(np.diag(Hs), fs, A[flat], b[flat], lbs, ubs)
+                iterations += 1
+                if only_affine.status == "infeasible":
+                    status = Status.INFEASIBLE
+                else:
+                    qp_infeasible = True
                 break
             if sol.status != "optimal":
                 status = Status.SOLVER_FAILURE
@@ -483,14 +506,17 @@ class SafetyFilter:
             z_new = sol.z * D
             lam_rows = np.zeros(self.n_rows)
             lam_rows[live] = np.abs(sol.lam[self.nz :]) / norms[live]
-            g_true, _ = self._rows_at(x, k, aux, z_new)
+            g_true, xs_new = self._rows_at(x, k, aux, z_new)
             g_pred = g0 + J @ (z_new - z)
             scale_rows = np.where(live, norms, 1.0)
             lin_err = np.abs(g_true - g_pred) / scale_rows
             step = np.max(np.abs((z_new - z) / D), initial=0.0)
             z = z_new
-            if np.all(lin_err <= 1e-9) and (not row_curved.any() or step <= 1e-9):
+            # Converged: affine rows predicted exactly, or (curved rows) an SQP step below the
+            # 1e-8 scaled resolution the finite-difference Jacobians support.
+            if np.all(lin_err <= 1e-9) and (not row_curved.any() or step <= 1e-8):
                 converged = True
+                evaluated = (g_true, xs_new)
                 break
             stalled = bool(np.all(lin_err <= 1e-9) and step <= 1e-7)
             h = D * 1e-5  # refine: narrow stencil for the nonlinear iterations
@@ -514,11 +540,13 @@ class SafetyFilter:
         elif status is Status.SOLVER_FAILURE:
             policy = "solver-output"
 
-        if not converged:
-            norms = None  # the returned point is not where the rows were last linearised
+        if not converged or policy != "optimal" or np.any((z < lower) | (z > upper)):
+            # the returned point is not the one whose rows were evaluated last
+            norms, evaluated = None, None
         result = self._finish(
-            x, k, aux, z, status, policy, diagnosis, iterations, lower, upper, D, t0, norms
-        )
+            x, k, aux, z, status, policy, diagnosis, iterations, lower, upper, D, t0, norms,
+            evaluated,
+        )  # fmt: skip
         if commit:
             self.aux = result.aux_next
         if not result.feasible and self.policy == "raise":
@@ -668,11 +696,14 @@ class SafetyFilter:
 
     # -- result -----------------------------------------------------------------------------
     def _finish(
-        self, x, k, aux, z, status, policy, diagnosis, iterations, lower, upper, D, t0, norms
-    ):
+        self, x, k, aux, z, status, policy, diagnosis, iterations, lower, upper, D, t0, norms,
+        evaluated=None,
+    ):  # fmt: skip
         nu = self.system.nu
         z = np.clip(z, lower, upper) if policy != "solver-output" else z
-        g, xs = self._rows_at(x, k, aux, z)
+        # rows at the returned point: reuse the evaluation of the convergence check when it
+        # was made at this very point
+        g, xs = evaluated if evaluated is not None else self._rows_at(x, k, aux, z)
         # per-row tolerance: tol * ||grad|| in scaled variables (tol for constant rows)
         if norms is None:
             _, J, _, _ = self._linearise(x, k, aux, z, D)
