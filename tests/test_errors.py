@@ -441,3 +441,42 @@ def test_simulate_system_nan_carries_trajectory():
     traj = info.value.trajectory
     assert traj.partial and traj.steps == 3
     np.testing.assert_allclose(traj.x[:, 0], [0, 1, 2, 3], rtol=0, atol=0, err_msg="x_0..x_3")
+
+
+# -- unknown keyword arguments ------------------------------------------------------------
+@pytest.mark.parametrize(
+    "make, bad, hint",
+    [
+        (
+            lambda **kw: dtcbf.SafetyFilter(
+                dtcbf.LinearSystem(np.eye(1), np.eye(1)), u_min=[-1], **kw
+            ),
+            "umax",
+            "u_max",
+        ),
+        (
+            lambda **kw: dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,), **kw),
+            "gamma",
+            "gammas",
+        ),
+        (lambda **kw: dtcbf.LinearSystem(np.eye(1), np.eye(1), **kw), "Dt", "dt"),
+        (lambda **kw: dtcbf.CLF(lambda x: x @ x, c3=0.1, **kw), "wieght", "weight"),
+        (lambda **kw: dtcbf.Barrier(lambda x: x[0], **kw), "nam", "name"),
+        (lambda **kw: dtcbf.AdaptiveCBF(dtcbf.upper_limit(0, 1.0), 2, **kw), "gamma_0", "gamma0"),
+    ],
+)
+def test_unknown_keyword_is_named_with_a_suggestion(make, bad, hint):
+    with pytest.raises(
+        dtcbf.ArgumentError, match=rf"unknown keyword argument '{bad}'; did you mean '{hint}'"
+    ) as info:
+        make(**{bad: 1})
+    assert isinstance(info.value, TypeError)
+
+
+def test_unknown_keyword_in_solve_and_simulate():
+    sys_ = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    flt = dtcbf.SafetyFilter(sys_, [dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))])
+    with pytest.raises(dtcbf.ArgumentError, match="'comit'; did you mean 'commit'"):
+        flt.solve([0.0], [0.0], comit=False)
+    with pytest.raises(dtcbf.ArgumentError, match="'step'; did you mean 'steps'"):
+        dtcbf.simulate(sys_, flt, [0.0], step=3, nominal=lambda k, x: np.zeros(1))

@@ -8,6 +8,7 @@ from .cbf import HighOrderCBF, detect_relative_degree, psi_table
 from .classk import ClassK, Linear
 from .clf import CLF
 from .errors import (
+    ArgumentError,
     ClassKError,
     ConfigError,
     DTCBFError,
@@ -39,6 +40,7 @@ __all__ = [
     "Linear",
     "CLF",
     "DTCBFError",
+    "ArgumentError",
     "ValidationError",
     "ShapeError",
     "ClassKError",

@@ -41,7 +41,7 @@ from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .cbf import detect_relative_degree, psi_table
 from .classk import ClassK
-from .errors import ClassKError, RelativeDegreeError, ValidationError
+from .errors import ClassKError, RelativeDegreeError, ValidationError, known_kwargs
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
 
@@ -127,6 +127,7 @@ class AdaptiveCBF(ConstraintBlock):
         name: label.
     """
 
+    @known_kwargs
     def __init__(
         self,
         barrier: Barrier,

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ShapeError, ValidationError, as_vector
+from .errors import ShapeError, ValidationError, as_vector, known_kwargs
 
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
 
@@ -27,6 +27,7 @@ class Barrier:
             constraint at the returned input).
     """
 
+    @known_kwargs
     def __init__(
         self,
         fn: Callable[[np.ndarray], Any],

@@ -25,7 +25,7 @@ import numpy as np
 from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .classk import ClassK, as_class_k
-from .errors import RelativeDegreeError, ValidationError
+from .errors import RelativeDegreeError, ValidationError, known_kwargs
 from .systems import DiscreteSystem
 
 __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree"]
@@ -113,6 +113,7 @@ class HighOrderCBF(ConstraintBlock):
     The constraint is ``psi_m(x_k) >= 0``; see the module docstring.
     """
 
+    @known_kwargs
     def __init__(
         self,
         barrier: Barrier | Any,

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ClassKError
+from .errors import ClassKError, known_kwargs
 
 __all__ = ["ClassK", "Linear", "as_class_k"]
 
@@ -37,6 +37,7 @@ class ClassK:
             ``linear_gain == 1``).
     """
 
+    @known_kwargs
     def __init__(
         self, fn: Callable[[Any], Any], *, name: str = "alpha", linear_gain: float | None = None
     ):

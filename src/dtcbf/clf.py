@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from .blocks import ConstraintBlock
-from .errors import ValidationError
+from .errors import ValidationError, known_kwargs
 
 __all__ = ["CLF", "clf_decrease"]
 
@@ -55,6 +55,7 @@ class CLF(ConstraintBlock):
     def horizon(self) -> int:
         return 1
 
+    @known_kwargs
     def __init__(
         self,
         V: Callable[[np.ndarray], Any],

@@ -7,9 +7,15 @@ catch either the library's class or the builtin one.
 
 from __future__ import annotations
 
-from typing import Any
+import difflib
+import functools
+import inspect
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 __all__ = [
     "DTCBFError",
@@ -20,6 +26,8 @@ __all__ = [
     "InfeasibleError",
     "SolverError",
     "ConfigError",
+    "ArgumentError",
+    "known_kwargs",
 ]
 
 
@@ -70,6 +78,34 @@ class InfeasibleError(DTCBFError):
     def __init__(self, message: str, result: Any = None):
         super().__init__(message)
         self.result = result
+
+
+class ArgumentError(DTCBFError, TypeError):
+    """A call passed an unknown keyword argument."""
+
+
+def known_kwargs(fn: F) -> F:
+    """Reject unknown keyword arguments with a message that suggests the intended one."""
+    sig = inspect.signature(fn)
+    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    names = [p.name for p in sig.parameters.values() if p.kind in kinds and p.name != "self"]
+    accepted = frozenset(names)
+    label = fn.__qualname__.replace(".__init__", "")
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        for key in kwargs:
+            if key not in accepted:
+                lower = {n.lower(): n for n in names}
+                close = difflib.get_close_matches(key.lower(), list(lower), n=1)
+                hint = f"; did you mean {lower[close[0]]!r}?" if close else "."
+                raise ArgumentError(
+                    f"{label}() got an unknown keyword argument {key!r}{hint} "
+                    f"Accepted: {', '.join(names)}"
+                )
+        return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 class SolverError(DTCBFError):

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .blocks import ConstraintBlock
-from .errors import InfeasibleError, ValidationError, as_vector
+from .errors import InfeasibleError, ValidationError, as_vector, known_kwargs
 from .solvers import solve_qp
 from .systems import DiscreteSystem
 
@@ -194,6 +194,7 @@ class SafetyFilter:
         check_relative_degree: verify each CBF's relative degree on the first solve.
     """
 
+    @known_kwargs
     def __init__(
         self,
         system: DiscreteSystem,
@@ -388,6 +389,7 @@ class SafetyFilter:
             var_names=list(self.var_names),
         )  # fmt: skip
 
+    @known_kwargs
     def solve(
         self,
         x: Any,

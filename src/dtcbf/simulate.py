@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from .barriers import Barrier
-from .errors import DTCBFError, ShapeError, ValidationError, as_vector
+from .errors import DTCBFError, ShapeError, ValidationError, as_vector, known_kwargs
 from .filter import SafetyFilter
 from .io import atomic_write
 from .systems import DiscreteSystem
@@ -146,6 +146,7 @@ def _barriers_of(flt: SafetyFilter | None) -> list[Barrier]:
     return [b for b in bars if isinstance(b, Barrier)]
 
 
+@known_kwargs
 def simulate(
     system: DiscreteSystem,
     filter: SafetyFilter | None,

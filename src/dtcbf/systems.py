@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ShapeError, ValidationError, as_matrix, as_vector
+from .errors import ShapeError, ValidationError, as_matrix, as_vector, known_kwargs
 
 __all__ = ["DiscreteSystem", "LinearSystem"]
 
@@ -41,6 +41,7 @@ class DiscreteSystem:
         name: a label used in messages.
     """
 
+    @known_kwargs
     def __init__(
         self,
         step: StepFn,
@@ -160,6 +161,7 @@ class LinearSystem(DiscreteSystem):
         B: input matrix, shape ``(nx, nu)`` (a vector is read as one input column).
     """
 
+    @known_kwargs
     def __init__(
         self, A: Any, B: Any, *, dt: float | None = None, name: str = "linear system"
     ) -> None:

@@ -25,7 +25,7 @@ from typing import Any, cast
 import numpy as np
 from scipy.linalg import lapack
 
-from ..errors import ShapeError, ValidationError, as_vector
+from ..errors import ShapeError, ValidationError, as_vector, known_kwargs
 from ..systems import DiscreteSystem
 
 __all__ = ["ManipulatorModel", "DiscreteManipulator", "discrete_manipulator", "momentum_residual"]
@@ -365,6 +365,7 @@ class DiscreteManipulator(DiscreteSystem):
         return f"DiscreteManipulator(name={self.name!r}, n={self.n}, T={self.T}, a={self.policy!r})"
 
 
+@known_kwargs
 def discrete_manipulator(
     model: ManipulatorModel,
     *,
