@@ -480,3 +480,12 @@ def test_unknown_keyword_in_solve_and_simulate():
         flt.solve([0.0], [0.0], comit=False)
     with pytest.raises(dtcbf.ArgumentError, match="'step'; did you mean 'steps'"):
         dtcbf.simulate(sys_, flt, [0.0], step=3, nominal=lambda k, x: np.zeros(1))
+
+
+def test_relative_degree_probe_outside_the_domain_says_so():
+    sys_ = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    h = dtcbf.Barrier(lambda x: np.sqrt(1.0 - x[0]), name="sq")
+    flt = dtcbf.SafetyFilter(sys_, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_min=[-10], u_max=[10])
+    with pytest.raises(dtcbf.ValidationError, match="'sq': h\\(x_\\(k\\+1\\)\\) is not finite"):
+        with np.errstate(invalid="ignore"):
+            flt.solve([0.5], [0.0])

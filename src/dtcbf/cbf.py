@@ -93,7 +93,14 @@ def detect_relative_degree(
     for i in range(1, horizon + 1):
         row = hs[i]
         if not np.isfinite(row).all():
-            return None
+            b = int(np.flatnonzero(~np.isfinite(row))[0])
+            raise ValidationError(
+                f"barrier {barrier.name!r}: h(x_(k+{i})) is not finite when the relative degree "
+                f"is probed from x = {np.asarray(x)} with the input u = {U[b]} held; the barrier "
+                "or the system is undefined there. Probe from another state "
+                "(SafetyFilter.check_relative_degree(x)), pass a smaller input_scale, or build "
+                "the filter with check_relative_degree=False"
+            )
         if _spread(row[None, :])[0] > tol:
             return i
     return None
