@@ -144,7 +144,9 @@ class FilterResult:
     @property
     def message(self) -> str:
         text = self.status.message + f" (u from policy {self.policy!r})"
-        return text if self.diagnosis is None else f"{text}. {self.diagnosis}"
+        if not self.diagnosis:
+            return text
+        return f"{text}. {self.diagnosis[0].upper()}{self.diagnosis[1:]}"
 
 
 def _as_list(value: Any) -> list[Any]:
@@ -610,7 +612,12 @@ class SafetyFilter:
     def _infeasible(self, x, k, aux, z0, u_nom, lower, upper, weight, target, D):
         if self.policy == "nominal-clipped":
             z = z0.copy()
-            return z, "nominal-clipped", self._diagnose(x, k, aux, z0, lower, upper, D)
+            text = self._diagnose(x, k, aux, z0, lower, upper, D)
+            return (
+                z,
+                "nominal-clipped",
+                f"{text}. At u_nom clipped: {self._describe(x, k, aux, z, lower, upper)}",
+            )
         # Least violation: phase 1 minimises the (normalised) violation with bounds hard,
         # phase 2 the cost with the violation fixed at its minimum.
         g0, J, _, _ = self._linearise(x, k, aux, z0, D)
@@ -652,8 +659,25 @@ class SafetyFilter:
         fs = -2.0 * weight * D * target / cost_scale
         sol2 = solve_qp(Hs, fs, A, b - s - 1e-12 * (1 + np.abs(b)), lbs, ubs)
         zeta = sol2.z if sol2.status == "optimal" else sol1.z[:nz]
-        z = zeta * D
-        return z, "least-violation", self._diagnose(x, k, aux, z0, lower, upper, D)
+        z = np.clip(zeta * D, lower, upper)
+        text = self._diagnose(x, k, aux, z0, lower, upper, D)
+        return (
+            z,
+            "least-violation",
+            f"{text}. Least violation achievable: {self._describe(x, k, aux, z, lower, upper)}",
+        )
+
+    def _describe(self, x, k, aux, z, lower, upper) -> str:
+        """Violated rows and variables at their bounds at the point ``z``."""
+        g, _ = self._rows_at(x, k, aux, z)
+        bad = [f"{self.row_names[j]} = {g[j]:.3g}" for j in np.flatnonzero(g < 0)]
+        at = [
+            f"{n} = {'min' if z[i] <= lower[i] else 'max'} ({z[i]:.6g})"
+            for i, n in enumerate(self.var_names)
+            if z[i] <= lower[i] or z[i] >= upper[i]
+        ]
+        out = ", ".join(bad) if bad else "no row violated"
+        return out + (f", with {', '.join(at)} at their bounds" if at else "")
 
     def _diagnose(self, x, k, aux, z0, lower, upper, D) -> str:
         """Which rows conflict with the bounds, each on its own and how far."""
@@ -693,7 +717,7 @@ class SafetyFilter:
                         f"{best:.6g} < 0"
                     )
         if not parts:
-            parts.append("the rows conflict with each other within the bounds, none alone")
+            parts.append("no row alone is unsatisfiable within the bounds: they conflict jointly")
         return "; ".join(parts)
 
     # -- result -----------------------------------------------------------------------------
