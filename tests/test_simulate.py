@@ -234,3 +234,18 @@ def test_simulate_resets_the_filter():
     a = dtcbf.simulate(sys_, flt, np.zeros(2), steps=10, nominal=push)
     b = dtcbf.simulate(sys_, flt, np.zeros(2), steps=10, nominal=push)
     assert_allclose(a.x, b.x, rtol=0, atol=0, err_msg="runs must not share state")
+
+
+def test_rollout_uses_control_affine_structure_consistently(rng):
+    """The batched first step from (f0, G) equals stepping each candidate."""
+    from dtcbf.experiments.arm import ArmSetup, build_system, initial_state
+
+    system = build_system(ArmSetup())
+    x = initial_state() + 0.1 * rng.standard_normal(6)
+    U = 500.0 * rng.standard_normal((7, 3))
+    xs = system.rollout(x, U, 3, 2)
+    for b in range(7):
+        x1 = system.step(x, U[b], 3)
+        x2 = system.step(x1, U[b], 4)
+        np.testing.assert_allclose(xs[1, b], x1, rtol=1e-12, atol=1e-12, err_msg="first step")
+        np.testing.assert_allclose(xs[2, b], x2, rtol=1e-12, atol=1e-12, err_msg="second step")

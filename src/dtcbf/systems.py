@@ -140,12 +140,20 @@ class DiscreteSystem:
         Returns:
             Array of shape ``(horizon + 1, B, nx)``: ``out[i, b]`` is ``x_{k+i}`` under ``U[b]``.
             For a barrier of relative degree ``m``, ``h(x_{k+i})`` for ``i <= m`` depends on
-            ``u_k`` only, so holding the input changes nothing that a DT-CBF reads.
+            ``u_k`` only, so holding the input changes nothing that a DT-CBF reads. When the
+            system exposes its control-affine structure, the first step of a batch is computed
+            from one evaluation of ``(f0, G)``.
         """
         B = U.shape[0]
         out = np.empty((horizon + 1, B, self.nx))
         out[0] = x
-        for i in range(horizon):
+        start = 0
+        if self._control_affine is not None and horizon > 0 and B > 1:
+            # one evaluation of (f0, G) gives x_{k+1} for every candidate input
+            f0, G = self._control_affine(x, k)
+            out[1] = np.asarray(f0, dtype=float) + U @ np.asarray(G, dtype=float).T
+            start = 1
+        for i in range(start, horizon):
             out[i + 1] = self.step_batch(out[i], U, k + i)
         return out
 
