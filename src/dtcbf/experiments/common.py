@@ -149,7 +149,15 @@ def progress_bar(label: str, total: int) -> Callable[[int, int], None] | None:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is in the experiments extra
         return None
-    bar = tqdm(total=total, desc=label, file=sys.stderr, delay=1.0, leave=False, unit="step")
+    bar = tqdm(
+        total=total,
+        desc=label,
+        file=sys.stderr,
+        delay=1.0,
+        mininterval=0.5,
+        leave=False,
+        unit="step",
+    )
 
     def update(done: int, n: int) -> None:
         bar.update(done - bar.n)
