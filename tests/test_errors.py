@@ -275,7 +275,7 @@ def test_high_order_cbf_argument_errors():
 def test_relative_degree_too_high_and_unreachable():
     sys_ = lti(2, 1)  # x1 is never reached by u (A = I, B = e2)
     h = dtcbf.upper_limit(0, 1.0, name="h")
-    with pytest.raises(dtcbf.RelativeDegreeError, match=r"^barrier 'h' was given relative degree 1, but u_k does not appear") as info:  # fmt: skip
+    with pytest.raises(dtcbf.RelativeDegreeError, match=r"^barrier 'h': the CBF was built with relative degree 1 \(len\(gammas\) = 1\), but u_k does not appear") as info:  # fmt: skip
         dtcbf.HighOrderCBF(h, gammas=(0.5,)).check_relative_degree(sys_, np.zeros(2))
     assert info.value.detected is None and info.value.declared == 1
     h2 = dtcbf.upper_limit(1, 1.0, name="v")  # x2 has relative degree 1

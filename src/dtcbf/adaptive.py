@@ -39,9 +39,9 @@ import numpy as np
 
 from .barriers import Barrier
 from .blocks import ConstraintBlock
-from .cbf import detect_relative_degree, psi_table
+from .cbf import psi_table, require_relative_degree
 from .classk import ClassK
-from .errors import ClassKError, RelativeDegreeError, ValidationError, known_kwargs
+from .errors import ClassKError, ValidationError, known_kwargs
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
 
@@ -315,18 +315,11 @@ class AdaptiveCBF(ConstraintBlock):
     def check_relative_degree(
         self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0
     ) -> None:
-        m = self.m
-        det = detect_relative_degree(
-            system, self.barrier, x, k, max_degree=max(m, system.nx) + 1, input_scale=input_scale
-        )
-        if det != m:
-            raise RelativeDegreeError(
-                f"barrier {self.name!r} has relative degree {det} for {system.name}, but the "
-                f"AdaptiveCBF was built with relative_degree={m}; use relative_degree={det}",
-                declared=m,
-                detected=det,
-                barrier=self.name,
-            )
+        require_relative_degree(
+            system, self.barrier, self.m, x, k, input_scale=input_scale,
+            fix=lambda d: f"use AdaptiveCBF(barrier, relative_degree={d})",
+            built=f"the AdaptiveCBF was built with relative_degree={self.m}",
+        )  # fmt: skip
 
     def __repr__(self) -> str:
         return f"AdaptiveCBF({self.name!r}, m={self.m})"

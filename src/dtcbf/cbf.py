@@ -28,7 +28,7 @@ from .classk import ClassK, as_class_k
 from .errors import RelativeDegreeError, ValidationError, known_kwargs
 from .systems import DiscreteSystem
 
-__all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree"]
+__all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
 
 
 def psi_table(
@@ -104,6 +104,40 @@ def detect_relative_degree(
         if _spread(row[None, :])[0] > tol:
             return i
     return None
+
+
+def require_relative_degree(
+    system: DiscreteSystem,
+    barrier: Barrier,
+    m: int,
+    x: Any,
+    k: int,
+    *,
+    input_scale: Any,
+    fix: Any,
+    built: str,
+) -> None:
+    """Raise :class:`RelativeDegreeError` unless ``barrier`` has relative degree ``m`` at ``x``.
+
+    ``fix(detected)`` phrases the remedy; ``built`` says how the declared degree was set.
+    """
+    horizon = max(m, system.nx) + 1
+    detected = detect_relative_degree(
+        system, barrier, x, k, max_degree=horizon, input_scale=input_scale
+    )
+    if detected == m:
+        return
+    if detected is None:
+        msg = (
+            f"barrier {barrier.name!r}: {built}, but u_k does not appear in h(x_(k+i)) for any "
+            f"i <= {horizon} at x = {np.asarray(x)}: this input cannot influence the barrier"
+        )
+    else:
+        msg = (
+            f"barrier {barrier.name!r} has relative degree {detected} for {system.name}, but "
+            f"{built}; u_k first appears in h(x_(k+{detected})). Fix: {fix(detected)}"
+        )
+    raise RelativeDegreeError(msg, declared=m, detected=detected, barrier=barrier.name)
 
 
 class HighOrderCBF(ConstraintBlock):
@@ -191,25 +225,11 @@ class HighOrderCBF(ConstraintBlock):
     ) -> None:
         """Raise :class:`RelativeDegreeError` unless ``h`` has relative degree ``m`` at ``x``."""
         m = self.relative_degree
-        detected = detect_relative_degree(
-            system, self.barrier, x, k, max_degree=max(m, system.nx) + 1, input_scale=input_scale
-        )
-        if detected == m:
-            return
-        if detected is None:
-            msg = (
-                f"barrier {self.name!r} was given relative degree {m}, but u_k does not appear in "
-                f"h(x_(k+i)) for any i <= {max(m, system.nx) + 1} at x = {np.asarray(x)}: "
-                "this input cannot influence the barrier"
-            )
-        else:
-            msg = (
-                f"barrier {self.name!r} has relative degree {detected} for {system.name}, but the "
-                f"CBF was built with relative degree {m} (len(gammas) = {m}); "
-                f"u_k first appears in h(x_(k+{detected})). Use {detected} class-K gains, "
-                f"e.g. HighOrderCBF(barrier, gammas={tuple([0.5] * detected)})"
-            )
-        raise RelativeDegreeError(msg, declared=m, detected=detected, barrier=self.name)
+        require_relative_degree(
+            system, self.barrier, m, x, k, input_scale=input_scale,
+            fix=lambda d: f"use {d} class-K gains, e.g. HighOrderCBF(barrier, gammas={tuple([0.5] * d)})",
+            built=f"the CBF was built with relative degree {m} (len(gammas) = {m})",
+        )  # fmt: skip
 
     def __repr__(self) -> str:
         return f"HighOrderCBF({self.name!r}, m={self.relative_degree}, alphas={list(self.alphas)})"
