@@ -161,3 +161,25 @@ def test_nan_from_the_system_is_an_error_not_a_result():
     with pytest.raises(dtcbf.ValidationError, match="not finite"):
         with np.errstate(invalid="ignore"):
             flt.solve([0.0], [0.0])
+
+
+def test_batched_prediction_must_agree_with_step():
+    """A step_batch that disagrees with step would make every prediction wrong: refused."""
+    system = dtcbf.DiscreteSystem(
+        lambda x, u, k: x + u, nx=1, nu=1, step_batch=lambda X, U, k: X + 0.5 * U
+    )
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(1.0,))
+    flt = dtcbf.SafetyFilter(system, [cbf], check_relative_degree=False)
+    with pytest.raises(dtcbf.ValidationError, match="step_batch and control_affine must compute"):
+        flt.solve([0.0], [2.0])
+
+
+@pytest.mark.parametrize("u_nom", [1.0, 1e3, 1e9, 1e12])
+def test_optimum_does_not_drift_with_the_nominal_input(u_nom):
+    """x+ = x + u, h = 1 - x, gamma = 0.5 from x = 0: the exact answer is u = 0.5."""
+    system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.5,))
+    res = dtcbf.SafetyFilter(system, [cbf]).solve([0.0], [u_nom])
+    assert res.feasible and res.policy == "optimal"
+    np.testing.assert_allclose(res.u, [0.5], rtol=0, atol=1e-9, err_msg="u must not back off")
+    assert res.tol[0] <= 1e-8, "the tolerance must not grow with u_nom"

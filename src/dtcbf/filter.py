@@ -105,8 +105,8 @@ class FilterResult:
         feasible: ``True`` only if every hard constraint and every bound holds at ``u`` within
             ``tol`` (checked by evaluating the constraints, not read off a solver).
         status: a :class:`Status`.
-        policy: what produced ``u``: ``"optimal"``, ``"least-violation"`` or
-            ``"nominal-clipped"``.
+        policy: what produced ``u``: ``"optimal"``, ``"least-violation"``,
+            ``"nominal-clipped"``, or ``"solver-output-clipped"`` after a solver failure.
         z: the full decision vector (``u`` then the extras).
         extras: the extra decision variables by name (CLF slacks ``delta[...]``, adaptive
             ``v``, ``gamma``...).
@@ -191,7 +191,7 @@ class SafetyFilter:
             ``tol`` is a fraction of the input range), and ``>= -tol`` for rows that do not
             depend on the decision variables.
         input_scale: scaling ``D`` of the inputs; default half the bound range where both
-            bounds are finite, else ``max(1, |u_nom|)``.
+            bounds are finite, else 1. Pass it for unbounded inputs far from unit size.
         max_iter: SQP iteration limit for nonlinear rows (0: skip SQP, solve by SLSQP).
         check_relative_degree: verify each CBF's relative degree on the first solve.
     """
@@ -267,6 +267,7 @@ class SafetyFilter:
             self._input_scale = None
         self._check_rd = bool(check_relative_degree)
         self._rd_checked = False
+        self._batch_checked = False
 
         # Layout of z = (u, extras of block 0, extras of block 1, ...).
         specs = [b.extra_spec() for b in self.blocks]
@@ -321,7 +322,9 @@ class SafetyFilter:
             su = self._input_scale
         else:
             half = 0.5 * (self.u_max - self.u_min)
-            su = np.where(np.isfinite(half) & (half > 0), half, np.maximum(1.0, np.abs(u_nom)))
+            # Unbounded inputs are scaled by 1 (pass input_scale for inputs far from unit size):
+            # a scale taken from u_nom would make the tolerance grow with the nominal input.
+            su = np.where(np.isfinite(half) & (half > 0), half, 1.0)
         return np.concatenate([su, self._x_scale])
 
     def _evaluate(
@@ -343,9 +346,35 @@ class SafetyFilter:
         return out, xs
 
     def _rows_at(self, x: np.ndarray, k: int, aux: tuple[Any, ...], z: np.ndarray):
-        nu = self.system.nu
-        g, xs = self._evaluate(x, k, aux, z[None, :nu], z[None, :], np.zeros(1, dtype=int))
-        return g[0], xs
+        """Rows at one point, predicted with the system's own ``step`` (not ``step_batch``):
+        the check of a returned input uses the plant's reference map."""
+        u = z[: self.system.nu]
+        xs = np.empty((self.horizon + 1, 1, self.system.nx))
+        xs[0, 0] = x
+        for i in range(self.horizon):
+            xs[i + 1, 0] = self.system.step(xs[i, 0], u, k + i)
+        g = np.empty(self.n_rows)
+        for b, sl, rs, a in zip(self.blocks, self._slices, self._row_slices, aux):
+            with np.errstate(invalid="ignore", over="ignore"):
+                g[rs] = b.rows(xs[: b.horizon + 1], z[None, sl], a)[0]
+        return g, xs
+
+    def _check_batch_agrees(
+        self, x: np.ndarray, k: int, aux: tuple[Any, ...], z: np.ndarray, g_batch: np.ndarray
+    ) -> None:
+        """Once per filter: the batched prediction must equal the plant's ``step``."""
+        g_exact, _ = self._rows_at(x, k, aux, z)
+        scale = np.maximum(np.abs(g_exact), np.abs(g_batch))
+        bad = np.abs(g_exact - g_batch) > 1e-8 * np.maximum(scale, 1e-300)
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            raise ValidationError(
+                f"{self.system.name}: the batched prediction (step_batch / control_affine) gives "
+                f"{self.row_names[j]} = {g_batch[j]:.12g} but step gives {g_exact[j]:.12g} at "
+                f"x = {x}, u = {z[: self.system.nu]}; step_batch and control_affine must compute "
+                "the same map as step"
+            )
+        self._batch_checked = True
 
     def _linearise(
         self, x: np.ndarray, k: int, aux: tuple[Any, ...], z0: np.ndarray, h: np.ndarray
@@ -461,6 +490,8 @@ class SafetyFilter:
                     f"constraint rows {bad} are not finite at x = {x}, u = {z[:nu]} (k = {k}); "
                     "check the barrier / Lyapunov functions and the system step"
                 )
+            if not self._batch_checked:
+                self._check_batch_agrees(x, k, aux, z, g0)
             if not (np.isfinite(J).all() and np.isfinite(second).all()):
                 h = h * 1e-3  # the wide stencil left the domain; narrow it
                 continue
@@ -542,7 +573,7 @@ class SafetyFilter:
                 x, k, aux, z0, u_nom, lower, upper, weight, target, D
             )
         elif status is Status.SOLVER_FAILURE:
-            policy = "solver-output"
+            policy = "solver-output-clipped"  # never feasible; clipped to the bounds
 
         if not converged or policy != "optimal" or np.any((z < lower) | (z > upper)):
             # the returned point is not the one whose rows were evaluated last
@@ -726,13 +757,14 @@ class SafetyFilter:
         evaluated=None,
     ):  # fmt: skip
         nu = self.system.nu
-        z = np.clip(z, lower, upper) if policy != "solver-output" else z
+        z = np.clip(z, lower, upper)
         # rows at the returned point: reuse the evaluation of the convergence check when it
         # was made at this very point
         g, xs = evaluated if evaluated is not None else self._rows_at(x, k, aux, z)
         # per-row tolerance: tol * ||grad|| in scaled variables (tol for constant rows)
         if norms is None:
-            _, J, _, _ = self._linearise(x, k, aux, z, D)
+            # a local gradient: a narrow stencil (a wide one misjudges curved rows)
+            _, J, _, _ = self._linearise(x, k, aux, z, D * 1e-5)
             norms = np.linalg.norm(J * D[None, :], axis=1)
         tol = self.tol * np.where(norms > 1e-13, norms, 1.0)
         tol = np.where(np.isfinite(tol), tol, self.tol)
