@@ -966,3 +966,24 @@ def test_relative_degree_mismatch(declared):
     assert info.value.detected == 2
     assert info.value.barrier == "h"
     assert f"relative_degree={declared}" in str(info.value)
+
+
+def test_least_violation_keeps_the_gains_in_range():
+    """An infeasible step may violate psi_m, never the gain limits (31c): the auxiliary state
+    committed after the step stays in [gamma_min, gamma_max]."""
+    from dtcbf.experiments import adaptive as ad
+    from dtcbf.experiments.arm import ArmSetup, build_system, initial_state, pd_nominal
+
+    cfg = ad.Config()
+    system = build_system(ArmSetup())
+    flt = ad.make_adaptive(cfg, system, -200.0)
+    tr = dtcbf.simulate(system, flt, initial_state(), steps=800, nominal=pd_nominal(ArmSetup()))
+    assert tr.infeasible_steps.size > 0, "test setup: this run has infeasible steps"
+    g1 = tr.values["gamma1[h1]"]
+    assert g1.min() >= cfg.gamma_min - 1e-12 and g1.max() <= cfg.gamma_max + 1e-12, (
+        g1.min(),
+        g1.max(),
+    )
+    for k in tr.infeasible_steps:
+        for name in ("gamma1_min[h1]", "gamma1_max[h1]"):
+            assert tr.constraints[name][k] >= -1e-12, f"{name} violated at infeasible step {k}"

@@ -242,6 +242,12 @@ class AdaptiveCBF(ConstraintBlock):
         out += [f"clf_gamma{i + 1}[{n}]" for i in range(self._n_clf)]
         return out
 
+    @property
+    def soft_rows(self) -> list[bool]:
+        """Only the psi_m row may be violated: v_i keeps the gains in range and the slacks
+        satisfy the gain CLFs whatever the input (for gamma_i inside [gamma_min, gamma_max])."""
+        return [True] + [False] * (len(self.row_names) - 1)
+
     # -- auxiliary state --------------------------------------------------------------------
     def initial_aux(self) -> tuple[np.ndarray, ...]:
         """Chain states ``(gamma_{i,1}, ..., gamma_{i,m-i})`` for ``i = 1..m-1``."""

@@ -49,6 +49,15 @@ class ConstraintBlock(abc.ABC):
     def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
         """Named values (barrier, ψ's, V, gains) to record along a trajectory."""
 
+    @property
+    def soft_rows(self) -> list[bool]:
+        """Which rows the least-violation policy may violate (default: all).
+
+        Rows that the block's own extra variables can always satisfy (a relaxed CLF, the gain
+        limits of an adaptive CBF) stay hard, so an infeasible step never corrupts them.
+        """
+        return [True] * len(self.row_names)
+
     # -- extras and auxiliary state: none by default ----------------------------------------
     @property
     def n_extra(self) -> int:

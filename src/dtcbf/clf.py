@@ -102,6 +102,10 @@ class CLF(ConstraintBlock):
     def row_names(self) -> list[str]:
         return [f"clf[{self.name}]"]
 
+    @property
+    def soft_rows(self) -> list[bool]:
+        return [not self.relaxed]  # the slack always satisfies a relaxed CLF
+
     def _values(self, X: np.ndarray) -> np.ndarray:
         if self.V_batch is not None:
             return np.asarray(self.V_batch(X), dtype=float).reshape(X.shape[0])

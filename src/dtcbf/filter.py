@@ -293,6 +293,7 @@ class SafetyFilter:
             self._row_slices.append(slice(r, r + len(b.row_names)))
             r += len(b.row_names)
         self.n_rows = r
+        self._soft = np.array([f for b in self.blocks for f in b.soft_rows], dtype=bool)
         self.horizon = max([b.horizon for b in self.blocks], default=0)
         self._delta_idx = [i for i, n in enumerate(self.var_names) if n.startswith("delta")]
         self.reset()
@@ -660,20 +661,24 @@ class SafetyFilter:
         nl = A.shape[0]
         nz = self.nz
         lbs, ubs = lower / D, upper / D
-        # variables (zeta, s); rows A zeta + s >= b, s >= 0
-        H1 = np.zeros((nz + nl, nz + nl))
-        H1[:nz, :nz] = 1e-8 * np.eye(nz)
-        H1[nz:, nz:] = 2.0 * np.eye(nl)
-        f1 = np.concatenate([-1e-8 * z0 / D, np.zeros(nl)])
-        A1 = np.hstack([A, np.eye(nl)])
-        sol1 = solve_qp(
-            H1,
-            f1,
-            A1,
-            b,
-            np.concatenate([lbs, np.zeros(nl)]),
-            np.concatenate([ubs, np.full(nl, np.inf)]),
-        )
+        soft = self._soft[live]
+
+        def phase1(soft_mask: np.ndarray):
+            # variables (zeta, s); rows A zeta + s >= b with s >= 0 on soft rows, s = 0 on hard
+            H1 = np.zeros((nz + nl, nz + nl))
+            H1[:nz, :nz] = 1e-8 * np.eye(nz)
+            H1[nz:, nz:] = 2.0 * np.eye(nl)
+            f1 = np.concatenate([-1e-8 * z0 / D, np.zeros(nl)])
+            A1 = np.hstack([A, np.eye(nl)])
+            s_hi = np.where(soft_mask, np.inf, 0.0)
+            return solve_qp(
+                H1, f1, A1, b, np.concatenate([lbs, np.zeros(nl)]), np.concatenate([ubs, s_hi])
+            )
+
+        sol1 = phase1(soft)
+        if sol1.status != "optimal" and not soft.all():
+            soft = np.ones(nl, dtype=bool)  # the hard rows conflict too: soften all
+            sol1 = phase1(soft)
         if sol1.status != "optimal":
             z = np.clip(z0, lower, upper)
             return (
@@ -688,7 +693,9 @@ class SafetyFilter:
         cost_scale = max(np.max(2.0 * weight * D**2, initial=0.0), 1e-300)
         Hs = np.diag(np.maximum(2.0 * weight * D**2 / cost_scale, 1e-12))
         fs = -2.0 * weight * D * target / cost_scale
-        sol2 = solve_qp(Hs, fs, A, b - s - 1e-12 * (1 + np.abs(b)), lbs, ubs)
+        # soft rows relaxed by their least violation; hard rows kept with the usual margin
+        rhs = np.where(soft, b - s - 1e-12 * (1 + np.abs(b)), b + 0.1 * self.tol)
+        sol2 = solve_qp(Hs, fs, A, rhs, lbs, ubs)
         zeta = sol2.z if sol2.status == "optimal" else sol1.z[:nz]
         z = np.clip(zeta * D, lower, upper)
         text = self._diagnose(x, k, aux, z0, lower, upper, D)
