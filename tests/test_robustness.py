@@ -183,3 +183,16 @@ def test_optimum_does_not_drift_with_the_nominal_input(u_nom):
     assert res.feasible and res.policy == "optimal"
     np.testing.assert_allclose(res.u, [0.5], rtol=0, atol=1e-9, err_msg="u must not back off")
     assert res.tol[0] <= 1e-8, "the tolerance must not grow with u_nom"
+
+
+@pytest.mark.parametrize(
+    "x_scale, u_scale", [(1.0, 1e-9), (1e9, 1.0), (1e-9, 1e-9), (1.0, 1e9), (1e9, 1e9)]
+)
+def test_relative_degree_detection_is_scale_free(x_scale, u_scale):
+    """Example 1's double integrator keeps relative degree 2 whatever the units."""
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.0], [0.1]])
+    system = dtcbf.LinearSystem(A, B)
+    h = dtcbf.upper_limit(0, 2.0 * x_scale)
+    x = np.array([x_scale, 0.3 * x_scale])
+    assert dtcbf.detect_relative_degree(system, h, x, input_scale=u_scale) == 2

@@ -59,12 +59,6 @@ def psi_table(
     return out
 
 
-def _spread(vals: np.ndarray) -> np.ndarray:
-    """How much each row of ``vals`` (``(H, B)``) varies across the batch, relative to size."""
-    rng = vals.max(axis=1) - vals.min(axis=1)
-    return rng / np.maximum(1.0, np.abs(vals).max(axis=1))
-
-
 def detect_relative_degree(
     system: DiscreteSystem,
     barrier: Barrier,
@@ -101,7 +95,13 @@ def detect_relative_degree(
                 "(SafetyFilter.check_relative_degree(x)), pass a smaller input_scale, or build "
                 "the filter with check_relative_degree=False"
             )
-        if _spread(row[None, :])[0] > tol:
+    # Scale-free decision: a step depends on u_k when its spread over the probes is above the
+    # rounding level of h there and not negligible (``tol``) next to the largest spread seen.
+    spread = hs.max(axis=1) - hs.min(axis=1)
+    noise = 1e3 * np.finfo(float).eps * np.abs(hs).max(axis=1)
+    top = spread[1:].max(initial=0.0)
+    for i in range(1, horizon + 1):
+        if spread[i] > noise[i] and spread[i] > tol * top:
             return i
     return None
 
