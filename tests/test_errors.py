@@ -152,7 +152,9 @@ def test_system_step_errors_surface_through_the_filter():
     """A step returning the wrong shape fails inside the filter's prediction too."""
     sys_ = dtcbf.DiscreteSystem(lambda x, u, k: np.zeros(3), nx=2, nu=1, name="plant")
     flt = dtcbf.SafetyFilter(sys_, [cbf1()], check_relative_degree=False)
-    with pytest.raises(ValueError):
+    with pytest.raises(
+        dtcbf.ShapeError, match=r"plant.step returned shape \(3,\), expected \(2,\)"
+    ):
         flt.solve(np.zeros(2), np.zeros(1))
 
 
@@ -489,3 +491,34 @@ def test_relative_degree_probe_outside_the_domain_says_so():
     with pytest.raises(dtcbf.ValidationError, match="'sq': h\\(x_\\(k\\+1\\)\\) is not finite"):
         with np.errstate(invalid="ignore"):
             flt.solve([0.5], [0.0])
+
+
+def test_messages_for_review_findings():
+    sys_ = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    h = dtcbf.upper_limit(0, 1.0, name="h")
+    with pytest.raises(
+        dtcbf.ValidationError, match=r"gammas = 0.5; give one class-K gain per order"
+    ):
+        dtcbf.HighOrderCBF(h, gammas=0.5)
+    with pytest.raises(dtcbf.ValidationError, match="input_weight must be a number, got 'a'"):
+        dtcbf.SafetyFilter(sys_, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], input_weight="a")
+    with pytest.raises(dtcbf.ValidationError, match="tol must be a number, got 'a'"):
+        dtcbf.SafetyFilter(sys_, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], tol="a")
+    with pytest.raises(dtcbf.ValidationError, match=r"u_min\[0\] = inf; no input satisfies"):
+        dtcbf.SafetyFilter(sys_, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_min=[np.inf])
+    with pytest.raises(dtcbf.ValidationError, match=r"u_max\[0\] = -inf; no input satisfies"):
+        dtcbf.SafetyFilter(sys_, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_max=[-np.inf])
+    vec = dtcbf.Barrier(lambda x: np.array([1.0, 2.0]), name="vec")
+    with pytest.raises(dtcbf.ShapeError, match=r"barrier 'vec' returned shape \(2,\)"):
+        vec(np.zeros(1))
+    bad_step = dtcbf.DiscreteSystem(lambda x, u, k: np.zeros(3), nx=2, nu=1, name="bad")
+    with pytest.raises(dtcbf.ShapeError, match=r"bad.step returned shape \(3,\), expected \(2,\)"):
+        bad_step.step_batch(np.zeros((4, 2)), np.zeros((4, 1)))
+    with pytest.raises(dtcbf.ArgumentError, match="did you mean 'name'"):
+        dtcbf.Linear(0.5, nme="g")
+    with pytest.raises(dtcbf.ArgumentError, match="did you mean 'targets'"):
+        dtcbf.GainCLF(target=0.8)
+    from dtcbf.models import ElbowArm3
+
+    with pytest.raises(dtcbf.ArgumentError, match="did you mean 'masses'"):
+        ElbowArm3(mass=(1.0, 1.0, 1.0))

@@ -107,6 +107,9 @@ class GainCLF:
         _nonneg(self.weight, "GainCLF weight", positive=True)
 
 
+GainCLF.__init__ = known_kwargs(GainCLF.__init__)  # type: ignore[method-assign]
+
+
 class AdaptiveCBF(ConstraintBlock):
     """An adaptive DT-CBF of relative degree ``m`` (Definition 8); see the module docstring.
 

@@ -46,7 +46,13 @@ class Barrier:
         self.affine = bool(affine)
 
     def __call__(self, x: np.ndarray) -> float:
-        return float(np.asarray(self.fn(x), dtype=float).reshape(()))
+        value = np.asarray(self.fn(x), dtype=float)
+        if value.size != 1:
+            raise ShapeError(
+                f"barrier {self.name!r} returned shape {value.shape}; a barrier must return one "
+                "number h(x) per state (use one Barrier per constraint)"
+            )
+        return float(value.reshape(()))
 
     def batch(self, X: np.ndarray) -> np.ndarray:
         """Evaluate on the rows of ``X`` (any leading shape, last axis ``nx``)."""
@@ -55,7 +61,7 @@ class Barrier:
         if self.fn_batch is not None:
             out = np.asarray(self.fn_batch(flat), dtype=float)
         else:
-            out = np.array([float(np.asarray(self.fn(x), dtype=float).reshape(())) for x in flat])
+            out = np.array([self(x) for x in flat])
         if out.shape != (flat.shape[0],):
             raise ShapeError(
                 f"barrier {self.name!r} returned shape {out.shape} for {flat.shape[0]} states; "

@@ -171,7 +171,14 @@ class HighOrderCBF(ConstraintBlock):
             raise ValidationError(
                 "give exactly one of gammas=(gamma_1, ..., gamma_m) or alphas=(alpha_1, ..., alpha_m)"
             )
-        spec = list(gammas if gammas is not None else alphas)  # type: ignore[arg-type]
+        given = gammas if gammas is not None else alphas
+        label = "gammas" if gammas is not None else "alphas"
+        if isinstance(given, (str, bytes)) or not hasattr(given, "__len__"):
+            raise ValidationError(
+                f"{label} = {given!r}; give one class-K gain per order, e.g. {label}=(0.5,) for "
+                f"relative degree 1 or {label}=(0.5, 0.5) for relative degree 2"
+            )
+        spec = list(given)  # type: ignore[arg-type]
         if len(spec) < 1:
             raise ValidationError(
                 "gammas/alphas is empty; the relative degree m = len(gammas) must be >= 1"

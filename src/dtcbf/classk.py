@@ -101,6 +101,7 @@ class ClassK:
         return f"ClassK({self.name})"
 
 
+@known_kwargs
 def Linear(gamma: float, *, name: str = "gamma") -> ClassK:
     """The linear class-K function ``alpha(r) = gamma r`` with ``0 < gamma <= 1``.
 

@@ -149,6 +149,13 @@ class FilterResult:
         return f"{text}. {self.diagnosis[0].upper()}{self.diagnosis[1:]}"
 
 
+def _number(value: Any, name: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+
+
 def _as_list(value: Any) -> list[Any]:
     """One block or an iterable of blocks as a list (anything else as a one-item list, so that
     :func:`_check_blocks` names it instead of ``list()`` raising a bare ``TypeError``)."""
@@ -227,6 +234,13 @@ class SafetyFilter:
             )
         self.u_min = as_vector(-np.inf if u_min is None else u_min, "u_min", nu, allow_inf=True)
         self.u_max = as_vector(np.inf if u_max is None else u_max, "u_max", nu, allow_inf=True)
+        for label, arr, inf in (("u_min", self.u_min, np.inf), ("u_max", self.u_max, -np.inf)):
+            if np.any(arr == inf):
+                i = int(np.flatnonzero(arr == inf)[0])
+                raise ValidationError(
+                    f"{label}[{i}] = {arr[i]}; no input satisfies that bound. Use "
+                    f"{'-inf' if label == 'u_min' else 'inf'} (or omit {label}) for no bound"
+                )
         bad = self.u_min > self.u_max
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
@@ -234,7 +248,7 @@ class SafetyFilter:
                 f"u_min[{i}] = {self.u_min[i]} exceeds u_max[{i}] = {self.u_max[i]}; "
                 "each lower input bound must be <= the upper one"
             )
-        w = float(input_weight)
+        w = _number(input_weight, "input_weight")
         if not np.isfinite(w) or w <= 0:
             raise ValidationError(
                 f"input_weight = {input_weight!r}; it must be a finite number > 0"
@@ -245,7 +259,7 @@ class SafetyFilter:
                 f"infeasible = {infeasible!r}; choose one of {', '.join(POLICIES)}"
             )
         self.policy = infeasible
-        t = float(tol)
+        t = _number(tol, "tol")
         if not np.isfinite(t) or t <= 0:
             raise ValidationError(f"tol = {tol!r}; it must be a finite number > 0")
         self.tol = t

@@ -109,7 +109,14 @@ class DiscreteSystem:
                     f"{self.name}.step_batch returned shape {out.shape}, expected {X.shape}"
                 )
             return out
-        return np.array([np.asarray(self._step(x, u, k), dtype=float) for x, u in zip(X, U)])
+        rows = [np.asarray(self._step(x, u, k), dtype=float) for x, u in zip(X, U)]
+        for r in rows:
+            if r.shape != (self.nx,):
+                raise ShapeError(
+                    f"{self.name}.step returned shape {r.shape}, expected ({self.nx},); "
+                    "the step function must return the next state as a vector of length nx"
+                )
+        return np.array(rows).reshape(X.shape)
 
     def affine_terms(self, x: np.ndarray, k: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(f0, G)`` with ``x_{k+1} = f0 + G u``.
@@ -153,8 +160,9 @@ class DiscreteSystem:
             f0, G = self._control_affine(x, k)
             out[1] = np.asarray(f0, dtype=float) + U @ np.asarray(G, dtype=float).T
             start = 1
-        for i in range(start, horizon):
-            out[i + 1] = self.step_batch(out[i], U, k + i)
+        with np.errstate(over="ignore", invalid="ignore"):  # callers check finiteness
+            for i in range(start, horizon):
+                out[i + 1] = self.step_batch(out[i], U, k + i)
         return out
 
     def __repr__(self) -> str:

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ShapeError, ValidationError
+from ..errors import ShapeError, ValidationError, known_kwargs
 from .manipulator import ManipulatorModel
 
 __all__ = ["ElbowArm3"]
@@ -239,3 +239,6 @@ class ElbowArm3:
             force_batch=self.force_batch,
             name=f"ElbowArm3(m=({m}) kg, l=({ln}) m)",
         )
+
+
+ElbowArm3.__init__ = known_kwargs(ElbowArm3.__init__)  # type: ignore[method-assign]

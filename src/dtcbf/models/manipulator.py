@@ -156,6 +156,7 @@ class DiscreteManipulator(DiscreteSystem):
         ratio_threshold: below this ``|rd_i(t_k)|`` the reference-ratio policy uses ``a = 1``.
     """
 
+    @known_kwargs
     def __init__(
         self,
         model: ManipulatorModel,
