@@ -666,17 +666,21 @@ def triple_integrator() -> dtcbf.LinearSystem:
 
 
 def test_layout_m2_with_clf():
-    blk = dtcbf.AdaptiveCBF(dtcbf.upper_limit(0, 1.0, name="h"), 2, clf=dtcbf.GainCLF())
+    blk = dtcbf.AdaptiveCBF(
+        dtcbf.upper_limit(0, 1.0, name="h"), 2, gamma0=0.8, gamma_m_target=0.05, clf=dtcbf.GainCLF()
+    )
     assert blk.n_extra == 3
     assert blk.extra_names == ["v1[h]", "gamma2[h]", "delta1[h]"]
     assert blk.row_names == ["psi2[h]", "gamma1_min[h]", "gamma1_max[h]", "clf_gamma1[h]"]
     spec = blk.extra_spec()
     assert_allclose(spec["lower"], [-np.inf, 1e-6, -np.inf], err_msg="extra lower bounds")
     assert_allclose(spec["upper"], [np.inf, 1 - 1e-6, np.inf], err_msg="extra upper bounds")
-    assert_allclose(spec["target"], [0.0, 0.05, 0.0], err_msg="extra targets (gamma2* = 0.05)")
+    assert_allclose(
+        spec["target"], [0.0, 0.05, 0.0], err_msg="extra targets (gamma2* = gamma_m_target)"
+    )
     aux = blk.initial_aux()
     assert len(aux) == 1
-    assert_allclose(aux[0], [0.8], rtol=0, atol=0, err_msg="gamma1(0) = 0.8 by default")
+    assert_allclose(aux[0], [0.8], rtol=0, atol=0, err_msg="gamma1(0) = gamma0")
 
 
 def test_layout_m3_without_clf():
@@ -763,8 +767,9 @@ def test_composition_with_hocbf_and_state_clf():
     """AdaptiveCBF + HighOrderCBF + state CLF in one filter: layout, rows, aux, safety."""
     sysm = double_integrators(2)
     ada = dtcbf.AdaptiveCBF(
-        dtcbf.upper_limit(0, 1.0, name="ha"), 2, gamma0=0.5, clf=dtcbf.GainCLF()
-    )
+        dtcbf.upper_limit(0, 1.0, name="ha"), 2, gamma0=0.5, betas=(0.2, 0.5),
+        clf=dtcbf.GainCLF(targets=0.8, rate="literal"),
+    )  # fmt: skip
     hoc = dtcbf.HighOrderCBF(dtcbf.lower_limit(1, -1.0, name="hb"), gammas=(0.3, 0.4))
     clf = dtcbf.CLF(lambda x: float(x @ x), c3=0.1, rate="value", name="V")
     flt = dtcbf.SafetyFilter(sysm, [ada, hoc], clf=clf, u_min=[-10.0, -10.0], u_max=[10.0, 10.0])

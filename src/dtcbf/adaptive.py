@@ -90,13 +90,17 @@ class GainCLF:
         targets: ``gamma_i*`` for ``i = 1..m-1`` (a number applies to all).
         c3: decrease rate.
         weight: ``P3`` on each slack ``delta_i``.
-        rate: ``"literal"`` (``c3 gamma_i(k)^2``, the paper's text) or ``"value"`` (``c3 V_i``).
+        rate: ``"value"`` (``c3 V_i``, the default) or ``"literal"`` (``c3 gamma_i(k)^2``, the
+            paper's text read literally; it makes ``gamma_i = 0`` a fixed point of the CLF).
+
+    The defaults are neutral; the paper's values (``targets=0.8``, ``rate="literal"``) are set by
+    the ``adaptive`` experiment's configuration.
     """
 
-    targets: Any = 0.8
+    targets: Any = 0.5
     c3: float = 1.0
     weight: float = 1.0
-    rate: str = "literal"
+    rate: str = "value"
 
     def __post_init__(self) -> None:
         if self.rate not in ("literal", "value"):
@@ -128,6 +132,9 @@ class AdaptiveCBF(ConstraintBlock):
         v_weight: ``P2``.
         gamma_m_weight: ``P4``.
         name: label.
+
+    The defaults are neutral (mid-range gains); the paper's values (``gamma0=0.8``,
+    ``gamma_m_target=0.05``, ``betas=(0.2, 0.5)``) are set by the ``adaptive`` experiment.
     """
 
     @known_kwargs
@@ -136,12 +143,12 @@ class AdaptiveCBF(ConstraintBlock):
         barrier: Barrier,
         relative_degree: int,
         *,
-        gamma0: Any = 0.8,
-        gamma_m_target: float = 0.05,
+        gamma0: Any = 0.5,
+        gamma_m_target: float = 0.5,
         gamma_min: float = 1e-3,
         gamma_max: float = 1.0 - 1e-3,
         gamma_m_bounds: tuple[float, float] = (1e-6, 1.0 - 1e-6),
-        betas: tuple[float, float] = (0.2, 0.5),
+        betas: tuple[float, float] = (0.5, 0.5),
         alphas: Sequence[Any] | None = None,
         clf: GainCLF | None = None,
         v_weight: float = 1.0,
