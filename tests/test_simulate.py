@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -249,3 +251,38 @@ def test_rollout_uses_control_affine_structure_consistently(rng):
         x2 = system.step(x1, U[b], 4)
         np.testing.assert_allclose(xs[1, b], x1, rtol=1e-12, atol=1e-12, err_msg="first step")
         np.testing.assert_allclose(xs[2, b], x2, rtol=1e-12, atol=1e-12, err_msg="second step")
+
+
+def test_to_pandas_has_policy_and_diagnosis():
+    sys_ = plant()
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.9, 0.9))
+    flt = dtcbf.SafetyFilter(sys_, [cbf], u_min=-0.1, u_max=5.0)
+    tr = dtcbf.simulate(sys_, flt, np.array([0.0, 3.0]), steps=30, nominal=push)
+    assert tr.infeasible_steps.size > 0, "test setup: some steps must be infeasible"
+    df = tr.to_pandas()
+    assert_array_equal(df["policy"].to_numpy(), tr.policy)
+    assert_array_equal(df["diagnosis"].to_numpy(), tr.diagnosis)
+    bad = tr.infeasible_steps
+    assert set(df["policy"].iloc[bad]) == {"least-violation"}
+    assert all(df["diagnosis"].iloc[bad]) and not any(df["diagnosis"][df["feasible"]])
+
+
+# -- file permissions ----------------------------------------------------------------------------
+@pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
+@pytest.mark.parametrize("umask", [None, 0o022, 0o002, 0o077])
+def test_written_files_get_the_umask_mode(traj, tmp_path, umask):
+    """Like any new file: 0o666 & ~umask (not mkstemp's 0o600)."""
+    from dtcbf.io import write_json
+
+    old = os.umask(0o022 if umask is None else umask)
+    if umask is None:  # the process's own umask
+        os.umask(old)
+    current = old if umask is None else umask
+    expected = 0o666 & ~current
+    try:
+        npz = traj.save(tmp_path / "run.npz")
+        js = write_json(tmp_path / "summary.json", {"a": 1})
+    finally:
+        os.umask(old)
+    for path in (npz, js):
+        assert stat.S_IMODE(path.stat().st_mode) == expected, (path.name, oct(expected))

@@ -7,8 +7,12 @@ configuration (a one-line message, no traceback); 130 interrupted (partial resul
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import sys
+import tempfile
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
@@ -16,6 +20,32 @@ from typing import NoReturn
 from ._version import __version__
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+MAX_MESSAGE = 300  # characters of an error's text on its one line
+
+_LONG_ARRAY = re.compile(r"\[[^\[\]]{60,}\]")
+
+
+def one_line(text: object, limit: int = MAX_MESSAGE) -> str:
+    """``text`` on a single line: whitespace collapsed, long array reprs elided, length capped."""
+    s = " ".join(str(text).split())
+    s = _LONG_ARRAY.sub(lambda m: m.group(0)[:40].rstrip() + " ...]", s)
+    return s if len(s) <= limit else s[: limit - 3].rstrip() + "..."
+
+
+def _reason(exc: BaseException) -> str:
+    return one_line(f"{type(exc).__name__}: {exc}")
+
+
+def _check_writable(out: Path) -> str | None:
+    """Create ``out`` and write (then remove) a file in it; the problem, or ``None``."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".dtcbf-write-test.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
 
 
 class _Parser(argparse.ArgumentParser):
@@ -77,7 +107,7 @@ def _load_overrides(config_file: Path | None, items: Sequence[str]) -> dict:
             data = json.loads(config_file.read_text())
         except OSError as exc:
             raise ConfigError(f"--config {config_file}: cannot read it ({exc.strerror})") from exc
-        except json.JSONDecodeError as exc:
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, not UTF-8, too deep
             raise ConfigError(f"--config {config_file}: not valid JSON ({exc})") from exc
         if not isinstance(data, dict):
             raise ConfigError(f"--config {config_file}: expected a JSON object of settings")
@@ -92,9 +122,21 @@ def _load_overrides(config_file: Path | None, items: Sequence[str]) -> dict:
 
 
 def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> int:
+    """Run the experiments ``names``.
+
+    Exit codes: 2 for a bad configuration, found before any step is simulated (a
+    ``ConfigError`` from the settings, or a ``ValidationError`` while the experiment builds its
+    systems and filters); 1 when a run fails while running (``ExperimentFailed``: its partial
+    results are kept) or anything else goes wrong; 130 on Ctrl-C. Every message is one line.
+    """
     from .errors import ConfigError, DTCBFError, ValidationError
     from .experiments import get
-    from .experiments.common import ExperimentInterrupted, apply_overrides, format_table
+    from .experiments.common import (
+        ExperimentFailed,
+        ExperimentInterrupted,
+        apply_overrides,
+        format_table,
+    )
 
     try:
         import matplotlib  # noqa: F401
@@ -115,31 +157,61 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
                 apply_overrides(module.Config(), overrides) if overrides else module.Config()
             )
         except ConfigError as exc:
-            print(f"dtcbf: error: {name}: {exc}", file=sys.stderr)
+            print(f"dtcbf: error: {name}: {one_line(exc)}", file=sys.stderr)
             return EXIT_USAGE
+        except Exception as exc:  # not a diagnosed configuration error: still one line
+            print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
+            return EXIT_FAILED
+    problem = _check_writable(out)
+    if problem is not None:
+        print(
+            f"dtcbf: error: --out {out}: cannot create or write to it ({problem})", file=sys.stderr
+        )
+        return EXIT_USAGE
     status = EXIT_OK
     for name in names:
         t0 = time.perf_counter()
-        try:
-            result = get(name).run(out, config=configs[name], fmt=fmt)
-        except ExperimentInterrupted as exc:
-            print(
-                f"\ndtcbf: {name} interrupted; partial results kept in {out / name}",
-                file=sys.stderr,
-            )
-            for f in exc.files:
-                print(f"  {f}", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        except KeyboardInterrupt:
-            print(f"\ndtcbf: {name} interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        except ValidationError as exc:
-            print(f"dtcbf: error: {name}: invalid configuration: {exc}", file=sys.stderr)
-            return EXIT_USAGE
-        except (DTCBFError, OSError, ValueError, ArithmeticError) as exc:
-            print(f"dtcbf: {name} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-            status = EXIT_FAILED
-            continue
+        # Numerical warnings of a diverging run would break the one-line report: the failure,
+        # if any, says what went wrong; a run that succeeds reports its warnings on one line each.
+        with warnings.catch_warnings(record=True) as caught:
+            try:
+                result = get(name).run(out, config=configs[name], fmt=fmt)
+            except ExperimentInterrupted as exc:
+                print(
+                    f"\ndtcbf: {name} interrupted; partial results kept in {out / name}",
+                    file=sys.stderr,
+                )
+                for f in exc.files:
+                    print(f"  {f}", file=sys.stderr)
+                return EXIT_INTERRUPTED
+            except KeyboardInterrupt:
+                print(f"\ndtcbf: {name} interrupted", file=sys.stderr)
+                return EXIT_INTERRUPTED
+            except ExperimentFailed as exc:
+                kept = f"; partial results kept in {out / name}" if exc.files else ""
+                where = f"run {exc.run!r}" if exc.run is not None else "concluding"
+                print(f"dtcbf: {name} failed: {where}: {_reason(exc.error)}{kept}", file=sys.stderr)
+                status = EXIT_FAILED
+                continue
+            except ValidationError as exc:  # raised while building, before any step
+                print(
+                    f"dtcbf: error: {name}: invalid configuration: {one_line(exc)}", file=sys.stderr
+                )
+                return EXIT_USAGE
+            except (DTCBFError, OSError, ValueError, ArithmeticError) as exc:
+                print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
+                status = EXIT_FAILED
+                continue
+            except Exception as exc:  # anything else: still one line, no traceback
+                print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
+                status = EXIT_FAILED
+                continue
+        seen = set()
+        for w in caught:
+            text = one_line(f"{w.category.__name__}: {w.message}")
+            if text not in seen:
+                seen.add(text)
+                print(f"dtcbf: warning: {name}: {text}", file=sys.stderr)
         s = result.summary
         print(f"== {name} ({time.perf_counter() - t0:.1f} s) -> {out / name}")
         print(format_table(s["runs"]))

@@ -12,10 +12,19 @@ from typing import IO, Any
 __all__ = ["atomic_write", "write_json"]
 
 
+def _umask() -> int:
+    """The process umask (reading it means setting it: set it back at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> Path:
     """Call ``write(fh)`` on a temporary file beside ``path``, then rename it to ``path``.
 
-    A reader never sees a half-written file: either the old content or the new one.
+    A reader never sees a half-written file: either the old content or the new one. The file
+    gets the usual permissions of a new file, ``0o666 & ~umask`` (``mkstemp`` alone would leave
+    it readable by its owner only).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -25,6 +34,7 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         try:

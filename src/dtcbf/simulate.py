@@ -124,7 +124,9 @@ class Trajectory:
             cols[f"u_nom{i + 1}"] = self.u_nom[:, i]
         cols["feasible"] = self.feasible
         cols["status"] = self.status
+        cols["policy"] = self.policy
         cols["solve_time"] = self.solve_time
+        cols["diagnosis"] = self.diagnosis
         for g in self._GROUPS:
             for name, arr in getattr(self, g).items():
                 cols[name if g != "constraints" else f"row:{name}"] = arr[:n]

@@ -8,8 +8,9 @@ the paper's ambiguous points (SPEC.md §2) are the defaults, each a field of :cl
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
-from math import exp
+from math import exp, isfinite
 from pathlib import Path
 
 from ..adaptive import AdaptiveCBF, GainCLF
@@ -51,6 +52,27 @@ class Config:
             raise ConfigError(
                 f"p1_reading = {self.p1_reading!r}; choose one of {', '.join(P1_READINGS)}"
             )
+        if not _finite_number(self.u1_max):
+            raise ConfigError(f"u1_max = {self.u1_max!r}; it must be a finite number (e.g. 400)")
+        if len(self.u1_mins) == 0:
+            raise ConfigError(
+                "u1_mins = []; give at least one lower torque bound, e.g. --set u1_mins=[-400]"
+            )
+        for i, u in enumerate(self.u1_mins):
+            if not _finite_number(u) or not u < self.u1_max:
+                raise ConfigError(
+                    f"u1_mins[{i}] = {u!r}; each u1_min must be a finite number below "
+                    f"u1_max = {self.u1_max!r}"
+                )
+        labels = Counter(_label(u) for u in self.u1_mins)
+        dup = {lab for lab, n in labels.items() if n > 1}
+        if dup:
+            same = [f"{u!r}" for u in self.u1_mins if _label(u) in dup]
+            raise ConfigError(
+                f"u1_mins = {list(self.u1_mins)!r}: {', '.join(same)} give the same run name "
+                f"({', '.join(f'fixed-{lab}' for lab in sorted(dup))}); runs are named by "
+                "|u1_min| rounded to N m, so give values that differ after rounding"
+            )
 
     @property
     def P1(self) -> float:
@@ -86,7 +108,12 @@ def make_adaptive(cfg: Config, system, u1_min: float) -> SafetyFilter:
     return SafetyFilter(system, [cbf], u_min=lo, u_max=hi, input_weight=cfg.P1)
 
 
+def _finite_number(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and isfinite(v)
+
+
 def _label(u1_min: float) -> str:
+    """The run-name suffix of a lower bound: ``-400.0`` -> ``"400"``."""
     return f"{abs(int(round(u1_min)))}"
 
 
@@ -162,26 +189,34 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
 _COLOURS = ("tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
+def _colour(i: int) -> str:
+    return _COLOURS[i % len(_COLOURS)]
+
+
 def _fig3(cfg: Config, fixed: dict, adapt: dict, path: Path) -> Path:
+    """q1 and u1 of every run: one colour per u1_min, adaptive solid, fixed gains dashed up to
+    (and marked X at) their first infeasible step."""
     fig, axes = new_figure(2, height=3.0)
     any_tr = next(iter(adapt.values()))
+    colour = {u: _colour(i) for i, u in enumerate(cfg.u1_mins)}  # shared by fixed and adaptive
     axes[0].plot(any_tr.t, reference(any_tr.t)[:, 0], color="tab:red", ls="--", lw=1.0, label="r1")
     axes[0].axhline(cfg.arm.q_max[0], color="k", ls="--", lw=1.0, label="q1_max")
-    for c, (u, tr) in zip(_COLOURS, adapt.items()):
-        axes[0].plot(tr.t, tr.x[:, 0], color=c, lw=1.3, label=f"adaptive, u1_min={u:g}")
-        axes[1].plot(tr.t[: tr.steps], tr.u[:, 0], color=c, lw=1.2, label=f"adaptive, u1_min={u:g}")
+    for u, tr in adapt.items():
+        c, label = colour[u], f"adaptive, u1_min={u:g}"
+        axes[0].plot(tr.t, tr.x[:, 0], color=c, lw=1.3, label=label)
+        axes[1].plot(tr.t[: tr.steps], tr.u[:, 0], color=c, lw=1.2, label=label)
         axes[1].axhline(u, color=c, ls="-.", lw=0.9)
     for u, tr in fixed.items():
+        c, label = colour[u], f"fixed, u1_min={u:g}"
         bad = tr.infeasible_steps
         end = int(bad[0]) + 1 if bad.size else tr.steps
-        axes[0].plot(tr.t[: end + 1], tr.x[: end + 1, 0], color="c", lw=0.9, alpha=0.8)
-        axes[1].plot(tr.t[:end], tr.u[:end, 0], color="c", lw=0.9, alpha=0.8)
+        axes[0].plot(tr.t[: end + 1], tr.x[: end + 1, 0], color=c, ls="--", lw=1.0, label=label)
+        axes[1].plot(tr.t[:end], tr.u[:end, 0], color=c, ls="--", lw=1.0, label=label)
         if bad.size:
             k = int(bad[0])
-            axes[0].plot(tr.t[k], tr.x[k, 0], "X", color="c", ms=8, mec="k")
-            axes[1].plot(tr.t[k], tr.u[k, 0], "X", color="c", ms=8, mec="k")
+            axes[0].plot(tr.t[k], tr.x[k, 0], "X", color=c, ms=8, mec="k")
+            axes[1].plot(tr.t[k], tr.u[k, 0], "X", color=c, ms=8, mec="k")
             axes[1].annotate(f"fixed, {u:g}: infeasible k={k}", (tr.t[k], tr.u[k, 0]), fontsize=7)
-    axes[0].plot([], [], color="c", label="fixed gains (to first infeasible step, X)")
     axes[1].plot(
         any_tr.t[: any_tr.steps],
         any_tr.u_nom[:, 0],
@@ -196,6 +231,7 @@ def _fig3(cfg: Config, fixed: dict, adapt: dict, path: Path) -> Path:
     axes[0].set_ylabel("q1 [rad]")
     axes[1].set_ylabel("u1 [N m] (u_nom clipped to view)")
     axes[1].set_xlabel("t [s]")
+    axes[0].set_title("fixed gains (dashed) end at their first infeasible step (X)", fontsize=8)
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, loc="lower left", ncol=2)
@@ -205,7 +241,8 @@ def _fig3(cfg: Config, fixed: dict, adapt: dict, path: Path) -> Path:
 
 def _fig4(cfg: Config, adapt: dict, path: Path) -> Path:
     fig, axes = new_figure(3)
-    for c, (u, tr) in zip(_COLOURS, adapt.items()):
+    for i, (u, tr) in enumerate(adapt.items()):
+        c = _colour(i)
         t = tr.t[: tr.steps]
         axes[0].plot(t, tr.values["gamma1[h1]"], color=c, label=f"u1_min={u:g}")
         axes[1].plot(t, tr.extras["gamma2[h1]"], color=c)

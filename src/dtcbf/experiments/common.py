@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from .._version import __version__
+from ..errors import DTCBFError
 from ..io import atomic_write, write_json
 from ..simulate import SimulationInterrupted, Trajectory, simulate
 
@@ -29,6 +30,7 @@ __all__ = [
     "RunSpec",
     "execute",
     "ExperimentInterrupted",
+    "ExperimentFailed",
     "apply_overrides",
     "parse_assignments",
 ]
@@ -218,6 +220,27 @@ class ExperimentInterrupted(KeyboardInterrupt):
         self.files = files
 
 
+class ExperimentFailed(DTCBFError):
+    """A run of an experiment raised an error; what was computed is on disk, marked partial.
+
+    Attributes:
+        experiment: the experiment's name.
+        run: the name of the run that failed (``None`` when drawing the conclusions failed).
+        error: the original exception (also the ``__cause__``).
+        files: the files written before the failure (trajectories, partial ``summary.json``).
+    """
+
+    def __init__(
+        self, experiment: str, run: str | None, error: BaseException, files: list[Path]
+    ) -> None:
+        where = f"run {run!r}" if run is not None else "drawing the conclusions"
+        super().__init__(f"{experiment}: {where}: {type(error).__name__}: {error}")
+        self.experiment = experiment
+        self.run = run
+        self.error = error
+        self.files = files
+
+
 def _runner(spec: RunSpec, meta: dict[str, Any]) -> Callable[[Any], Trajectory]:
     def run(progress: Any) -> Trajectory:
         return simulate(
@@ -239,7 +262,13 @@ def execute(
 
     ``conclude(trajectories, out_dir)`` returns the claims and the figure files. On Ctrl-C the
     interrupted run is saved as a partial trajectory, ``summary.json`` is written with
-    ``"partial": true`` for what exists, and :class:`ExperimentInterrupted` is raised.
+    ``"partial": true`` for what exists, and :class:`ExperimentInterrupted` is raised. A run
+    that fails (a :class:`DTCBFError`, ``ArithmeticError`` or ``ValueError``, e.g. a state that
+    diverged) is handled the same way and :class:`ExperimentFailed` is raised.
+
+    Before any run, every filter's relative degree is checked at its initial state, so a
+    configuration the filter cannot act on raises its ``ValidationError`` (unwrapped) before any
+    step is simulated: a configuration error, not a failed run.
     """
     out = Path(out) / experiment
     trajs: dict[str, Trajectory] = {}
@@ -252,19 +281,32 @@ def execute(
             for n, tr in trajs.items()
         ]
 
+    def keep_partial(partial: Trajectory | None, name: str) -> None:
+        if isinstance(partial, Trajectory):
+            trajs[name] = partial
+            files.append(partial.save(out / f"{name}.npz"))
+        doc = summary_document(experiment, config, summaries(), [], partial=True)
+        files.append(write_json(out / "summary.json", doc))
+
+    for spec in specs:  # building-time checks: before any step of any run
+        if spec.filter is not None and getattr(spec.filter, "_check_rd", True):
+            spec.filter.check_relative_degree(spec.x0)
     for spec in specs:
         meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
         try:
             tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
         except SimulationInterrupted as exc:
-            trajs[spec.name] = exc.trajectory
-            files.append(exc.trajectory.save(out / f"{spec.name}.npz"))
-            doc = summary_document(experiment, config, summaries(), [], partial=True)
-            files.append(write_json(out / "summary.json", doc))
+            keep_partial(exc.trajectory, spec.name)
             raise ExperimentInterrupted(files) from exc
+        except (DTCBFError, ArithmeticError, ValueError) as exc:
+            keep_partial(getattr(exc, "trajectory", None), spec.name)
+            raise ExperimentFailed(experiment, spec.name, exc, files) from exc
         trajs[spec.name] = tr
         files.append(tr.save(out / f"{spec.name}.npz"))
-    claims, figures = conclude(trajs, out)
+    try:
+        claims, figures = conclude(trajs, out)
+    except (DTCBFError, ArithmeticError, ValueError, LookupError) as exc:
+        raise ExperimentFailed(experiment, None, exc, files) from exc
     files.extend(figures)
     doc = summary_document(experiment, config, summaries(), claims, partial=False)
     files.append(write_json(out / "summary.json", doc))
@@ -285,13 +327,16 @@ def _coerce(current: Any, value: Any, key: str) -> Any:
     if isinstance(current, (int, float)) and not isinstance(current, bool):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key} = {value!r}; expected a number like {current!r}")
-        if isinstance(current, int) and not isinstance(current, bool):
-            if float(value) != int(value):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{key} = {value!r}; expected a finite number")
+        if isinstance(current, int):
+            if isinstance(value, float) and not value.is_integer():
                 raise ConfigError(f"{key} = {value!r}; expected an integer")
             return int(value)
-        if not math.isfinite(float(value)):
-            raise ConfigError(f"{key} = {value!r}; expected a finite number")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError as exc:
+            raise ConfigError(f"{key} = {value!r}; expected a finite number") from exc
     if isinstance(current, str):
         if not isinstance(value, str):
             raise ConfigError(f"{key} = {value!r}; expected a string like {current!r}")
@@ -335,6 +380,8 @@ def apply_overrides(config: Any, overrides: dict[str, Any], *, prefix: str = "")
         changes[key] = _coerce(getattr(config, key), value, f"{prefix}{key}")
     try:
         return dataclasses.replace(config, **changes)
+    except ConfigError:  # from the configuration's own checks: it names the key already
+        raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid configuration: {exc}") from exc
 
@@ -352,7 +399,7 @@ def parse_assignments(items: Sequence[str]) -> dict[str, Any]:
         key, raw = item.split("=", 1)
         try:
             value = json.loads(raw)
-        except json.JSONDecodeError:
+        except ValueError:  # not JSON (JSONDecodeError), or an integer too long to read
             value = raw
         parts = key.strip().split(".")
         if not all(parts):

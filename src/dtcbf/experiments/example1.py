@@ -7,14 +7,15 @@ The nominal PD input drives ``y`` towards ``y_ref > M``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from ..barriers import upper_limit
 from ..cbf import HighOrderCBF
-from ..errors import RelativeDegreeError
+from ..errors import ConfigError, RelativeDegreeError
 from ..filter import SafetyFilter
 from ..plotting import new_figure, plot_inputs
 from ..simulate import Trajectory
@@ -45,6 +46,27 @@ class Config:
     kd: float = 3.0
     steps: int = 300
     dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        # The gammas are checked by HighOrderCBF (0 < gamma <= 1) when the filter is built.
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "steps":
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise ConfigError(
+                        f"steps = {v!r}; it must be an integer >= 1 (e.g. --set steps=300)"
+                    )
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(
+                    f"{f.name} = {v!r}; it must be a finite number (default {f.default!r})"
+                )
+        if not self.dt > 0:
+            raise ConfigError(f"dt = {self.dt!r}; the sampling time must be > 0 (e.g. 0.1)")
+        if not self.u_min <= self.u_max:
+            raise ConfigError(
+                f"u_min = {self.u_min!r} > u_max = {self.u_max!r}; the input bounds need "
+                "u_min <= u_max (swap them?)"
+            )
 
 
 def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:

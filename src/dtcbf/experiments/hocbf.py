@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cbf import HighOrderCBF
+from ..errors import ConfigError
 from ..filter import SafetyFilter
 from ..plotting import plot_inputs, plot_states
 from ..simulate import Trajectory
@@ -25,6 +26,8 @@ DESCRIPTION = "Sec. V-D (Figs. 1-2): joint limits of the 3-link arm by high-orde
 ACTIVE_TOL = 1e-8
 # The paper says "most of the time"; we read that as at least this share of the active steps.
 MOST = 0.9
+# The joint-limit barriers of eq. (29): h_i = q_i,max - q_i and b_i = q_i - q_i,min.
+BARRIER_NAMES = ("h1", "h2", "h3", "b1", "b2", "b3")
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,27 @@ class Config:
         }
     )
 
+    def __post_init__(self) -> None:
+        # The gain values themselves (0 < gamma <= 1) are checked by HighOrderCBF.
+        if not isinstance(self.gammas, dict):
+            raise ConfigError(
+                f"gammas = {self.gammas!r}; give an object of barrier name -> [gamma1, gamma2], "
+                'e.g. {"h1": [0.9, 0.1]}'
+            )
+        for name, pair in self.gammas.items():
+            if name not in BARRIER_NAMES:
+                raise ConfigError(
+                    f"gammas.{name} is not a joint-limit barrier; use {', '.join(BARRIER_NAMES)}"
+                )
+            ok = isinstance(pair, (tuple, list)) and len(pair) == 2
+            if not ok or not all(
+                isinstance(g, (int, float)) and not isinstance(g, bool) for g in pair
+            ):
+                raise ConfigError(
+                    f"gammas.{name} = {pair!r}; give a pair of class-K gains (gamma1, gamma2), "
+                    "e.g. [0.9, 0.1] (the barriers have relative degree 2)"
+                )
+
 
 def make_filter(cfg: Config, system) -> SafetyFilter:
     cbfs = [HighOrderCBF(limit_barrier(n, cfg.arm), gammas=g) for n, g in cfg.gammas.items()]
@@ -46,8 +70,12 @@ def make_filter(cfg: Config, system) -> SafetyFilter:
 
 
 def _direction_evidence(tr: Trajectory) -> tuple[bool, str]:
-    """When an upper (lower) joint constraint is active, is u_i below (above) u_nom_i?"""
-    parts, ok = [], True
+    """When an upper (lower) joint constraint is active, is u_i below (above) u_nom_i?
+
+    Held only if some constraint was active at all: a claim about active constraints that
+    were never active has not been tested.
+    """
+    parts, ok, tested = [], True, False
     for name, row in tr.constraints.items():
         bar = name[name.index("[") + 1 : -1]
         i = int(bar[1:]) - 1
@@ -56,13 +84,18 @@ def _direction_evidence(tr: Trajectory) -> tuple[bool, str]:
         if n == 0:
             parts.append(f"{bar}: never active")
             continue
+        tested = True
         du = tr.u[active, i] - tr.u_nom[active, i]
         good = int(np.sum(du <= 0)) if bar[0] == "h" else int(np.sum(du >= 0))
         ok = ok and good >= MOST * n
         parts.append(
             f"{bar}: u{i + 1} {'<=' if bar[0] == 'h' else '>='} u_nom{i + 1} at {good}/{n} active steps"
         )
-    return ok, "; ".join(parts)
+    if not tested:
+        parts.append(
+            "no joint constraint was active at any step, so the claim was not tested (not held)"
+        )
+    return ok and tested, "; ".join(parts)
 
 
 def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
