@@ -1,9 +1,10 @@
 """Shared fixtures and Hypothesis profiles for the dtcbf test-suite.
 
 Profiles:
-    ``ci``  -- loaded when the environment variable ``CI`` is set: many examples, for the
+    ``ci``  -- loaded when the environment variable ``CI`` is set (.ci/run sets it): 600
+               examples per property (300 per relative degree where split by m), for the
                thorough checks of the theorems' properties (the core suite stays under about
-               three minutes on a 2-core machine).
+               five minutes on a 2-core machine).
     ``dev`` -- the default: fewer examples, for a quick local run.
 
 ``HYPOTHESIS_PROFILE=<name>`` overrides the choice. Both profiles disable the per-example
@@ -21,7 +22,7 @@ from hypothesis import HealthCheck, settings
 
 settings.register_profile(
     "ci",
-    max_examples=300,
+    max_examples=1000,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
     print_blob=True,
