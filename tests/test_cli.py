@@ -266,6 +266,7 @@ def test_ctrl_c_keeps_a_marked_partial_trajectory(tmp_path):
     assert "interrupted" in err and "Traceback" not in err
     summary = json.loads((target / "summary.json").read_text())
     assert summary["partial"] is True
+    assert summary["stopped"] == "run 'hocbf' interrupted"
     tr = dtcbf.Trajectory.load(target / "hocbf.npz")
     assert tr.partial and 0 < tr.steps < 100000
     assert summary["runs"][0]["steps"] == tr.steps and summary["runs"][0]["partial"] is True

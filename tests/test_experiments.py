@@ -253,6 +253,8 @@ def test_a_failing_run_keeps_its_partial_trajectory(tmp_path):
     assert not done.partial and done.steps == 50
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["partial"] is True and summary["claims"] == []
+    assert summary["stopped"].startswith("run 'unfiltered' failed: ValidationError:")
+    assert "non-finite" in summary["stopped"]
     assert [(r["name"], r["partial"], r["steps"]) for r in summary["runs"]] == [
         ("hocbf", False, 50),
         ("unfiltered", True, part.steps),

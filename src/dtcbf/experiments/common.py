@@ -111,9 +111,15 @@ def run_summary(
 
 
 def summary_document(
-    experiment: str, config: Any, runs: list[dict[str, Any]], claims: list[Claim], *, partial: bool
+    experiment: str,
+    config: Any,
+    runs: list[dict[str, Any]],
+    claims: list[Claim],
+    *,
+    partial: bool,
+    stopped: str | None = None,
 ) -> dict[str, Any]:
-    """The whole ``summary.json`` document."""
+    """The whole ``summary.json`` document; ``stopped`` says why a partial one stopped."""
     cfg = (
         dataclasses.asdict(config)
         if dataclasses.is_dataclass(config) and not isinstance(config, type)
@@ -127,6 +133,7 @@ def summary_document(
             "config": cfg,
             "runs": runs,
             "claims": [c.to_dict() for c in claims],
+            **({"stopped": stopped} if stopped is not None else {}),
         }
     )
 
@@ -281,11 +288,11 @@ def execute(
             for n, tr in trajs.items()
         ]
 
-    def keep_partial(partial: Trajectory | None, name: str) -> None:
+    def keep_partial(partial: Trajectory | None, name: str, why: str) -> None:
         if isinstance(partial, Trajectory):
             trajs[name] = partial
             files.append(partial.save(out / f"{name}.npz"))
-        doc = summary_document(experiment, config, summaries(), [], partial=True)
+        doc = summary_document(experiment, config, summaries(), [], partial=True, stopped=why)
         files.append(write_json(out / "summary.json", doc))
 
     for spec in specs:  # building-time checks: before any step of any run
@@ -296,10 +303,11 @@ def execute(
         try:
             tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
         except SimulationInterrupted as exc:
-            keep_partial(exc.trajectory, spec.name)
+            keep_partial(exc.trajectory, spec.name, f"run {spec.name!r} interrupted")
             raise ExperimentInterrupted(files) from exc
         except (DTCBFError, ArithmeticError, ValueError) as exc:
-            keep_partial(getattr(exc, "trajectory", None), spec.name)
+            why = " ".join(f"run {spec.name!r} failed: {type(exc).__name__}: {exc}".split())[:300]
+            keep_partial(getattr(exc, "trajectory", None), spec.name, why)
             raise ExperimentFailed(experiment, spec.name, exc, files) from exc
         trajs[spec.name] = tr
         files.append(tr.save(out / f"{spec.name}.npz"))
