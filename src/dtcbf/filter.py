@@ -149,6 +149,35 @@ class FilterResult:
         return f"{text}. {self.diagnosis[0].upper()}{self.diagnosis[1:]}"
 
 
+def _scaled_cost(
+    weight: np.ndarray, target: np.ndarray, D: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal Hessian and gradient of ``sum w (z - t)^2`` in ``zeta = z / D``.
+
+    Divided by its largest curvature (the minimiser is unchanged): ``2 w D^2`` reaches 1e11 for
+    ``|u| ~ 3e5``, where DAQP declares feasible QPs infeasible.
+    """
+    Hs = 2.0 * weight * D**2
+    cost_scale = max(Hs.max(initial=0.0), 1e-300)
+    return np.maximum(Hs / cost_scale, 1e-12), -2.0 * weight * D * target / cost_scale
+
+
+def _normalised_rows(
+    g0: np.ndarray, J: np.ndarray, z: np.ndarray, D: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``g0 + J (z' - z) >= 0`` in ``zeta`` as ``A zeta' >= b``, each of unit norm.
+
+    Returns the gradient norms, the mask of rows that depend on the decision variables
+    (``live``), and ``A``, ``b`` for the live rows.
+    """
+    Js = J * D[None, :]
+    norms = np.linalg.norm(Js, axis=1)
+    live = norms > 1e-13 * np.maximum(1.0, np.abs(g0))
+    A = Js[live] / norms[live, None]
+    b = (Js[live] @ (z / D) - g0[live]) / norms[live]
+    return norms, live, A, b
+
+
 def _number(value: Any, name: str) -> float:
     try:
         return float(value)
@@ -473,13 +502,7 @@ class SafetyFilter:
                 )
         nu = self.system.nu
         lower, upper, weight, target, z0, D = self._setup(x, u_nom)
-        # Cost in scaled variables zeta = z / D, divided by its largest curvature (the minimiser
-        # is unchanged): 2 w D^2 reaches 1e11 for |u| ~ 3e5, where DAQP declares feasible QPs
-        # infeasible.
-        Hs = 2.0 * weight * D**2
-        cost_scale = max(Hs.max(initial=0.0), 1e-300)
-        Hs = np.maximum(Hs / cost_scale, 1e-12)
-        fs = -2.0 * weight * D * target / cost_scale
+        Hs, fs = _scaled_cost(weight, target, D)
         lbs, ubs = lower / D, upper / D
 
         iterations = 0
@@ -510,12 +533,9 @@ class SafetyFilter:
             if not (np.isfinite(J).all() and np.isfinite(second).all()):
                 h = h * 1e-3  # the wide stencil left the domain; narrow it
                 continue
-            Js = J * D[None, :]
-            norms = np.linalg.norm(Js, axis=1)
-            live = norms > 1e-13 * np.maximum(1.0, np.abs(g0))
+            norms, live, A, b = _normalised_rows(g0, J, z, D)
             dead_bad = ~live & (g0 < -self.tol)
-            A = Js[live] / norms[live, None]
-            b = (Js[live] @ (z / D) - g0[live]) / norms[live] + 0.1 * self.tol
+            b = b + 0.1 * self.tol
             if not curvature_known:  # first pass with finite differences (normally it == 0)
                 curvature_known = True
                 # Curvature seen by the wide stencil (one scaled unit): second differences above
@@ -656,9 +676,11 @@ class SafetyFilter:
 
     # -- infeasibility ----------------------------------------------------------------------
     def _infeasible(self, x, k, aux, z0, u_nom, lower, upper, weight, target, D):
+        # one linearisation at z0 serves the least-violation problem and the diagnosis
+        g0, J, _, _ = self._linearise(x, k, aux, z0, D)
         if self.policy == "nominal-clipped":
             z = z0.copy()
-            text = self._diagnose(x, k, aux, z0, lower, upper, D)
+            text = self._diagnose(g0, J, z0, lower, upper, D)
             return (
                 z,
                 "nominal-clipped",
@@ -666,12 +688,7 @@ class SafetyFilter:
             )
         # Least violation: phase 1 minimises the (normalised) violation with bounds hard,
         # phase 2 the cost with the violation fixed at its minimum.
-        g0, J, _, _ = self._linearise(x, k, aux, z0, D)
-        Js = J * D[None, :]
-        norms = np.linalg.norm(Js, axis=1)
-        live = norms > 1e-13 * np.maximum(1.0, np.abs(g0))
-        A = Js[live] / norms[live, None]
-        b = (Js[live] @ (z0 / D) - g0[live]) / norms[live]
+        _, live, A, b = _normalised_rows(g0, J, z0, D)
         nl = A.shape[0]
         nz = self.nz
         lbs, ubs = lower / D, upper / D
@@ -700,19 +717,17 @@ class SafetyFilter:
                 "nominal-clipped",
                 (
                     f"least-violation problem failed ({sol1.message}); returned u_nom clipped. "
-                    + self._diagnose(x, k, aux, z0, lower, upper, D)
+                    + self._diagnose(g0, J, z0, lower, upper, D)
                 ),
             )
         s = sol1.z[nz:]
-        cost_scale = max(np.max(2.0 * weight * D**2, initial=0.0), 1e-300)
-        Hs = np.diag(np.maximum(2.0 * weight * D**2 / cost_scale, 1e-12))
-        fs = -2.0 * weight * D * target / cost_scale
+        Hs, fs = _scaled_cost(weight, target, D)
         # soft rows relaxed by their least violation; hard rows kept with the usual margin
         rhs = np.where(soft, b - s - 1e-12 * (1 + np.abs(b)), b + 0.1 * self.tol)
-        sol2 = solve_qp(Hs, fs, A, rhs, lbs, ubs)
+        sol2 = solve_qp(np.diag(Hs), fs, A, rhs, lbs, ubs)
         zeta = sol2.z if sol2.status == "optimal" else sol1.z[:nz]
         z = np.clip(zeta * D, lower, upper)
-        text = self._diagnose(x, k, aux, z0, lower, upper, D)
+        text = self._diagnose(g0, J, z0, lower, upper, D)
         return (
             z,
             "least-violation",
@@ -731,9 +746,11 @@ class SafetyFilter:
         out = ", ".join(bad) if bad else "no row violated"
         return out + (f", with {', '.join(at)} at their bounds" if at else "")
 
-    def _diagnose(self, x, k, aux, z0, lower, upper, D) -> str:
-        """Which rows conflict with the bounds, each on its own and how far."""
-        g0, J, _, _ = self._linearise(x, k, aux, z0, D)
+    def _diagnose(self, g0, J, z0, lower, upper, D) -> str:
+        """Which rows conflict with the bounds, each on its own and how far.
+
+        ``g0``, ``J``: the rows and their Jacobian linearised at ``z0``.
+        """
         c = g0 - J @ z0
         parts = []
         nu = self.system.nu
