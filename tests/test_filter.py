@@ -251,8 +251,9 @@ def test_non_control_affine_system_sqp_matches_slsqp():
     assert_allclose(res.u, ref, rtol=0, atol=1e-6, err_msg="filter optimum != SLSQP optimum")
 
 
-def test_slsqp_fallback_path_gives_the_same_optimum():
-    """max_iter=0 skips SQP: the SLSQP fallback must still return the optimum, checked."""
+def test_max_iter_zero_checks_the_starting_points_only():
+    """max_iter=0 runs no SQP iteration: the step returns a start that passes the check (here
+    the clipped nominal is unsafe and the box centre safe), never an unchecked one."""
     sys_ = double_integrator_2d(1)
     mk = lambda **kw: dtcbf.SafetyFilter(
         sys_, [dtcbf.HighOrderCBF(dtcbf.Barrier(disk, name="disk"), gammas=(0.5,))],
@@ -262,8 +263,10 @@ def test_slsqp_fallback_path_gives_the_same_optimum():
     a = mk().solve(x, u_nom)
     b = mk(max_iter=0).solve(x, u_nom)
     assert abs(a.constraints["psi1[disk]"]) < 1e-8, "test setup: the row must be active"
-    assert b.iterations == 1 and b.feasible, b.message
-    assert_allclose(b.u, a.u, rtol=0, atol=1e-6, err_msg="fallback and SQP optima differ")
+    assert b.iterations == 0, "no SQP iteration may run"
+    assert b.feasible and b.constraints["psi1[disk]"] >= 0.0, b.message
+    cost = lambda r: float(np.sum((r.u - u_nom) ** 2))
+    assert cost(a) < cost(b), "SQP must improve on an unrefined start"
 
 
 def test_stencil_leaving_the_domain_is_narrowed():

@@ -141,17 +141,23 @@ def test_degenerate_row_decided_without_solver():
 
 def test_solver_failure_is_never_feasible(monkeypatch):
     import dtcbf.filter as filt
+    import dtcbf.solvers.sqp as sqp_module
 
     def broken(H, f, A, b, lb, ub, **kw):
         return QPSolution(z=np.zeros(f.shape[0]), status="failed", lam=np.zeros(0),
                           iterations=0, flag=-4, message="DAQP: iteration limit reached")  # fmt: skip
 
     monkeypatch.setattr(filt, "solve_qp", broken)
+    monkeypatch.setattr(sqp_module, "solve_qp", broken)
     system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
     cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))
-    res = dtcbf.SafetyFilter(system, [cbf]).solve([0.0], [0.1])
+    flt = dtcbf.SafetyFilter(system, [cbf])
+    res = flt.solve([0.0], [5.0])  # the nominal is unsafe: the QP had to move it
     assert res.status is Status.SOLVER_FAILURE and not res.feasible
     assert "iteration limit" in res.diagnosis
+    # one verdict: a returned input that passes the check is feasible whatever produced it
+    res = flt.solve([0.0], [0.1])
+    assert res.feasible and res.constraints["psi1[x0_max]"] >= 0.0
 
 
 def test_nan_from_the_system_is_an_error_not_a_result():

@@ -19,6 +19,7 @@ from .errors import (
     ValidationError,
 )
 from .filter import FilterResult, SafetyFilter, Status, StepProblem
+from .options import FilterOptions
 from .simulate import SimulationInterrupted, Trajectory, simulate
 from .systems import DiscreteSystem, LinearSystem
 
@@ -49,6 +50,7 @@ __all__ = [
     "InfeasibleError",
     "SolverError",
     "FilterResult",
+    "FilterOptions",
     "SafetyFilter",
     "Status",
     "StepProblem",

@@ -40,7 +40,7 @@ import numpy as np
 from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .cbf import psi_table, require_relative_degree
-from .classk import ClassK
+from .classk import ClassK, as_class_k
 from .errors import ClassKError, ValidationError, known_kwargs
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
@@ -127,7 +127,9 @@ class AdaptiveCBF(ConstraintBlock):
             ``[1e-6, 1 - 1e-6]`` by default).
         betas: ``(beta_lo, beta_hi)`` of the DT-CBFs (31c) on the auxiliary chains.
         alphas: base class-K functions ``alpha_1..alpha_m`` multiplied by the gains (default
-            the identity, i.e. linear class-K with gain ``gamma_j``); each needs ``alpha(r) <= r``.
+            the identity, i.e. linear class-K with gain ``gamma_j``), one per order: each a
+            :class:`ClassK`, a callable checked for ``alpha(r) < r``, or a number (a linear
+            gain in ``(0, 1]``), as for :class:`~dtcbf.cbf.HighOrderCBF`.
         clf: optional :class:`GainCLF` (31d).
         v_weight: ``P2``.
         gamma_m_weight: ``P4``.
@@ -193,11 +195,17 @@ class AdaptiveCBF(ConstraintBlock):
                 ClassK(lambda r: r, name="identity", linear_gain=1.0) for _ in range(self.m)
             )
         else:
+            example = ", ".join(["0.5"] * self.m) + ("," if self.m == 1 else "")
+            if isinstance(alphas, (str, bytes)) or not hasattr(alphas, "__len__"):
+                raise ValidationError(
+                    f"alphas = {alphas!r}; give one class-K function per order, m = {self.m} "
+                    f"of them, e.g. alphas=({example})"
+                )
             if len(alphas) != self.m:
                 raise ValidationError(f"alphas has {len(alphas)} entries, expected m = {self.m}")
+            # the same conversion (and checks and messages) as HighOrderCBF(alphas=...)
             self.alphas = tuple(
-                a if isinstance(a, ClassK) else ClassK(a, name=f"alpha_{i + 1} of {self.name}")
-                for i, a in enumerate(alphas)
+                as_class_k(a, f"alpha_{i + 1} of {self.name}") for i, a in enumerate(alphas)
             )
         self.clf = clf
         if clf is not None:
@@ -270,6 +278,32 @@ class AdaptiveCBF(ConstraintBlock):
         return tuple(
             self._chain_step(s[None, :], np.array([extras[i]]))[0] for i, s in enumerate(aux)
         )
+
+    def project_aux(self, aux: tuple[np.ndarray, ...]) -> tuple[tuple[np.ndarray, ...], str | None]:
+        """Keep every gain in ``[gamma_min, gamma_max]`` (31c) after a step.
+
+        After a feasible step the gain DT-CBFs keep the gains in range by themselves. When a
+        step was infeasible (the gain limits conflicting with each other, unequal betas with
+        ``m >= 3``) a gain can leave the range: it is then put back on the bound it crossed
+        and its chain's higher states (its rates of change) are set to zero. Returns the
+        projected state and a note saying what was projected (``None`` if nothing was).
+        """
+        out, notes = [], []
+        lo, hi = self.gamma_min, self.gamma_max
+        for i, s in enumerate(aux):
+            g = float(s[0])
+            slack = 64 * np.finfo(float).eps * max(abs(lo), abs(hi))
+            if lo - slack <= g <= hi + slack:
+                out.append(s)
+                continue
+            p = np.zeros_like(s)
+            p[0] = min(max(g, lo), hi)
+            out.append(p)
+            notes.append(
+                f"gamma{i + 1}[{self.name}] would be {g:.6g}, outside [gamma_min, gamma_max] = "
+                f"[{lo:g}, {hi:g}]: projected to {p[0]:g} with its rates set to 0"
+            )
+        return tuple(out), ("; ".join(notes) if notes else None)
 
     @staticmethod
     def _chain_step(S: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -22,9 +22,18 @@ class Barrier:
     Args:
         fn: ``x (nx,) -> float``.
         name: label used in results and messages (e.g. ``"h1"``).
-        fn_batch: optional vectorised form ``X (B, nx) -> (B,)``.
-        affine: set when ``h`` is affine in ``x`` (informative; the filter still verifies every
-            constraint at the returned input).
+        fn_batch: optional vectorised form ``X (B, nx) -> (B,)``; it must compute the same
+            function as ``fn`` (row ``b`` equal to ``fn(X[b])``). The first :meth:`batch` call
+            that uses it compares it with ``fn`` on up to 3 of the rows.
+        affine: a claim that ``h`` is affine in ``x``. It is checked, not trusted: the first
+            :meth:`batch` evaluation with at least 2 distinct states verifies the midpoint
+            identity ``h((xa + xb) / 2) == (h(xa) + h(xb)) / 2`` to rounding level on one or two
+            pairs of its states. (A passing check does not prove affinity; the filter still
+            verifies every constraint at the returned input.)
+
+    Raises:
+        ValidationError: from :meth:`batch`, if ``fn_batch`` disagrees with ``fn`` or a barrier
+            declared ``affine=True`` fails the midpoint identity.
     """
 
     @known_kwargs
@@ -44,6 +53,9 @@ class Barrier:
         self.fn_batch = fn_batch
         self.name = str(name)
         self.affine = bool(affine)
+        # one-time checks of fn_batch against fn and of the affine claim (see batch)
+        self._batch_checked = fn_batch is None
+        self._affine_checked = not self.affine
 
     def __call__(self, x: np.ndarray) -> float:
         value = np.asarray(self.fn(x), dtype=float)
@@ -67,7 +79,76 @@ class Barrier:
                 f"barrier {self.name!r} returned shape {out.shape} for {flat.shape[0]} states; "
                 "a barrier must return one number per state"
             )
+        if not self._batch_checked and flat.shape[0] > 0:
+            self._check_batch(flat, out)
+            self._batch_checked = True
+        if not self._affine_checked:
+            self._affine_checked = self._check_affine(flat, out)
         return out.reshape(lead)
+
+    def _check_batch(self, flat: np.ndarray, out: np.ndarray) -> None:
+        """Compare ``fn_batch``'s values ``out`` with ``fn`` on (up to) 3 rows of ``flat``."""
+        n = flat.shape[0]
+        rows = sorted({0, n // 2, n - 1})
+        ref = np.array([self(flat[b]) for b in rows])
+        got = out[rows]
+        finite = np.isfinite(ref) & np.isfinite(got)
+        scale = max(np.abs(ref[finite]).max(initial=0.0), np.abs(got[finite]).max(initial=0.0))
+        eps = np.finfo(float).eps
+        for j, b in enumerate(rows):
+            r, g = ref[j], got[j]
+            if finite[j]:
+                ok = abs(g - r) <= 1e-9 * scale + 1e3 * eps * max(abs(r), abs(g))
+            else:  # both nan, or the same infinity
+                ok = bool((np.isnan(r) and np.isnan(g)) or r == g)
+            if not ok:
+                raise ValidationError(
+                    f"barrier {self.name!r}: fn_batch disagrees with fn at the state "
+                    f"x = {flat[b]}: fn_batch gives {g!r}, fn gives {r!r}; fn_batch must compute "
+                    "the same function as fn (row b of fn_batch(X) equal to fn(X[b]))"
+                )
+
+    def _check_affine(self, flat: np.ndarray, out: np.ndarray) -> bool:
+        """Midpoint test of the ``affine=True`` claim on one or two pairs of rows of ``flat``.
+
+        Returns ``False`` (check again later) when the batch has fewer than 2 distinct states
+        with finite values. The tolerance is scale-free: rounding of the three values plus
+        ``1e-9`` of the difference between the pair's values.
+        """
+        idx = np.flatnonzero(np.isfinite(out) & np.isfinite(flat).all(axis=1))
+        if idx.size < 2:
+            return False
+        vals = out[idx]
+        lo, hi = int(idx[np.argmin(vals)]), int(idx[np.argmax(vals)])
+        if out[lo] == out[hi]:  # h constant over the batch: any two distinct states
+            other = idx[np.any(flat[idx] != flat[idx[0]], axis=1)]
+            if other.size == 0:
+                return False
+            pairs = [(int(idx[0]), int(other[0]))]
+        else:
+            pairs = [(lo, hi)]
+            # a second segment: the row whose value is nearest the middle, paired with the
+            # farther end, so the pair's values still differ by at least half the range
+            mid_val = 0.5 * (out[lo] + out[hi])
+            k = int(idx[np.argmin(np.abs(vals - mid_val))])
+            end = lo if abs(out[k] - out[lo]) >= abs(out[k] - out[hi]) else hi
+            if k not in (lo, hi) and np.any(flat[k] != flat[end]):
+                pairs.append((end, k))
+        eps = np.finfo(float).eps
+        for a, b in pairs:
+            xa, xb = flat[a], flat[b]
+            xm = 0.5 * (xa + xb)
+            ha, hb, hm = self(xa), self(xb), self(xm)
+            tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm)) + 1e-9 * abs(ha - hb)
+            err = hm - 0.5 * (ha + hb)
+            if not abs(err) <= tol:  # also catches a non-finite h at the midpoint
+                raise ValidationError(
+                    f"barrier {self.name!r} was declared affine=True but h is not affine: "
+                    f"h(xa) = {ha!r} at xa = {xa}, h(xb) = {hb!r} at xb = {xb}, but at the "
+                    f"midpoint h((xa + xb) / 2) = {hm!r}, not (h(xa) + h(xb)) / 2 = "
+                    f"{0.5 * (ha + hb)!r}. Build the Barrier without affine=True, or fix h"
+                )
+        return True
 
     def __repr__(self) -> str:
         return f"Barrier({self.name!r})"

@@ -33,15 +33,21 @@ from __future__ import annotations
 import enum
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from .blocks import ConstraintBlock
-from .errors import InfeasibleError, ValidationError, as_vector, known_kwargs
-from .solvers import solve_qp
+from .errors import InfeasibleError, SolverError, ValidationError, as_vector, known_kwargs
+from .evaluate import HostEvaluator, affinity, probe_points
+from .infeasibility import describe, diagnose, least_violation
+from .options import FilterOptions
+from .problem import StepContext, StepProblem, scaled_cost
+from .solvers.qp import solve_qp
+from .solvers.sqp import min_max_violation, normalised_rows, sqp
 from .systems import DiscreteSystem
+from .verify import Verdict, verify
 
 __all__ = ["SafetyFilter", "FilterResult", "Status", "StepProblem", "POLICIES"]
 
@@ -53,47 +59,20 @@ class Status(enum.Enum):
 
     SOLVED = "solved"
     INFEASIBLE = "infeasible"
+    NO_FEASIBLE_FOUND = "no-feasible-found"
     SOLVER_FAILURE = "solver-failure"
 
     @property
     def message(self) -> str:
         return {
-            Status.SOLVED: "solved exactly; every hard constraint holds at u",
-            Status.INFEASIBLE: "infeasible: no input satisfies every hard constraint",
+            Status.SOLVED: "solved; every hard constraint holds at u",
+            Status.INFEASIBLE: "infeasible: proven that no input satisfies every hard constraint",
+            Status.NO_FEASIBLE_FOUND: (
+                "no feasible input found: the search over the nonlinear rows found no input "
+                "satisfying every hard constraint (infeasibility not proven)"
+            ),
             Status.SOLVER_FAILURE: "the solver failed for a reason other than infeasibility",
         }[self]
-
-
-@dataclass(frozen=True)
-class StepProblem:
-    """The linearised per-step problem, in the original (unscaled) variables.
-
-    Each row reads ``c + J z >= 0`` around ``z0``; for affine rows this is exact.
-
-    Attributes:
-        z0: point of linearisation ``(nz,)``; ``u`` is ``z[:nu]``.
-        J: row Jacobians ``(nrows, nz)``.
-        c: row offsets ``(nrows,)``, so that ``g(z) ~= c + J z``.
-        g0: row values at ``z0``.
-        curvature: max normalised second difference per row (0 for affine rows).
-        lower, upper: bounds on ``z``.
-        weight, target: the cost ``sum weight * (z - target)**2``.
-        scale: the variable scaling ``D``.
-        row_names, var_names: labels.
-    """
-
-    z0: np.ndarray
-    J: np.ndarray
-    c: np.ndarray
-    g0: np.ndarray
-    curvature: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    weight: np.ndarray
-    target: np.ndarray
-    scale: np.ndarray
-    row_names: list[str]
-    var_names: list[str]
 
 
 @dataclass(frozen=True)
@@ -149,33 +128,33 @@ class FilterResult:
         return f"{text}. {self.diagnosis[0].upper()}{self.diagnosis[1:]}"
 
 
-def _scaled_cost(
-    weight: np.ndarray, target: np.ndarray, D: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Diagonal Hessian and gradient of ``sum w (z - t)^2`` in ``zeta = z / D``.
+@dataclass(frozen=True)
+class _Outcome:
+    """What the solve decided: the verdict of the returned point and how it was reached."""
 
-    Divided by its largest curvature (the minimiser is unchanged): ``2 w D^2`` reaches 1e11 for
-    ``|u| ~ 3e5``, where DAQP declares feasible QPs infeasible.
-    """
-    Hs = 2.0 * weight * D**2
-    cost_scale = max(Hs.max(initial=0.0), 1e-300)
-    return np.maximum(Hs / cost_scale, 1e-12), -2.0 * weight * D * target / cost_scale
+    verdict: Verdict
+    status: Status
+    policy: str
+    iterations: int
+    g0: np.ndarray
+    J: np.ndarray
+    affine: np.ndarray
+    diagnosis: str | None
 
 
-def _normalised_rows(
-    g0: np.ndarray, J: np.ndarray, z: np.ndarray, D: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rows ``g0 + J (z' - z) >= 0`` in ``zeta`` as ``A zeta' >= b``, each of unit norm.
-
-    Returns the gradient norms, the mask of rows that depend on the decision variables
-    (``live``), and ``A``, ``b`` for the live rows.
-    """
-    Js = J * D[None, :]
-    norms = np.linalg.norm(Js, axis=1)
-    live = norms > 1e-13 * np.maximum(1.0, np.abs(g0))
-    A = Js[live] / norms[live, None]
-    b = (Js[live] @ (z / D) - g0[live]) / norms[live]
-    return norms, live, A, b
+def _step_index(k: Any) -> int:
+    """``k`` as an int: an integer (or an integral float), finite."""
+    if isinstance(k, (bool, np.bool_)):
+        raise ValidationError(f"k = {k!r}; the time step must be an integer, e.g. k=0")
+    if isinstance(k, (int, np.integer)):
+        return int(k)
+    try:
+        kf = float(k)
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(f"k = {k!r}; the time step must be an integer, e.g. k=0") from exc
+    if not np.isfinite(kf) or kf != int(kf):
+        raise ValidationError(f"k = {k!r}; the time step must be an integer, e.g. k=0")
+    return int(kf)
 
 
 def _number(value: Any, name: str) -> float:
@@ -222,14 +201,19 @@ class SafetyFilter:
             ``"least-violation"`` (default; minimise the violation of the barrier rows with the
             input bounds kept hard, then the cost; flagged infeasible), ``"raise"``
             (:class:`InfeasibleError`) or ``"nominal-clipped"`` (``u_nom`` clipped to the bounds).
-        tol: feasibility tolerance, in scaled-input units: row ``g_j`` counts as satisfied when
-            ``g_j >= -tol * ||grad g_j||`` with the gradient taken in scaled variables (so
-            ``tol`` is a fraction of the input range), and ``>= -tol`` for rows that do not
-            depend on the decision variables.
+        tol: feasibility tolerance, a fraction of the scaled input: row ``g_j`` counts as
+            satisfied at ``z`` when ``g_j(z) >= -(tol * ||grad g_j(z)|| + r_j)``, with the local
+            gradient (a tangent at ``z``) in scaled variables and ``r_j`` the rounding level of
+            ``g_j``; a row that does not depend on the decision variables must be ``>= -r_j``.
+            No threshold is absolute: scaling a barrier, a state or an input by a positive
+            constant changes neither ``u`` nor the verdict.
         input_scale: scaling ``D`` of the inputs; default half the bound range where both
             bounds are finite, else 1. Pass it for unbounded inputs far from unit size.
-        max_iter: SQP iteration limit for nonlinear rows (0: skip SQP, solve by SLSQP).
+        max_iter: SQP iterations from each starting point for nonlinear rows (0: only the
+            starting points themselves are checked).
         check_relative_degree: verify each CBF's relative degree on the first solve.
+        options: further numbers of the solve (:class:`FilterOptions`: stencils, the affinity
+            test, the search's starts and time budget); ``tol`` and ``max_iter`` override it.
     """
 
     @known_kwargs
@@ -247,6 +231,7 @@ class SafetyFilter:
         input_scale: Any = None,
         max_iter: int = 50,
         check_relative_degree: bool = True,
+        options: FilterOptions | None = None,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise ValidationError(
@@ -310,7 +295,6 @@ class SafetyFilter:
             self._input_scale = None
         self._check_rd = bool(check_relative_degree)
         self._rd_checked = False
-        self._batch_checked = False
 
         # Layout of z = (u, extras of block 0, extras of block 1, ...).
         specs = [b.extra_spec() for b in self.blocks]
@@ -339,6 +323,13 @@ class SafetyFilter:
         self._soft = np.array([f for b in self.blocks for f in b.soft_rows], dtype=bool)
         self.horizon = max([b.horizon for b in self.blocks], default=0)
         self._delta_idx = [i for i, n in enumerate(self.var_names) if n.startswith("delta")]
+        if options is not None and not isinstance(options, FilterOptions):
+            raise ValidationError(
+                f"options must be a dtcbf.FilterOptions, got {type(options).__name__}"
+            )
+        base = options if options is not None else FilterOptions()
+        self.options = replace(base, tol=self.tol, max_iter=self.max_iter)
+        self._evaluator = HostEvaluator(system, self.blocks)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -371,99 +362,76 @@ class SafetyFilter:
             su = np.where(np.isfinite(half) & (half > 0), half, 1.0)
         return np.concatenate([su, self._x_scale])
 
-    def _evaluate(
-        self,
-        x: np.ndarray,
-        k: int,
-        aux: tuple[Any, ...],
-        U: np.ndarray,
-        Z: np.ndarray,
-        idx: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Rows for candidates ``Z`` (``(B, nz)``); ``U[idx[b]]`` is candidate ``b``'s input."""
-        xs = self.system.rollout(x, U, k, self.horizon)
-        xs_b = xs[:, idx]
-        out = np.empty((Z.shape[0], self.n_rows))
-        for b, sl, rs, a in zip(self.blocks, self._slices, self._row_slices, aux):
-            with np.errstate(invalid="ignore", over="ignore"):
-                out[:, rs] = b.rows(xs_b[: b.horizon + 1], Z[:, sl], a)
-        return out, xs
-
-    def _rows_at(self, x: np.ndarray, k: int, aux: tuple[Any, ...], z: np.ndarray):
-        """Rows at one point, predicted with the system's own ``step`` (not ``step_batch``):
-        the check of a returned input uses the plant's reference map."""
-        u = z[: self.system.nu]
-        xs = np.empty((self.horizon + 1, 1, self.system.nx))
-        xs[0, 0] = x
-        for i in range(self.horizon):
-            xs[i + 1, 0] = self.system.step(xs[i, 0], u, k + i)
-        g = np.empty(self.n_rows)
-        for b, sl, rs, a in zip(self.blocks, self._slices, self._row_slices, aux):
-            with np.errstate(invalid="ignore", over="ignore"):
-                g[rs] = b.rows(xs[: b.horizon + 1], z[None, sl], a)[0]
-        return g, xs
-
-    def _check_batch_agrees(
-        self, x: np.ndarray, k: int, aux: tuple[Any, ...], z: np.ndarray, g_batch: np.ndarray
-    ) -> None:
-        """Once per filter: the batched prediction must equal the plant's ``step``."""
-        g_exact, _ = self._rows_at(x, k, aux, z)
-        scale = np.maximum(np.abs(g_exact), np.abs(g_batch))
-        bad = np.abs(g_exact - g_batch) > 1e-8 * np.maximum(scale, 1e-300)
-        if bad.any():
-            j = int(np.flatnonzero(bad)[0])
-            raise ValidationError(
-                f"{self.system.name}: the batched prediction (step_batch / control_affine) gives "
-                f"{self.row_names[j]} = {g_batch[j]:.12g} but step gives {g_exact[j]:.12g} at "
-                f"x = {x}, u = {z[: self.system.nu]}; step_batch and control_affine must compute "
-                "the same map as step"
-            )
-        self._batch_checked = True
-
-    def _linearise(
-        self, x: np.ndarray, k: int, aux: tuple[Any, ...], z0: np.ndarray, h: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Value, Jacobian, second differences at ``z0`` by a central stencil of widths ``h``."""
-        nu, nz = self.system.nu, self.nz
-        E = np.diag(h)
-        Z = np.vstack([z0, z0 + E, z0 - E])
-        U = np.vstack([z0[:nu], z0[:nu] + E[:nu, :nu], z0[:nu] - E[:nu, :nu]])
-        idx = np.zeros(Z.shape[0], dtype=int)
-        idx[1 : 1 + nu] = np.arange(1, 1 + nu)
-        idx[1 + nz : 1 + nz + nu] = np.arange(1 + nu, 1 + 2 * nu)
-        G, xs = self._evaluate(x, k, aux, U, Z, idx)
-        g0, gp, gm = G[0], G[1 : 1 + nz], G[1 + nz :]
-        J = ((gp - gm) / (2.0 * h)[:, None]).T
-        second = (gp + gm - 2.0 * g0[None, :]).T  # (nrows, nz), in row units
-        return g0, J, second, xs
-
-    # -- the problem ------------------------------------------------------------------------
-    def _setup(self, x: np.ndarray, u_nom: np.ndarray):
+    def _context(
+        self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray
+    ) -> StepContext:
         nu = self.system.nu
         lower = np.concatenate([self.u_min, self._x_lower])
         upper = np.concatenate([self.u_max, self._x_upper])
         weight = np.concatenate([np.full(nu, self.input_weight), self._x_weight])
+        D = self._scales(u_nom)
         target = np.concatenate([u_nom, self._x_target])
         z0 = np.clip(target, lower, upper)
-        D = self._scales(u_nom)
-        return lower, upper, weight, target, z0, D
+        # a target beyond 1e6 scaled units of the box is moved there (the minimiser over the
+        # box is the same to ~1e-6 relative, and the scaled cost stays finite for u_nom = 1e308)
+        with np.errstate(invalid="ignore", over="ignore"):
+            far = 1e6 * D
+            target = np.clip(target, lower - far, upper + far)
+        Hs, fs = scaled_cost(weight, target, D)
+        return StepContext(
+            x=x, k=k, aux=aux, lower=lower, upper=upper, weight=weight, target=target, D=D,
+            z0=z0, Hs=Hs, fs=fs,
+        )  # fmt: skip
+
+    def _probe(self, ctx: StepContext):
+        """Rows at ``z0``, the wide stencil (one scaled unit) and random probes: the linear
+        model, which rows are affine, and each row's scale for comparing violations."""
+        ev, opts = self._evaluator, self.options
+        D, z0, nz = ctx.D, ctx.z0, self.nz
+        E = np.diag(D)
+        P = probe_points(ctx, opts.probes, opts.seed)
+        Z = np.vstack([z0[None, :], z0 + E, z0 - E, P])
+        G = ev.rows(ctx, Z)
+        g0 = G[0]
+        if not np.isfinite(g0).all():
+            bad = [self.row_names[i] for i in np.flatnonzero(~np.isfinite(g0))]
+            raise ValidationError(
+                f"constraint rows {bad} are not finite at x = {ctx.x}, u = {z0[: self.system.nu]} "
+                f"(k = {ctx.k}); check the barrier / Lyapunov functions and the system step"
+            )
+        gp, gm = G[1 : 1 + nz], G[1 + nz : 1 + 2 * nz]
+        with np.errstate(invalid="ignore", over="ignore"):
+            J = ((gp - gm) / (2.0 * D)[:, None]).T
+        affine, curvature = affinity(g0, J, z0, D, Z[1:], G[1:], opts.affine_tol)
+        if not np.isfinite(J).all():
+            _, Jt = ev.tangent(ctx, z0, opts.grad_step)  # the wide stencil left the domain
+            J = np.where(np.isfinite(J), J, np.where(np.isfinite(Jt), Jt, 0.0))
+        norms = np.linalg.norm(J * D[None, :], axis=1)
+        with np.errstate(invalid="ignore"):
+            spread = np.nanmax(np.abs(np.where(np.isfinite(G), G - g0[None, :], np.nan)), axis=0)
+        spread = np.where(np.isfinite(spread), spread, 0.0)
+        row_scale = np.where(
+            norms > 0,
+            norms,
+            np.where(spread > 0, spread, np.where(np.abs(g0) > 0, np.abs(g0), 1.0)),
+        )
+        return g0, J, affine, curvature, row_scale
 
     def build(
         self, x: Any, u_nom: Any, k: int = 0, *, aux: tuple[Any, ...] | None = None
     ) -> StepProblem:
         """The linearised per-step problem at ``(x, u_nom)``, for inspection (see :class:`StepProblem`)."""
         x, u_nom = self._inputs(x, u_nom)
-        aux = self.aux if aux is None else aux
-        lower, upper, weight, target, z0, D = self._setup(x, u_nom)
-        g0, J, second, _ = self._linearise(x, k, aux, z0, D)
-        norms = np.linalg.norm(J * D[None, :], axis=1)
-        curv = np.max(np.abs(second), axis=1, initial=0.0) / np.maximum(norms, 1e-300)
+        k = _step_index(k)
+        ctx = self._context(x, k, self.aux if aux is None else tuple(aux), u_nom)
+        g0, J, affine, curvature, _ = self._probe(ctx)
         return StepProblem(
-            z0=z0, J=J, c=g0 - J @ z0, g0=g0, curvature=curv, lower=lower, upper=upper,
-            weight=weight, target=target, scale=D, row_names=list(self.row_names),
-            var_names=list(self.var_names),
+            z0=ctx.z0, J=J, c=g0 - J @ ctx.z0, g0=g0, curvature=curvature, affine=affine,
+            lower=ctx.lower, upper=ctx.upper, weight=ctx.weight, target=ctx.target,
+            scale=ctx.D, row_names=list(self.row_names), var_names=list(self.var_names),
         )  # fmt: skip
 
+    # -- the step ---------------------------------------------------------------------------
     @known_kwargs
     def solve(
         self,
@@ -479,16 +447,19 @@ class SafetyFilter:
         Args:
             x: the state ``x_k`` ``(nx,)``.
             u_nom: the nominal input ``(nu,)``.
-            k: the time step (passed to a time-varying system).
+            k: the time step (an integer, passed to a time-varying system).
             aux: the blocks' auxiliary states (default: the filter's current ones).
-            commit: advance the filter's auxiliary states to ``aux_next`` (default ``True``).
+            commit: advance the filter's auxiliary states to ``aux_next`` (default ``True``;
+                never when the step raises).
 
         Returns:
-            A :class:`FilterResult`. Under the ``"raise"`` policy an infeasible step raises
-            :class:`InfeasibleError` carrying that result instead.
+            A :class:`FilterResult`. Under the ``"raise"`` policy a step without a feasible
+            input raises :class:`InfeasibleError` carrying that result instead, and a solver
+            failure raises :class:`SolverError`.
         """
         t0 = time.perf_counter()
         x, u_nom = self._inputs(x, u_nom)
+        k = _step_index(k)
         if self._check_rd and not self._rd_checked:
             self.check_relative_degree(x, k)
         if aux is None:
@@ -500,355 +471,240 @@ class SafetyFilter:
                     f"aux has {len(aux)} entries, expected {len(self.blocks)} (one per block, "
                     f"in the order {[b.name for b in self.blocks]}; use filter.aux as a template)"
                 )
-        nu = self.system.nu
-        lower, upper, weight, target, z0, D = self._setup(x, u_nom)
-        Hs, fs = _scaled_cost(weight, target, D)
-        lbs, ubs = lower / D, upper / D
-
-        iterations = 0
-        z = z0.copy()
-        h = D.copy()
-        status = Status.SOLVED
-        policy = "optimal"
-        diagnosis: str | None = None
-        lam_rows: np.ndarray | None = None
-        norms: np.ndarray | None = None
-        converged = False
-        curvature_known = False
-        row_curved = np.zeros(self.n_rows, dtype=bool)
-        var_curved = np.zeros(self.nz, dtype=bool)
-        qp_infeasible = False
-        stalled = False
-        evaluated: tuple[np.ndarray, np.ndarray] | None = None
-        for it in range(self.max_iter):
-            g0, J, second, _ = self._linearise(x, k, aux, z, h)
-            if not np.isfinite(g0).all():
-                bad = [self.row_names[i] for i in np.flatnonzero(~np.isfinite(g0))]
-                raise ValidationError(
-                    f"constraint rows {bad} are not finite at x = {x}, u = {z[:nu]} (k = {k}); "
-                    "check the barrier / Lyapunov functions and the system step"
-                )
-            if not self._batch_checked:
-                self._check_batch_agrees(x, k, aux, z, g0)
-            if not (np.isfinite(J).all() and np.isfinite(second).all()):
-                h = h * 1e-3  # the wide stencil left the domain; narrow it
-                continue
-            norms, live, A, b = _normalised_rows(g0, J, z, D)
-            dead_bad = ~live & (g0 < -self.tol)
-            b = b + 0.1 * self.tol
-            if not curvature_known:  # first pass with finite differences (normally it == 0)
-                curvature_known = True
-                # Curvature seen by the wide stencil (one scaled unit): second differences above
-                # rounding level. Affine rows show none.
-                noise = (
-                    64
-                    * np.finfo(float).eps
-                    * (np.abs(g0) + np.abs(second).max(axis=1, initial=0.0))
-                )
-                curved = np.abs(second) > (1e-9 * norms + noise)[:, None]
-                row_curved = curved.any(axis=1)
-                var_curved = curved.any(axis=0)
-            Hq = np.diag(Hs)
-            if it > 0 and lam_rows is not None:
-                Hq = Hq + self._lagrangian_curvature(x, k, aux, z, D, lam_rows, var_curved)
-            # Quadratic model of the Lagrangian around zeta = z / D: its gradient at zeta is the
-            # true cost gradient and its Hessian is Hq (= diag(Hs) on the first, affine pass).
-            sol = solve_qp(Hq, fs + (np.diag(Hs) - Hq) @ (z / D), A, b, lbs, ubs)
-            iterations += 1
-            if dead_bad.any() or (sol.status == "infeasible" and not row_curved[live].any()):
-                status = Status.INFEASIBLE
-                break
-            if sol.status == "infeasible":
-                # The linearisation of curved rows is not a proof of infeasibility, but the
-                # affine rows alone are: check them first, then let the NLP search the true rows.
-                flat = ~row_curved[live]
-                only_affine = solve_qp(np.diag(Hs), fs, A[flat], b[flat], lbs, ubs)
-                iterations += 1
-                if only_affine.status == "infeasible":
-                    status = Status.INFEASIBLE
-                else:
-                    qp_infeasible = True
-                break
-            if sol.status != "optimal":
-                status = Status.SOLVER_FAILURE
-                diagnosis = f"{sol.message} while solving the step's QP"
-                break
-            z_new = sol.z * D
-            lam_rows = np.zeros(self.n_rows)
-            lam_rows[live] = np.abs(sol.lam[self.nz :]) / norms[live]
-            g_true, xs_new = self._rows_at(x, k, aux, z_new)
-            g_pred = g0 + J @ (z_new - z)
-            scale_rows = np.where(live, norms, 1.0)
-            lin_err = np.abs(g_true - g_pred) / scale_rows
-            step = np.max(np.abs((z_new - z) / D), initial=0.0)
-            z = z_new
-            # Converged: affine rows predicted exactly, or (curved rows) an SQP step below the
-            # 1e-8 scaled resolution the finite-difference Jacobians support.
-            if np.all(lin_err <= 1e-9) and (not row_curved.any() or step <= 1e-8):
-                converged = True
-                evaluated = (g_true, xs_new)
-                break
-            stalled = bool(np.all(lin_err <= 1e-9) and step <= 1e-7)
-            h = D * 1e-5  # refine: narrow stencil for the nonlinear iterations
-        if status is Status.SOLVED and not converged and stalled and not qp_infeasible:
-            # max_iter reached with steps at the noise floor of the finite-difference Jacobians
-            # (~1e-9 scaled): accept, rather than restart SLSQP at the optimum (it then fails
-            # its line search and the step was flagged a solver failure).
-            converged = True
-        if status is Status.SOLVED and not converged:
-            z, ok, msg = self._fallback_nlp(x, k, aux, z, lower, upper, weight, target, D)
-            iterations += 1
-            if not ok and qp_infeasible:
-                status = Status.INFEASIBLE
-            elif not ok:
-                status = Status.SOLVER_FAILURE
-                diagnosis = msg
-        if status is Status.INFEASIBLE:
-            z, policy, diagnosis = self._infeasible(
-                x, k, aux, z0, u_nom, lower, upper, weight, target, D
-            )
-        elif status is Status.SOLVER_FAILURE:
-            policy = "solver-output-clipped"  # never feasible; clipped to the bounds
-
-        if not converged or policy != "optimal" or np.any((z < lower) | (z > upper)):
-            # the returned point is not the one whose rows were evaluated last
-            norms, evaluated = None, None
-        result = self._finish(
-            x, k, aux, z, status, policy, diagnosis, iterations, lower, upper, D, t0, norms,
-            evaluated,
-        )  # fmt: skip
+        ctx = self._context(x, k, aux, u_nom)
+        outcome = self._solve(ctx, t0)
+        result = self._finish(ctx, outcome, t0)
+        if not result.feasible and self.policy == "raise":
+            if result.status is Status.SOLVER_FAILURE:
+                raise SolverError(result.message)
+            raise InfeasibleError(result.message, result)
         if commit:
             self.aux = result.aux_next
-        if not result.feasible and self.policy == "raise":
-            raise InfeasibleError(result.message, result)
         return result
 
-    # -- SQP helpers ------------------------------------------------------------------------
-    def _lagrangian_curvature(self, x, k, aux, z, D, lam, curved) -> np.ndarray:
-        """``-sum_j lam_j Hess g_j`` in scaled variables, made positive semidefinite.
-
-        Only the Hessian columns of the ``curved`` variables (those whose second differences
-        did not vanish) are computed, by differencing the rows' Jacobians.
-        """
-        nz = self.nz
-        active = np.flatnonzero(lam > 0)
-        Hc = np.zeros((nz, nz))
-        C = np.flatnonzero(curved)
-        if active.size == 0 or C.size == 0:
-            return Hc
-        eps = 1e-4
-        cols = {}
-        for i in C:
-            e = np.zeros(nz)
-            e[i] = eps * D[i]
-            _, Jp, _, _ = self._linearise(x, k, aux, z + e, D * 1e-5)
-            _, Jm, _, _ = self._linearise(x, k, aux, z - e, D * 1e-5)
-            cols[i] = (Jp - Jm) / (2 * eps) * D[None, :]  # d/dzeta_i of grad_zeta g, (rows, nz)
-        for j in active:
-            M = np.zeros((nz, nz))
-            for i in C:
-                M[i] = cols[i][j]
-            Hj = M + M.T
-            Hj[np.ix_(C, C)] *= 0.5
-            Hc -= lam[j] * Hj
-        w, V = np.linalg.eigh(Hc)
-        return (V * np.maximum(w, 0.0)) @ V.T
-
-    def _fallback_nlp(self, x, k, aux, z, lower, upper, weight, target, D):
-        from scipy.optimize import minimize
-
-        def cost(zeta):
-            zz = zeta * D
-            return float(np.sum(weight * (zz - target) ** 2))
-
-        def cons(zeta):
-            return self._rows_at(x, k, aux, zeta * D)[0]
-
-        bounds = [
-            (None if not np.isfinite(lo) else lo / d, None if not np.isfinite(hi) else hi / d)
-            for lo, hi, d in zip(lower, upper, D)
-        ]
-        res = minimize(
-            cost, z / D, method="SLSQP", bounds=bounds,
-            constraints=[{"type": "ineq", "fun": cons}], options={"ftol": 1e-14, "maxiter": 500},
-        )  # fmt: skip
-        return res.x * D, bool(res.success), f"SQP did not converge; SLSQP fallback: {res.message}"
-
-    # -- infeasibility ----------------------------------------------------------------------
-    def _infeasible(self, x, k, aux, z0, u_nom, lower, upper, weight, target, D):
-        # one linearisation at z0 serves the least-violation problem and the diagnosis
-        g0, J, _, _ = self._linearise(x, k, aux, z0, D)
-        if self.policy == "nominal-clipped":
-            z = z0.copy()
-            text = self._diagnose(g0, J, z0, lower, upper, D)
-            return (
-                z,
-                "nominal-clipped",
-                f"{text}. At u_nom clipped: {self._describe(x, k, aux, z, lower, upper)}",
-            )
-        # Least violation: phase 1 minimises the (normalised) violation with bounds hard,
-        # phase 2 the cost with the violation fixed at its minimum.
-        _, live, A, b = _normalised_rows(g0, J, z0, D)
-        nl = A.shape[0]
-        nz = self.nz
-        lbs, ubs = lower / D, upper / D
-        soft = self._soft[live]
-
-        def phase1(soft_mask: np.ndarray):
-            # variables (zeta, s); rows A zeta + s >= b with s >= 0 on soft rows, s = 0 on hard
-            H1 = np.zeros((nz + nl, nz + nl))
-            H1[:nz, :nz] = 1e-8 * np.eye(nz)
-            H1[nz:, nz:] = 2.0 * np.eye(nl)
-            f1 = np.concatenate([-1e-8 * z0 / D, np.zeros(nl)])
-            A1 = np.hstack([A, np.eye(nl)])
-            s_hi = np.where(soft_mask, np.inf, 0.0)
-            return solve_qp(
-                H1, f1, A1, b, np.concatenate([lbs, np.zeros(nl)]), np.concatenate([ubs, s_hi])
-            )
-
-        sol1 = phase1(soft)
-        if sol1.status != "optimal" and not soft.all():
-            soft = np.ones(nl, dtype=bool)  # the hard rows conflict too: soften all
-            sol1 = phase1(soft)
-        if sol1.status != "optimal":
-            z = np.clip(z0, lower, upper)
-            return (
-                z,
-                "nominal-clipped",
-                (
-                    f"least-violation problem failed ({sol1.message}); returned u_nom clipped. "
-                    + self._diagnose(g0, J, z0, lower, upper, D)
-                ),
-            )
-        s = sol1.z[nz:]
-        Hs, fs = _scaled_cost(weight, target, D)
-        # soft rows relaxed by their least violation; hard rows kept with the usual margin
-        rhs = np.where(soft, b - s - 1e-12 * (1 + np.abs(b)), b + 0.1 * self.tol)
-        sol2 = solve_qp(np.diag(Hs), fs, A, rhs, lbs, ubs)
-        zeta = sol2.z if sol2.status == "optimal" else sol1.z[:nz]
-        z = np.clip(zeta * D, lower, upper)
-        text = self._diagnose(g0, J, z0, lower, upper, D)
-        return (
-            z,
-            "least-violation",
-            f"{text}. Least violation achievable: {self._describe(x, k, aux, z, lower, upper)}",
-        )
-
-    def _describe(self, x, k, aux, z, lower, upper) -> str:
-        """Violated rows and variables at their bounds at the point ``z``."""
-        g, _ = self._rows_at(x, k, aux, z)
-        bad = [f"{self.row_names[j]} = {g[j]:.3g}" for j in np.flatnonzero(g < 0)]
-        at = [
-            f"{n} = {'min' if z[i] <= lower[i] else 'max'} ({z[i]:.6g})"
-            for i, n in enumerate(self.var_names)
-            if z[i] <= lower[i] or z[i] >= upper[i]
-        ]
-        out = ", ".join(bad) if bad else "no row violated"
-        return out + (f", with {', '.join(at)} at their bounds" if at else "")
-
-    def _diagnose(self, g0, J, z0, lower, upper, D) -> str:
-        """Which rows conflict with the bounds, each on its own and how far.
-
-        ``g0``, ``J``: the rows and their Jacobian linearised at ``z0``.
-        """
-        c = g0 - J @ z0
-        parts = []
-        nu = self.system.nu
-        for j, name in enumerate(self.row_names):
-            a = J[j]
-            if np.all(np.abs(a * D) <= 1e-13 * max(1.0, abs(g0[j]))):
-                if g0[j] < -self.tol:
-                    parts.append(
-                        f"{name} = {g0[j]:.6g} < 0 does not depend on the decision variables "
-                        "(decided without the solver)"
-                    )
-                continue
-            # best value of c + a z over the box
-            # (a variable the row does not read contributes 0, even with an infinite bound)
-            with np.errstate(invalid="ignore"):
-                best = c[j] + np.sum(np.where(a > 0, a * upper, np.where(a < 0, a * lower, 0.0)))
-            if not np.isfinite(best):
-                continue
-            if best < -self.tol * np.linalg.norm(a * D):
-                nzc = np.flatnonzero(np.abs(a * D) > 1e-9 * np.max(np.abs(a * D)))
-                if nzc.size == 1 and nzc[0] < nu:
-                    i = int(nzc[0])
-                    need = -c[j] / a[i]
-                    rel, bound, bname = (
-                        (">=", upper[i], "max") if a[i] > 0 else ("<=", lower[i], "min")
-                    )
-                    parts.append(
-                        f"{name} needs u{i + 1} {rel} {need:.6g} but u{i + 1}_{bname} = {bound:.6g}"
-                    )
+    def _solve(self, ctx: StepContext, t0: float) -> _Outcome:
+        """Search for a verified feasible input; decide the status; apply the policy."""
+        ev, opts = self._evaluator, self.options
+        everything = np.ones(self.n_rows, dtype=bool)
+        g0, J, affine, _, row_scale = self._probe(ctx)
+        D, lbs, ubs = ctx.D, ctx.lbs, ctx.ubs
+        norms, live, A, b = normalised_rows(g0, J, ctx.z0, D)
+        margin, tol = opts.margin * opts.tol, opts.tol
+        iterations = 0
+        evaluated: list[Verdict] = []
+        tried: list[str] = []
+        proven = False
+        failure: str | None = None
+        # a row proven constant (affine with no gradient) and negative: nothing can fix it
+        constant_bad = affine & ~live & (g0 < 0)
+        if constant_bad.any():
+            proven = True
+        elif affine.all():
+            # every row affine: the QP is the exact problem, one solve decides it
+            for shift in (margin, -tol):
+                sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, b + shift, lbs, ubs)
+                iterations += 1
+                if sol.status == "optimal":
+                    v = verify(ctx, ev, sol.z * D, everything, opts)
+                    evaluated.append(v)
+                    if v.feasible:
+                        return _Outcome(
+                            v, Status.SOLVED, "optimal", iterations, g0, J, affine, None
+                        )
+                elif sol.status == "infeasible":
+                    if shift < 0:  # even the rows relaxed by tol admit no point: proven
+                        proven = True
                 else:
-                    parts.append(
-                        f"{name} cannot be satisfied within the bounds: its best value there is "
-                        f"{best:.6g} < 0"
-                    )
-        if not parts:
-            parts.append("no row alone is unsatisfiable within the bounds: they conflict jointly")
-        return "; ".join(parts)
+                    failure = f"{sol.message} while solving the step's QP"
+                    break
+            if not proven:
+                tried.append("the exact QP's solution failed the final check")
+        if not proven and not affine.all():
+            # the affine rows alone are exact: if they (relaxed by tol) admit no point, proven
+            flat = affine[live]
+            if flat.any() and not flat.all():
+                sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A[flat], b[flat] - tol, lbs, ubs)
+                iterations += 1
+                proven = sol.status == "infeasible"
+        if not proven and failure is None:
+            found, its = self._search(
+                ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried
+            )
+            iterations += its
+            if found is not None:
+                return _Outcome(found, Status.SOLVED, "optimal", iterations, g0, J, affine, None)
+        status = (
+            Status.INFEASIBLE if proven
+            else Status.SOLVER_FAILURE if failure is not None
+            else Status.NO_FEASIBLE_FOUND
+        )  # fmt: skip
+        return self._infeasible(ctx, status, failure, iterations, g0, J, A, b, live, affine,
+                                row_scale, evaluated, tried)  # fmt: skip
+
+    def _starts(self, ctx: StepContext, A, b, live) -> list[tuple[str, np.ndarray]]:
+        """Starting points of the search, the clipped nominal first (see FilterOptions)."""
+        D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
+        out: list[tuple[str, np.ndarray]] = [("the clipped nominal", z0)]
+        mm = min_max_violation(A, b, np.ones(A.shape[0], dtype=bool), ctx.lbs, ctx.ubs, z0 / D)
+        if mm is not None:
+            out.append(("the least linearised violation", mm[0] * D))
+        finite = np.isfinite(lower) & np.isfinite(upper)
+        with np.errstate(invalid="ignore"):
+            centre = np.where(finite, 0.5 * (lower + upper), z0)
+        out.append(("the box centre", centre))
+        idx = np.flatnonzero(finite & (upper > lower))
+        rng = np.random.default_rng(self.options.seed + 1)
+        if idx.size:
+            n = idx.size
+            if n <= 6:
+                bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
+            else:
+                bits = rng.integers(0, 2, (32, n))
+            corners = np.repeat(centre[None, :], bits.shape[0], axis=0)
+            corners[:, idx] = np.where(bits == 1, upper[idx], lower[idx])
+            order = np.argsort(np.linalg.norm((corners - z0[None, :]) / D[None, :], axis=1))
+            out += [("a corner of the box", c) for c in corners[order]]
+        P = probe_points(ctx, self.options.max_starts, self.options.seed + 2)
+        out += [("a random point", p) for p in P[: self.options.max_starts]]
+        seen: list[np.ndarray] = []
+        unique = []
+        for label, s in out:
+            if any(np.array_equal(s, t) for t in seen):
+                continue
+            seen.append(s)
+            unique.append((label, s))
+        return unique[: self.options.max_starts]
+
+    def _search(self, ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried):
+        """SQP from several starts; the first verified feasible end point is returned."""
+        ev, opts = self._evaluator, self.options
+        everything = np.ones(self.n_rows, dtype=bool)
+        iterations = 0
+        curved = not bool(affine.all())
+        for i, (label, start) in enumerate(self._starts(ctx, A, b, live)):
+            if i > 0 and time.perf_counter() - t0 > opts.search_time:
+                tried.append(f"search time {opts.search_time:g} s used up")
+                break
+            r = sqp(ctx, ev, start, opts, row_scale, curved=curved)
+            iterations += r.iterations
+            v = verify(ctx, ev, r.z, everything, opts)
+            evaluated.append(v)
+            if v.feasible:
+                return v, iterations
+            tried.append(f"SQP from {label}: {r.reason}")
+        return None, iterations
+
+    def _infeasible(self, ctx, status, failure, iterations, g0, J, A, b, live, affine,
+                    row_scale, evaluated, tried) -> _Outcome:  # fmt: skip
+        """Apply the infeasibility policy to a step without a verified feasible input."""
+        ev, opts = self._evaluator, self.options
+        everything = np.ones(self.n_rows, dtype=bool)
+        nominal = verify(ctx, ev, ctx.z0, everything, opts)
+        notes: list[str] = []
+        if status is Status.SOLVER_FAILURE:
+            text = failure or "the solver failed"
+        else:
+            text = diagnose(
+                g0, J, ctx.z0, affine, ctx.lower, ctx.upper, ctx.D, opts.tol, self.system.nu,
+                self.row_names, [nominal, *evaluated],
+            )  # fmt: skip
+            if status is Status.NO_FEASIBLE_FOUND:
+                text += (
+                    "; no feasible input found (infeasibility not proven: rows "
+                    + ", ".join(n for n, a in zip(self.row_names, affine) if not a)
+                    + " are nonlinear). Tried: "
+                    + "; ".join(tried)
+                )
+        if self.policy == "nominal-clipped":
+            chosen, policy = nominal, "nominal-clipped"
+            text += ". At u_nom clipped: " + self._describe(nominal, ctx)
+        else:
+            soft = self._soft
+            live_soft = soft[live]
+            nom_norm = np.maximum(0.0, -nominal.g) / np.where(
+                live, np.linalg.norm(J * ctx.D, axis=1), 1.0
+            )
+            cap = nom_norm[live] + opts.tol
+            mm = min_max_violation(A, b, live_soft, ctx.lbs, ctx.ubs, ctx.z0 / ctx.D, cap=cap)
+            if mm is None:  # the rows that must stay hard conflict with each other
+                notes.append(
+                    "the rows that must stay hard ("
+                    + ", ".join(n for n, s in zip(self.row_names, soft) if not s)
+                    + ") conflict with each other here"
+                )
+                mm = min_max_violation(
+                    A, b, np.ones_like(live_soft), ctx.lbs, ctx.ubs, ctx.z0 / ctx.D, cap=None
+                )
+            candidates = list(evaluated)
+            if mm is not None:
+                zeta, t = mm
+                rhs = np.where(
+                    live_soft, b - t - 1e-12 * (1 + np.abs(b)), b + opts.margin * opts.tol
+                )
+                sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
+                iterations += 2
+                z_lv = np.clip(
+                    (sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper
+                )
+                candidates.append(verify(ctx, ev, z_lv, everything, opts))
+            chosen = least_violation(candidates, nominal, soft, row_scale)
+            policy = "least-violation"
+            text += ". Least violation achievable: " + self._describe(chosen, ctx)
+        if notes:
+            text += ". " + "; ".join(notes)[0].upper() + "; ".join(notes)[1:]
+        if status is Status.SOLVER_FAILURE and self.policy != "nominal-clipped":
+            policy = "solver-output-clipped" if chosen is not nominal else policy
+        return _Outcome(chosen, status, policy, iterations, g0, J, affine, text)
+
+    def _describe(self, v: Verdict, ctx: StepContext) -> str:
+        return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)
 
     # -- result -----------------------------------------------------------------------------
-    def _finish(
-        self, x, k, aux, z, status, policy, diagnosis, iterations, lower, upper, D, t0, norms,
-        evaluated=None,
-    ):  # fmt: skip
+    def _finish(self, ctx: StepContext, out: _Outcome, t0: float) -> FilterResult:
         nu = self.system.nu
-        z = np.clip(z, lower, upper)
-        # rows at the returned point: reuse the evaluation of the convergence check when it
-        # was made at this very point
-        g, xs = evaluated if evaluated is not None else self._rows_at(x, k, aux, z)
-        # per-row tolerance: tol * ||grad|| in scaled variables (tol for constant rows)
-        if norms is None:
-            # a local gradient: a narrow stencil (a wide one misjudges curved rows)
-            _, J, _, _ = self._linearise(x, k, aux, z, D * 1e-5)
-            norms = np.linalg.norm(J * D[None, :], axis=1)
-        tol = self.tol * np.where(norms > 1e-13, norms, 1.0)
-        tol = np.where(np.isfinite(tol), tol, self.tol)
-        viol = np.maximum(0.0, -g)
-        u = z[:nu]
-        in_viol = float(
-            max(np.max(self.u_min - u, initial=0.0), np.max(u - self.u_max, initial=0.0))
-        )
-        x_viol = np.concatenate([lower[nu:] - z[nu:], z[nu:] - upper[nu:]])
-        feasible = bool(
-            np.isfinite(g).all()
-            and np.all(g >= -tol)
-            and in_viol <= 0.0
-            and np.max(x_viol, initial=0.0) <= 0.0
-        )
-        if status is Status.SOLVED and not feasible:
-            status = Status.INFEASIBLE
-            diagnosis = "the solution failed the final check: " + ", ".join(
-                f"{self.row_names[j]} = {g[j]:.3g}" for j in np.flatnonzero(g < -tol)
-            )
-        if not feasible and status is Status.SOLVED:
-            status = Status.INFEASIBLE
-        if status is not Status.SOLVED:
-            feasible = False
-        xs_u = xs[:, :1]
+        v = out.verdict
+        z = v.z
+        status, diagnosis = out.status, out.diagnosis
+        if v.feasible:
+            # one verdict: whatever path produced it, an input that passes the check is feasible
+            status, diagnosis = Status.SOLVED, None
+        elif status is Status.SOLVED:  # cannot happen: a SOLVED outcome carries a feasible verdict
+            status = Status.SOLVER_FAILURE
+            diagnosis = "the returned input failed the final check: " + self._describe(v, ctx)
+        xs_u = v.xs[:, :1]
         report: dict[str, float] = {}
-        for b, a in zip(self.blocks, aux):
+        for b, a in zip(self.blocks, ctx.aux):
             report.update(b.report(xs_u, a))
-        aux_next = tuple(b.next_aux(a, z[sl]) for b, sl, a in zip(self.blocks, self._slices, aux))
+        aux_next = []
+        projected = []
+        for b, sl, a in zip(self.blocks, self._slices, ctx.aux):
+            nxt = b.next_aux(a, z[sl])
+            project = getattr(b, "project_aux", None)
+            if project is not None:
+                nxt, note = project(nxt)
+                if note:
+                    projected.append(note)
+            aux_next.append(nxt)
+        if projected:
+            note = "; ".join(projected)
+            diagnosis = (diagnosis + ". " + note[0].upper() + note[1:]) if diagnosis else note
         return FilterResult(
-            u=u.copy(),
-            feasible=feasible,
+            u=z[:nu].copy(),
+            feasible=bool(v.feasible),
             status=status,
-            policy=policy,
+            policy=out.policy,
             z=z.copy(),
-            extras={n: float(v) for n, v in zip(self.var_names[nu:], z[nu:])},
+            extras={n: float(val) for n, val in zip(self.var_names[nu:], z[nu:])},
             delta=z[self._delta_idx].copy(),
-            constraints={n: float(v) for n, v in zip(self.row_names, g)},
-            violation=float(np.max(viol, initial=0.0)),
-            input_violation=in_viol,
-            tol=tol,
+            constraints={n: float(val) for n, val in zip(self.row_names, v.g)},
+            violation=v.violation(),
+            input_violation=float(np.max(v.bound_excess[:nu], initial=0.0)),
+            tol=v.tol,
             solve_time=time.perf_counter() - t0,
-            iterations=iterations,
+            iterations=out.iterations,
             diagnosis=diagnosis,
-            aux=aux,
-            aux_next=aux_next,
+            aux=ctx.aux,
+            aux_next=tuple(aux_next),
             report=report,
         )
 

@@ -1,0 +1,195 @@
+"""How the rows of the per-step problem and their derivatives are computed.
+
+The *host* evaluator predicts with the system's own Python/NumPy code: a batch of candidates
+``Z (B, nz)`` is rolled out ``horizon`` steps (one ``step_batch`` per step for all candidates)
+and every block turns the predictions into its rows. Derivatives are central differences.
+Verification uses :meth:`HostEvaluator.rows_exact`, which predicts with the plant's ``step``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .blocks import ConstraintBlock
+from .errors import ValidationError
+from .problem import StepContext
+from .systems import DiscreteSystem
+
+__all__ = ["HostEvaluator"]
+
+
+class HostEvaluator:
+    """Rows ``g(z)`` of every block, for one candidate or a batch (see the module docstring)."""
+
+    name = "host"
+
+    def __init__(self, system: DiscreteSystem, blocks: Sequence[ConstraintBlock]) -> None:
+        self.system = system
+        self.blocks = list(blocks)
+        nu = system.nu
+        self.slices: list[slice] = []
+        self.row_slices: list[slice] = []
+        off, r = nu, 0
+        for b in self.blocks:
+            self.slices.append(slice(off, off + b.n_extra))
+            self.row_slices.append(slice(r, r + len(b.row_names)))
+            off += b.n_extra
+            r += len(b.row_names)
+        self.nz = off
+        self.n_rows = r
+        self.row_names = [n for b in self.blocks for n in b.row_names]
+        self.horizon = max([b.horizon for b in self.blocks], default=0)
+        self._batch_checked = False
+
+    def _block_rows(self, xs: np.ndarray, Z: np.ndarray, aux: tuple[Any, ...]) -> np.ndarray:
+        out = np.empty((Z.shape[0], self.n_rows))
+        for b, sl, rs, a in zip(self.blocks, self.slices, self.row_slices, aux):
+            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+                out[:, rs] = b.rows(xs[: b.horizon + 1], Z[:, sl], a)
+        return out
+
+    def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:
+        """Rows of the candidates ``Z (B, nz)``, shape ``(B, n_rows)`` (batched prediction)."""
+        nu = self.system.nu
+        U, inverse = np.unique(Z[:, :nu], axis=0, return_inverse=True)
+        xs = self.system.rollout(ctx.x, U, ctx.k, self.horizon)
+        g = self._block_rows(xs[:, inverse.reshape(-1)], Z, ctx.aux)
+        if not self._batch_checked and np.isfinite(g[0]).all():
+            self._check_batch_agrees(ctx, Z[0], g[0])
+        return g
+
+    def rows_exact(self, ctx: StepContext, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows at one point predicted with the system's own ``step`` (the plant's reference
+        map, not ``step_batch``), and the prediction ``(horizon + 1, 1, nx)``."""
+        u = z[: self.system.nu]
+        xs = np.empty((self.horizon + 1, 1, self.system.nx))
+        xs[0, 0] = ctx.x
+        for i in range(self.horizon):
+            xs[i + 1, 0] = self.system.step(xs[i, 0], u, ctx.k + i)
+        return self._block_rows(xs, z[None, :], ctx.aux)[0], xs
+
+    def stencil(
+        self, ctx: StepContext, z: np.ndarray, h: np.ndarray, extra: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Value, central-difference Jacobian and second differences at ``z`` (widths ``h``).
+
+        ``extra`` (``(P, nz)``) are further points evaluated in the same batch; their rows are
+        returned last, shape ``(P, n_rows)``.
+        """
+        nz = self.nz
+        E = np.diag(h)
+        parts = [z[None, :], z + E, z - E]
+        if extra is not None:
+            parts.append(extra)
+        G = self.rows(ctx, np.vstack(parts))
+        g0, gp, gm = G[0], G[1 : 1 + nz], G[1 + nz : 1 + 2 * nz]
+        with np.errstate(invalid="ignore", over="ignore"):
+            J = ((gp - gm) / (2.0 * h)[:, None]).T
+            second = (gp + gm - 2.0 * g0[None, :]).T
+        return g0, J, second, G[1 + 2 * nz :]
+
+    def tangent(
+        self, ctx: StepContext, z: np.ndarray, step: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Value and local Jacobian at ``z`` (stencil ``step`` scaled units wide); where a
+        central difference leaves the rows' domain, a one-sided one is used."""
+        nz = self.nz
+        h = step * ctx.D
+        E = np.diag(h)
+        G = self.rows(ctx, np.vstack([z[None, :], z + E, z - E]))
+        g0, gp, gm = G[0], G[1 : 1 + nz], G[1 + nz :]
+        with np.errstate(invalid="ignore", over="ignore"):
+            central = (gp - gm) / (2.0 * h)[:, None]
+            fwd = (gp - g0[None, :]) / h[:, None]
+            bwd = (g0[None, :] - gm) / h[:, None]
+        J = np.where(np.isfinite(central), central, np.where(np.isfinite(fwd), fwd, bwd)).T
+        return g0, J
+
+    def hessians(self, ctx: StepContext, z: np.ndarray, step: float) -> np.ndarray:
+        """Row Hessians in scaled variables at ``z``, shape ``(n_rows, nz, nz)``."""
+        nz = self.nz
+        e = np.eye(nz) * step
+        pts = [np.zeros(nz)]
+        for i in range(nz):
+            pts += [e[i], -e[i]]
+        pairs = [(i, j) for i in range(nz) for j in range(i + 1, nz)]
+        for i, j in pairs:
+            pts += [e[i] + e[j], e[i] - e[j], -e[i] + e[j], -e[i] - e[j]]
+        G = self.rows(ctx, z + np.array(pts) * ctx.D)
+        g0 = G[0]
+        H = np.zeros((self.n_rows, nz, nz))
+        for i in range(nz):
+            H[:, i, i] = (G[1 + 2 * i] + G[2 + 2 * i] - 2.0 * g0) / step**2
+        base = 1 + 2 * nz
+        for p, (i, j) in enumerate(pairs):
+            a, b, c, d = G[base + 4 * p : base + 4 * p + 4]
+            H[:, i, j] = H[:, j, i] = (a - b - c + d) / (4.0 * step**2)
+        return np.where(np.isfinite(H), H, 0.0)
+
+    def _check_batch_agrees(self, ctx: StepContext, z: np.ndarray, g_batch: np.ndarray) -> None:
+        """Once per filter: the batched prediction must equal the plant's ``step``."""
+        g_exact, _ = self.rows_exact(ctx, z)
+        scale = np.maximum(np.abs(g_exact), np.abs(g_batch))
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(g_exact - g_batch) > 1e-8 * np.maximum(scale, 1e-300)
+        bad &= np.isfinite(g_exact) | np.isfinite(g_batch)
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            raise ValidationError(
+                f"{self.system.name}: the batched prediction (step_batch / control_affine) gives "
+                f"{self.row_names[j]} = {g_batch[j]:.12g} but step gives {g_exact[j]:.12g} at "
+                f"x = {ctx.x}, u = {z[: self.system.nu]}; step_batch and control_affine must "
+                "compute the same map as step"
+            )
+        self._batch_checked = True
+
+
+def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
+    """``n`` random points of the variable box and their midpoints with ``z0``, ``(2 n, nz)``.
+
+    Along an unbounded variable the points lie within one scaled unit of ``z0``.
+    """
+    rng = np.random.default_rng(seed)
+    R = rng.uniform(0.0, 1.0, (n, ctx.z0.shape[0]))
+    finite = np.isfinite(ctx.lower) & np.isfinite(ctx.upper)
+    lo = np.where(finite, ctx.lower, ctx.z0 - ctx.D)
+    hi = np.where(finite, ctx.upper, ctx.z0 + ctx.D)
+    P = lo + R * (hi - lo)
+    return np.vstack([P, 0.5 * (P + ctx.z0[None, :])])
+
+
+def affinity(
+    g0: np.ndarray,
+    J: np.ndarray,
+    z0: np.ndarray,
+    D: np.ndarray,
+    Z: np.ndarray,
+    G: np.ndarray,
+    affine_tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which rows equal their linear model ``g0 + J (z - z0)`` at every probe ``Z (P, nz)``.
+
+    A row is affine when every departure is below ``affine_tol * ||J D|| * ||(z - z0) / D||``
+    plus the rounding level of the values compared (scale-free: a row multiplied by any
+    constant is classified alike). Cross terms (``u1 u2``) show at the random probes. Returns
+    the mask and, per row, the largest departure relative to ``||J D|| * distance`` (inf for a
+    row whose gradient vanishes but whose value changes).
+    """
+    dist = np.max(np.abs((Z - z0[None, :]) / D[None, :]), axis=1)  # (P,)
+    with np.errstate(invalid="ignore", over="ignore"):
+        pred = g0[None, :] + (Z - z0[None, :]) @ J.T
+        err = np.abs(G - pred)
+        norms = np.linalg.norm(J * D[None, :], axis=1)
+        mag = np.maximum(np.abs(G), np.abs(g0)[None, :]) + np.abs(pred)
+        thr = affine_tol * norms[None, :] * dist[:, None] + 1e3 * _EPS * mag
+        ok = np.isfinite(G).all(axis=0) & np.isfinite(J).all(axis=1) & np.all(err <= thr, axis=0)
+        denom = norms[None, :] * dist[:, None]
+        rel = np.where(err <= 1e3 * _EPS * mag, 0.0, err / np.where(denom > 0, denom, np.nan))
+    curvature = np.where(ok, 0.0, np.nan_to_num(np.nanmax(rel, axis=0, initial=0.0), nan=np.inf))
+    return ok, curvature
+
+
+_EPS = np.finfo(float).eps

@@ -1,0 +1,118 @@
+"""What a step returns when no input satisfying every hard row was found, and why.
+
+* :func:`least_violation`: among the candidates the step evaluated (the clipped nominal, the
+  end points of the search, and the minimiser of the largest linearised violation), the one
+  with the smallest largest violation of the barrier rows, with the rows that must stay hard
+  (gain limits, relaxed CLFs) held and no barrier row worse than at the clipped nominal.
+* :func:`diagnose`: which rows conflict with the bounds, each on its own; for an affine row
+  the statement is exact, for a nonlinear one it reports the best value *found*.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .verify import Verdict
+
+__all__ = ["least_violation", "diagnose", "describe"]
+
+
+def least_violation(
+    candidates: Sequence[Verdict], nominal: Verdict, soft: np.ndarray, row_scale: np.ndarray
+) -> Verdict:
+    """The candidate to return under the ``"least-violation"`` policy (module docstring).
+
+    The score is the largest violation of a soft row divided by its ``row_scale`` (the
+    quantity the result reports as ``violation`` is the same maximum, in each row's units).
+    """
+    nom_viol = np.maximum(0.0, -nominal.g)
+    best, best_key = nominal, None
+    for c in [nominal, *candidates]:
+        hard_ok = bool(np.all(c.rows_ok[~soft]))
+        viol = np.maximum(0.0, -c.g)
+        no_worse = bool(np.all(viol[soft] <= nom_viol[soft] + c.tol[soft]))
+        if not np.isfinite(c.g).all() or not (no_worse or c is nominal):
+            continue
+        score = float(np.max(viol[soft] / row_scale[soft], initial=0.0))
+        total = float(np.sum(viol[soft] / row_scale[soft]))
+        key = (not hard_ok, score, total)
+        if best_key is None or key < best_key:
+            best, best_key = c, key
+    return best
+
+
+def describe(v: Verdict, row_names: Sequence[str], var_names: Sequence[str], lower, upper) -> str:
+    """Violated rows and variables at their bounds at the verdict's point."""
+    z = v.z
+    bad = [f"{row_names[int(j)]} = {v.g[j]:.3g}" for j in np.flatnonzero(~v.rows_ok)]
+    at = [
+        f"{n} = {'min' if z[i] <= lower[i] else 'max'} ({z[i]:.6g})"
+        for i, n in enumerate(var_names)
+        if z[i] <= lower[i] or z[i] >= upper[i]
+    ]
+    out = ", ".join(bad) if bad else "no row violated"
+    return out + (f", with {', '.join(at)} at their bounds" if at else "")
+
+
+def diagnose(
+    g0: np.ndarray,
+    J: np.ndarray,
+    z0: np.ndarray,
+    affine: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    D: np.ndarray,
+    tol: float,
+    nu: int,
+    row_names: Sequence[str],
+    evaluated: Sequence[Verdict],
+) -> str:
+    """Which rows conflict with the bounds, each on its own and how far.
+
+    ``g0``, ``J``: the rows and their Jacobian at ``z0`` (exact for the ``affine`` rows);
+    ``evaluated``: the candidates checked, for the best value found of nonlinear rows.
+    """
+    c = g0 - J @ z0
+    parts = []
+    for j, name in enumerate(row_names):
+        if not affine[j]:
+            vals = [v.g[j] for v in evaluated if np.isfinite(v.g[j])]
+            if vals and max(vals) < 0 and all(not v.rows_ok[j] for v in evaluated):
+                k = int(np.argmax(vals))
+                parts.append(
+                    f"{name} is nonlinear and stayed violated at every input tried: its best "
+                    f"value found is {vals[k]:.6g} at u = {np.array2string(evaluated[k].z[:nu], precision=6)}"
+                )
+            continue
+        a = J[j]
+        scaled = np.abs(a * D)
+        if not np.any(scaled > 0):
+            if g0[j] < 0:
+                parts.append(
+                    f"{name} = {g0[j]:.6g} < 0 does not depend on the decision variables "
+                    "(checked along the axes and in random directions)"
+                )
+            continue
+        # best value of c + a z over the box (a variable the row does not read contributes 0)
+        with np.errstate(invalid="ignore"):
+            best = c[j] + np.sum(np.where(a > 0, a * upper, np.where(a < 0, a * lower, 0.0)))
+        if not np.isfinite(best) or best >= -tol * np.linalg.norm(a * D):
+            continue
+        nzc = np.flatnonzero(scaled > 1e-9 * np.max(scaled))
+        if nzc.size == 1 and nzc[0] < nu:
+            i = int(nzc[0])
+            need = -c[j] / a[i]
+            rel, bound, bname = (">=", upper[i], "max") if a[i] > 0 else ("<=", lower[i], "min")
+            parts.append(
+                f"{name} needs u{i + 1} {rel} {need:.6g} but u{i + 1}_{bname} = {bound:.6g}"
+            )
+        else:
+            parts.append(
+                f"{name} cannot be satisfied within the bounds: its best value there is "
+                f"{best:.6g} < 0"
+            )
+    if not parts:
+        parts.append("no row alone is unsatisfiable within the bounds: they conflict jointly")
+    return "; ".join(parts)

@@ -1,0 +1,68 @@
+"""The numbers that decide a filter step, in one place, each relative to what it compares.
+
+Every threshold is a fraction of the quantity it is compared with: tolerances are fractions of
+the scaled input range times a row's own local gradient, so multiplying a barrier, a state or an
+input by a positive constant changes neither the returned input nor the verdict.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ValidationError
+
+__all__ = ["FilterOptions"]
+
+
+@dataclass(frozen=True)
+class FilterOptions:
+    """Tolerances, stencils and search limits of :class:`dtcbf.SafetyFilter`.
+
+    Attributes:
+        tol: feasibility tolerance as a fraction of the scaled input (1 = the input's half
+            range). Row ``g_j`` holds at ``z`` when ``g_j(z) >= -(tol * ||grad g_j(z)|| + r_j)``,
+            with the *local* gradient (a tangent, see ``grad_step``) in scaled variables and
+            ``r_j`` the rounding level of ``g_j`` (``64 eps`` times the largest ``|g_j|`` of the
+            tangent stencil). A row that does not depend on ``z`` must be ``>= -r_j``.
+        margin: the QPs keep every row ``margin * tol`` (scaled) inside its boundary, so that
+            the returned input passes the check despite rounding.
+        grad_step: half-width of the tangent stencil (central differences) in scaled units.
+        hess_step: half-width of the stencil of the rows' Hessians used by SQP.
+        affine_tol: a row is *affine* when, at every probe point (the wide stencil, random
+            points in the input box and their midpoints), its value equals the linear model
+            within ``affine_tol * ||grad|| * distance`` plus rounding.
+        max_iter: SQP iterations from one starting point.
+        max_starts: starting points of the search for nonlinear rows (clipped nominal first,
+            then the least-violation point, the box centre, corners nearest the nominal, and
+            random points).
+        search_time: wall-time budget [s] of that search; the first start always runs.
+        probes: random points of the affinity test (each also probed at its midpoint).
+        seed: seed of the random probes and starts (a filter step is deterministic).
+    """
+
+    tol: float = 1e-9
+    margin: float = 0.1
+    grad_step: float = 1e-6
+    hess_step: float = 1e-4
+    affine_tol: float = 1e-9
+    max_iter: int = 50
+    max_starts: int = 12
+    search_time: float = 0.25
+    probes: int = 3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("tol", "margin", "grad_step", "hess_step", "affine_tol", "search_time"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ValidationError(f"{name} must be a number, got {v!r}")
+            if not np.isfinite(v) or v <= 0:
+                raise ValidationError(f"{name} = {v!r}; it must be a finite number > 0")
+        if self.margin >= 1:
+            raise ValidationError(f"margin = {self.margin!r}; it must lie in (0, 1)")
+        for name, low in (("max_iter", 0), ("max_starts", 1), ("probes", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < low:
+                raise ValidationError(f"{name} = {v!r}; it must be an integer >= {low}")

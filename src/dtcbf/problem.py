@@ -1,0 +1,95 @@
+"""The data of one filter step: the layout of ``z`` and an immutable per-step context."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["StepContext", "StepProblem", "scaled_cost"]
+
+
+def scaled_cost(
+    weight: np.ndarray, target: np.ndarray, D: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal Hessian and gradient of ``sum w (z - t)^2`` in ``zeta = z / D``.
+
+    Divided by its largest curvature (the minimiser is unchanged): ``2 w D^2`` reaches 1e11 for
+    ``|u| ~ 3e5``, where DAQP declares feasible QPs infeasible.
+    """
+    Hs = 2.0 * weight * D**2
+    cost_scale = max(Hs.max(initial=0.0), 1e-300)
+    return np.maximum(Hs / cost_scale, 1e-12), -2.0 * weight * D * (target / cost_scale)
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """Everything one step's solve reads: state, time, auxiliary state, bounds and cost.
+
+    ``z = (u, extras)``; ``D`` scales it (``zeta = z / D``); ``z0`` is the clipped target
+    (the nominal input and the extras' targets, clipped to the bounds); ``target`` is the
+    cost's target with ``u_nom`` clipped to the box widened by 1e6 scaled units (the minimiser
+    over the box is unchanged for any reasonable problem, and ``u_nom = 1e308`` stays finite
+    in the scaled cost).
+    """
+
+    x: np.ndarray
+    k: int
+    aux: tuple[Any, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    weight: np.ndarray
+    target: np.ndarray
+    D: np.ndarray
+    z0: np.ndarray
+    Hs: np.ndarray
+    fs: np.ndarray
+
+    @property
+    def lbs(self) -> np.ndarray:
+        return self.lower / self.D
+
+    @property
+    def ubs(self) -> np.ndarray:
+        return self.upper / self.D
+
+    def cost(self, Z: np.ndarray) -> np.ndarray:
+        """The scaled cost ``0.5 zeta' Hs zeta + fs' zeta`` of candidates ``Z (B, nz)``."""
+        zeta = np.atleast_2d(Z) / self.D
+        return 0.5 * np.sum(self.Hs * zeta**2, axis=1) + zeta @ self.fs
+
+
+@dataclass(frozen=True)
+class StepProblem:
+    """The linearised per-step problem, in the original (unscaled) variables.
+
+    Each row reads ``c + J z >= 0`` around ``z0``; for affine rows this is exact.
+
+    Attributes:
+        z0: point of linearisation ``(nz,)``; ``u`` is ``z[:nu]``.
+        J: row Jacobians ``(nrows, nz)`` (central differences one scaled unit wide).
+        c: row offsets ``(nrows,)``, so that ``g(z) ~= c + J z``.
+        g0: row values at ``z0``.
+        curvature: per row, the largest departure from the linear model seen at the probe
+            points, relative to the gradient norm times the distance (0 for affine rows).
+        affine: per row, whether the affinity test found it affine (cross terms included).
+        lower, upper: bounds on ``z``.
+        weight, target: the cost ``sum weight * (z - target)**2``.
+        scale: the variable scaling ``D``.
+        row_names, var_names: labels.
+    """
+
+    z0: np.ndarray
+    J: np.ndarray
+    c: np.ndarray
+    g0: np.ndarray
+    curvature: np.ndarray
+    affine: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    weight: np.ndarray
+    target: np.ndarray
+    scale: np.ndarray
+    row_names: list[str]
+    var_names: list[str]

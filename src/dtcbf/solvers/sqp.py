@@ -1,0 +1,194 @@
+"""Sequential quadratic programming on the true rows, and the min-max-violation QP.
+
+Both work in scaled variables ``zeta = z / D`` on rows normalised by their local gradient, so
+that every number they compare is a distance in scaled inputs (free of the rows' units).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..options import FilterOptions
+from ..problem import StepContext
+from .qp import solve_qp
+
+__all__ = ["SQPResult", "sqp", "normalised_rows", "min_max_violation"]
+
+_EPS = np.finfo(float).eps
+
+
+def normalised_rows(
+    g: np.ndarray, J: np.ndarray, z: np.ndarray, D: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``g + J (z' - z) >= 0`` in ``zeta`` as ``A zeta' >= b``, each of unit norm.
+
+    Returns the gradient norms (scaled variables), the mask of rows whose gradient is above
+    the rounding level of their value (``live``), and ``A``, ``b`` of the live rows.
+    """
+    Js = J * D[None, :]
+    norms = np.linalg.norm(Js, axis=1)
+    live = norms > 64 * _EPS * np.abs(g)
+    live &= norms > 0
+    A = Js[live] / norms[live, None]
+    b = (Js[live] @ (z / D) - g[live]) / norms[live]
+    return norms, live, A, b
+
+
+def min_max_violation(
+    A: np.ndarray,
+    b: np.ndarray,
+    soft: np.ndarray,
+    lbs: np.ndarray,
+    ubs: np.ndarray,
+    zeta_ref: np.ndarray,
+    cap: np.ndarray | None = None,
+) -> tuple[np.ndarray, float] | None:
+    """Minimise the largest violation ``t`` of the ``soft`` rows ``A zeta >= b`` (hard rows
+    kept, bounds kept; ``cap``: soft row ``j`` may be violated by at most ``cap_j``).
+
+    Returns ``(zeta, t)``, or ``None`` if even that problem is infeasible (hard rows conflict).
+    """
+    nz, nl = A.shape[1], A.shape[0]
+    H = np.diag(np.concatenate([np.full(nz, 1e-10), [2.0]]))
+    f = np.concatenate([-1e-10 * zeta_ref, [0.0]])
+    A1 = np.hstack([A, soft.astype(float)[:, None]])
+    rows, rhs = [A1], [b]
+    if cap is not None:
+        keep = soft & np.isfinite(cap)
+        rows.append(np.hstack([A[keep], np.zeros((int(keep.sum()), 1))]))
+        rhs.append(b[keep] - cap[keep])
+    sol = solve_qp(
+        H, f, np.vstack(rows), np.concatenate(rhs),
+        np.concatenate([lbs, [0.0]]), np.concatenate([ubs, [np.inf]]),
+    )  # fmt: skip
+    if sol.status != "optimal" or nl == 0:
+        return None if sol.status != "optimal" else (np.clip(sol.z[:nz], lbs, ubs), 0.0)
+    return np.clip(sol.z[:nz], lbs, ubs), max(float(sol.z[nz]), 0.0)
+
+
+@dataclass(frozen=True)
+class SQPResult:
+    """Where SQP from one start ended.
+
+    ``converged``: the last QP step was below the ``1e-9`` scaled resolution (a KKT point of
+    the true problem to that accuracy); otherwise ``reason`` says why it stopped.
+    """
+
+    z: np.ndarray
+    converged: bool
+    iterations: int
+    reason: str
+    visited: tuple[np.ndarray, ...] = ()
+
+
+def _psd(M: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    return (V * np.maximum(w, 0.0)) @ V.T
+
+
+def sqp(
+    ctx: StepContext,
+    evaluator: Any,
+    z_start: np.ndarray,
+    options: FilterOptions,
+    row_scale: np.ndarray,
+    *,
+    curved: bool = True,
+) -> SQPResult:
+    """SQP with an exact-penalty line search from ``z_start`` (see the module docstring).
+
+    Each iteration linearises the true rows by a tangent stencil at the iterate, adds the
+    rows' curvature weighted by the last multipliers (finite-difference Hessians, made
+    positive semidefinite) to the cost's Hessian, and solves the QP with DAQP. When the
+    linearisation admits no point, a restoration step minimises the largest linearised
+    violation instead. Steps are accepted by an Armijo test on the l1 merit
+    ``cost + mu sum_j max(0, -g_j) / row_scale_j``.
+    """
+    D, lbs, ubs, Hs, fs = ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs
+    tol = options.tol
+    zeta = np.clip(z_start / D, lbs, ubs)
+    zeta = np.where(np.isfinite(zeta), zeta, 0.0)
+    mu = 1.0
+    lam: np.ndarray | None = None
+    iterations = 0
+    visited: list[np.ndarray] = []
+    alphas = 0.5 ** np.arange(10)
+
+    def merit(G: np.ndarray, Z: np.ndarray, mu: float) -> np.ndarray:
+        viol = np.sum(np.maximum(0.0, -G) / row_scale[None, :], axis=1)
+        out = ctx.cost(Z) + mu * viol
+        return np.where(np.isfinite(out), out, np.inf)
+
+    def max_viol(G: np.ndarray) -> np.ndarray:
+        out = np.max(np.maximum(0.0, -G) / row_scale[None, :], axis=1, initial=0.0)
+        return np.where(np.isfinite(G).all(axis=1), out, np.inf)
+
+    g, J = evaluator.tangent(ctx, zeta * D, options.grad_step)
+    if not np.isfinite(g).all():
+        return SQPResult(zeta * D, False, 0, "the rows are not finite at the start")
+    for _ in range(options.max_iter):
+        J = np.where(np.isfinite(J), J, 0.0)
+        norms, live, A, b = normalised_rows(g, J, zeta * D, D)
+        b = b + options.margin * tol
+        dead_bad = ~live & (g < 0)
+        if dead_bad.any():
+            return SQPResult(
+                zeta * D, False, iterations,
+                "a violated row is stationary there (zero local gradient)", tuple(visited),
+            )  # fmt: skip
+        Hq = np.diag(Hs)
+        if curved and lam is not None and np.any(lam > 0):
+            Hr = evaluator.hessians(ctx, zeta * D, options.hess_step)
+            Hq = Hq + _psd(-np.einsum("j,jab->ab", lam, Hr))
+        grad_f = Hs * zeta + fs
+        sol = solve_qp(Hq, grad_f - Hq @ zeta, A, b, lbs, ubs)
+        iterations += 1
+        restoring = False
+        if sol.status == "infeasible":
+            mm = min_max_violation(A, b, np.ones(A.shape[0], dtype=bool), lbs, ubs, zeta)
+            if mm is None:
+                return SQPResult(zeta * D, False, iterations, "QP failure", tuple(visited))
+            target, restoring = mm[0], True
+        elif sol.status != "optimal":
+            return SQPResult(zeta * D, False, iterations, sol.message, tuple(visited))
+        else:
+            target = sol.z
+            lam = np.zeros(g.shape[0])
+            lam[live] = np.abs(sol.lam[A.shape[1] :]) / norms[live]
+            mu = max(mu, 2.0 * float(np.max(lam * row_scale, initial=0.0)))
+        d = target - zeta
+        if np.max(np.abs(d), initial=0.0) <= 1e-9 and not restoring:
+            return SQPResult(zeta * D, True, iterations, "converged", tuple(visited))
+        Zt = (zeta[None, :] + alphas[:, None] * d[None, :]) * D
+        Gt = evaluator.rows(ctx, Zt)
+        if restoring:
+            v0 = max_viol(g[None, :])[0]
+            vt = max_viol(Gt)
+            ok = np.flatnonzero(vt < v0 * (1 - 1e-4 * alphas))
+        else:
+            phi0 = merit(g[None, :], (zeta * D)[None, :], mu)[0]
+            phit = merit(Gt, Zt, mu)
+            viol0 = np.sum(np.maximum(0.0, -g) / row_scale)
+            pred = float(grad_f @ d) - mu * viol0
+            ok = np.flatnonzero(phit <= phi0 + 1e-4 * alphas * min(pred, 0.0))
+            if ok.size == 0:
+                # second chance: a step that reduces the violation and does not raise the merit
+                vt, v0 = max_viol(Gt), max_viol(g[None, :])[0]
+                ok = np.flatnonzero((vt <= v0) & (phit <= phi0))
+        if ok.size == 0:
+            reason = "restoration stalled" if restoring else "line search failed"
+            return SQPResult(zeta * D, False, iterations, reason, tuple(visited))
+        a = alphas[ok[0]]
+        zeta = np.clip(zeta + a * d, lbs, ubs)
+        visited.append(zeta * D)
+        if np.max(np.abs(a * d), initial=0.0) <= 1e-12:
+            return SQPResult(zeta * D, False, iterations, "steps vanished", tuple(visited))
+        g, J = evaluator.tangent(ctx, zeta * D, options.grad_step)
+        if not np.isfinite(g).all():
+            return SQPResult(
+                zeta * D, False, iterations, "the rows left their domain", tuple(visited)
+            )
+    return SQPResult(zeta * D, False, iterations, "iteration limit", tuple(visited))

@@ -1,0 +1,106 @@
+"""The one place a step is declared feasible: a pure check of a candidate ``z``.
+
+A candidate is *feasible* when every hard row and every bound holds at it:
+
+* bounds: ``lower <= z <= upper`` up to ``tol`` of the scaled variable (a solver's rounding);
+  the candidate is then clipped into the box and everything below is evaluated there;
+* rows: ``g_j(z) >= -(tol * ||grad_zeta g_j(z)|| + r_j)``, with ``g_j`` predicted by the plant's
+  own ``step``, the gradient a local tangent at ``z`` in scaled variables, and ``r_j`` the
+  rounding level of ``g_j`` (see :class:`dtcbf.FilterOptions`). The tolerance is the distance
+  ``tol`` (a fraction of the input range) converted into the row's own units at ``z``:
+  multiplying a barrier by any positive constant multiplies ``g_j`` and its tolerance alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .evaluate import HostEvaluator
+from .options import FilterOptions
+from .problem import StepContext
+
+__all__ = ["Verdict", "verify"]
+
+_EPS = np.finfo(float).eps
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The check of one candidate.
+
+    Attributes:
+        z: the candidate clipped into the bounds (unchanged when it was inside).
+        feasible: every hard row and every bound holds (see the module docstring).
+        g: the rows at ``z``, predicted with the plant's ``step``.
+        tol: each row's tolerance in its own units.
+        grad_norm: each row's local gradient norm in scaled variables.
+        xs: the prediction ``(horizon + 1, 1, nx)`` under ``z``.
+        bound_excess: how far the unclipped candidate left the bounds, per variable, in its
+            own units (0 inside).
+        rows_ok: per row, ``g_j >= -tol_j``.
+    """
+
+    z: np.ndarray
+    feasible: bool
+    g: np.ndarray
+    tol: np.ndarray
+    grad_norm: np.ndarray
+    xs: np.ndarray
+    bound_excess: np.ndarray
+    rows_ok: np.ndarray
+
+    def violation(self, mask: np.ndarray | None = None) -> float:
+        """``max_j max(0, -g_j)`` over the rows in ``mask`` (all rows by default)."""
+        g = self.g if mask is None else self.g[mask]
+        return float(np.max(np.maximum(0.0, -g), initial=0.0))
+
+
+def row_tolerance(
+    g: np.ndarray, grad_norm: np.ndarray, g_stencil: np.ndarray, tol: float
+) -> np.ndarray:
+    """``tol * ||grad|| + 64 eps max |g|`` per row (``g_stencil``: ``(P, n_rows)`` nearby values)."""
+    mag = np.max(np.abs(np.vstack([g[None, :], g_stencil])), axis=0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = tol * grad_norm + 64 * _EPS * mag
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def verify(
+    ctx: StepContext,
+    evaluator: HostEvaluator,
+    z: np.ndarray,
+    hard: np.ndarray,
+    options: FilterOptions,
+) -> Verdict:
+    """Check candidate ``z`` against every row in ``hard`` and every bound (module docstring)."""
+    D = ctx.D
+    with np.errstate(invalid="ignore", over="ignore"):
+        excess = np.maximum(np.maximum(ctx.lower - z, z - ctx.upper), 0.0)
+        bounds_ok = bool(np.all(excess <= options.tol * D) and np.isfinite(z).all())
+    zc = np.clip(z, ctx.lower, ctx.upper)
+    g, xs = evaluator.rows_exact(ctx, zc)
+    h = options.grad_step * D
+    E = np.diag(h)
+    G = evaluator.rows(ctx, np.vstack([zc + E, zc - E]))
+    nz = zc.shape[0]
+    with np.errstate(invalid="ignore", over="ignore"):
+        central = (G[:nz] - G[nz:]) / (2.0 * h)[:, None]
+        one_sided = np.where(
+            np.isfinite(G[:nz]),
+            (G[:nz] - g[None, :]) / h[:, None],
+            (g[None, :] - G[nz:]) / h[:, None],
+        )
+        Jz = np.where(np.isfinite(central), central, one_sided) * D[:, None]  # (nz, rows), scaled
+    Jz = np.where(np.isfinite(Jz), Jz, 0.0)
+    grad_norm = np.linalg.norm(Jz, axis=0)
+    finite_stencil = np.where(np.isfinite(G), G, 0.0)
+    tol = row_tolerance(g, grad_norm, finite_stencil, options.tol)
+    with np.errstate(invalid="ignore"):
+        rows_ok = np.isfinite(g) & (g >= -tol)
+    feasible = bool(bounds_ok and np.all(rows_ok[hard]))
+    return Verdict(
+        z=zc, feasible=feasible, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
+        bound_excess=excess, rows_ok=rows_ok,
+    )  # fmt: skip
