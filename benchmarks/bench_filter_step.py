@@ -56,7 +56,7 @@ def main() -> None:
         qp.append(median_us(lambda: solve_qp(H, f, A, b, P.lower / D, P.upper / D)))
 
         def cons(z, x=x, k=k):
-            return flt._rows_at(x, k, flt.aux, z)[0]
+            return flt.rows_at(x, z, k)
 
         def run(un=un, P=P, cons=cons):
             minimize(

@@ -431,6 +431,17 @@ class SafetyFilter:
             scale=ctx.D, row_names=list(self.row_names), var_names=list(self.var_names),
         )  # fmt: skip
 
+    def rows_at(
+        self, x: Any, z: Any, k: int = 0, *, aux: tuple[Any, ...] | None = None
+    ) -> np.ndarray:
+        """The true rows ``g(z)`` at state ``x`` for the decision vector ``z = (u, extras)``
+        ``(nz,)``, predicted with the system's ``step`` (the values the check reads)."""
+        x = as_vector(x, "x", self.system.nx)
+        z = as_vector(z, "z", self.nz)
+        k = _step_index(k)
+        ctx = self._context(x, k, self.aux if aux is None else tuple(aux), z[: self.system.nu])
+        return self._evaluator.rows_exact(ctx, z)[0]
+
     # -- the step ---------------------------------------------------------------------------
     @known_kwargs
     def solve(
@@ -505,7 +516,7 @@ class SafetyFilter:
                 sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, b + shift, lbs, ubs)
                 iterations += 1
                 if sol.status == "optimal":
-                    v = verify(ctx, ev, sol.z * D, everything, opts)
+                    v = verify(ctx, ev, sol.z * D, everything, opts, affine_grad=J)
                     evaluated.append(v)
                     if v.feasible:
                         return _Outcome(
@@ -606,7 +617,7 @@ class SafetyFilter:
         else:
             text = diagnose(
                 g0, J, ctx.z0, affine, ctx.lower, ctx.upper, ctx.D, opts.tol, self.system.nu,
-                self.row_names, [nominal, *evaluated],
+                self.row_names, [nominal, *evaluated], self._soft,
             )  # fmt: skip
             if status is Status.NO_FEASIBLE_FOUND:
                 text += (
@@ -620,41 +631,66 @@ class SafetyFilter:
             text += ". At u_nom clipped: " + self._describe(nominal, ctx)
         else:
             soft = self._soft
-            live_soft = soft[live]
-            nom_norm = np.maximum(0.0, -nominal.g) / np.where(
-                live, np.linalg.norm(J * ctx.D, axis=1), 1.0
-            )
-            cap = nom_norm[live] + opts.tol
-            mm = min_max_violation(A, b, live_soft, ctx.lbs, ctx.ubs, ctx.z0 / ctx.D, cap=cap)
-            if mm is None:  # the rows that must stay hard conflict with each other
+            candidates = list(evaluated)
+            # the least linearised violation, re-linearised at its own point (a tangent) while
+            # rows are nonlinear: the QP's answer on the true rows, not on one linear model
+            gl, Jl, zl = g0, J, ctx.z0
+            conflict = False
+            for _ in range(1 if affine.all() else 4):
+                norms_l, live_l, A_l, b_l = normalised_rows(gl, Jl, zl, ctx.D)
+                v_lv, hard_conflict, its = self._least_violation_point(
+                    ctx, nominal, norms_l, live_l, A_l, b_l
+                )
+                iterations += its
+                conflict = conflict or hard_conflict
+                if v_lv is None:
+                    break
+                candidates.append(v_lv)
+                if np.all(v_lv.rows_ok[~soft]) and np.allclose(v_lv.z, zl, rtol=0, atol=0):
+                    break
+                zl = v_lv.z
+                gl, Jl = ev.tangent(ctx, zl, opts.grad_step)
+                if not (np.isfinite(gl).all() and np.isfinite(Jl).all()):
+                    break
+            if conflict:
                 notes.append(
                     "the rows that must stay hard ("
-                    + ", ".join(n for n, s in zip(self.row_names, soft) if not s)
+                    + ", ".join(n for n, s_ in zip(self.row_names, soft) if not s_)
                     + ") conflict with each other here"
                 )
-                mm = min_max_violation(
-                    A, b, np.ones_like(live_soft), ctx.lbs, ctx.ubs, ctx.z0 / ctx.D, cap=None
-                )
-            candidates = list(evaluated)
-            if mm is not None:
-                zeta, t = mm
-                rhs = np.where(
-                    live_soft, b - t - 1e-12 * (1 + np.abs(b)), b + opts.margin * opts.tol
-                )
-                sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
-                iterations += 2
-                z_lv = np.clip(
-                    (sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper
-                )
-                candidates.append(verify(ctx, ev, z_lv, everything, opts))
             chosen = least_violation(candidates, nominal, soft, row_scale)
             policy = "least-violation"
             text += ". Least violation achievable: " + self._describe(chosen, ctx)
         if notes:
-            text += ". " + "; ".join(notes)[0].upper() + "; ".join(notes)[1:]
+            text += ". " + "; ".join(notes)
         if status is Status.SOLVER_FAILURE and self.policy != "nominal-clipped":
             policy = "solver-output-clipped" if chosen is not nominal else policy
         return _Outcome(chosen, status, policy, iterations, g0, J, affine, text)
+
+    def _least_violation_point(self, ctx, nominal, norms, live, A, b):
+        """Minimise the largest (normalised, linearised) violation of the soft rows with the
+        hard rows and bounds kept and no soft row worse than at the clipped nominal; then the
+        cost at that violation. Returns its verdict, whether the hard rows conflicted, and
+        the QPs solved."""
+        opts = self.options
+        soft = self._soft
+        live_soft = soft[live]
+        nom_norm = np.maximum(0.0, -nominal.g) / np.where(live, norms, 1.0)
+        cap = nom_norm[live] + opts.tol
+        lz = ctx.z0 / ctx.D
+        mm = min_max_violation(A, b, live_soft, ctx.lbs, ctx.ubs, lz, cap=cap)
+        conflict = mm is None
+        if mm is None:  # the rows that must stay hard conflict with each other: soften all
+            mm = min_max_violation(A, b, np.ones_like(live_soft), ctx.lbs, ctx.ubs, lz)
+        if mm is None:
+            return None, conflict, 2
+        zeta, t = mm
+        hard_rhs = b + opts.margin * opts.tol
+        rhs = np.where(live_soft | conflict, b - t - 1e-12 * (1 + np.abs(b)), hard_rhs)
+        sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
+        z = np.clip((sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper)
+        everything = np.ones(self.n_rows, dtype=bool)
+        return verify(ctx, self._evaluator, z, everything, opts), conflict, 2
 
     def _describe(self, v: Verdict, ctx: StepContext) -> str:
         return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)
@@ -687,7 +723,7 @@ class SafetyFilter:
             aux_next.append(nxt)
         if projected:
             note = "; ".join(projected)
-            diagnosis = (diagnosis + ". " + note[0].upper() + note[1:]) if diagnosis else note
+            diagnosis = (diagnosis + ". " + note) if diagnosis else note
         return FilterResult(
             u=z[:nu].copy(),
             feasible=bool(v.feasible),

@@ -68,16 +68,21 @@ def diagnose(
     nu: int,
     row_names: Sequence[str],
     evaluated: Sequence[Verdict],
+    soft: np.ndarray,
 ) -> str:
     """Which rows conflict with the bounds, each on its own and how far.
 
     ``g0``, ``J``: the rows and their Jacobian at ``z0`` (exact for the ``affine`` rows);
-    ``evaluated``: the candidates checked, for the best value found of nonlinear rows.
+    ``evaluated``: the candidates checked, for the best value found of nonlinear rows;
+    ``soft``: the rows that may be violated (a nonlinear hard row, such as a relaxed CLF, is
+    satisfiable by its own variables and not reported).
     """
     c = g0 - J @ z0
     parts = []
     for j, name in enumerate(row_names):
         if not affine[j]:
+            if not soft[j]:
+                continue
             vals = [v.g[j] for v in evaluated if np.isfinite(v.g[j])]
             if vals and max(vals) < 0 and all(not v.rows_ok[j] for v in evaluated):
                 k = int(np.argmax(vals))

@@ -50,7 +50,7 @@ class FilterOptions:
     max_iter: int = 50
     max_starts: int = 12
     search_time: float = 0.25
-    probes: int = 3
+    probes: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:

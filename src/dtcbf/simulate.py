@@ -38,7 +38,8 @@ class Trajectory:
         solve_time: per-step filter time [s] ``(N,)`` (zeros without a filter).
         diagnosis: per-step diagnosis text of infeasible or failed steps (``""`` otherwise).
         barriers: ``h(x_k)`` for each recorded barrier, ``(N + 1,)`` each.
-        values: per-step named values from the filter's report (ψ's, V, adaptive gains) ``(N,)``.
+        values: per-step named values from the filter's report (ψ's, V, adaptive gains) and
+            ``input_violation``, the bound excess of the solver's own output ``(N,)``.
         constraints: per-step value of every constraint row at the applied input ``(N,)``.
         extras: per-step extra decision variables (CLF slacks, virtual inputs...) ``(N,)``.
         partial: ``True`` when the run stopped before ``N`` steps (interrupted or failed);
@@ -246,6 +247,7 @@ def simulate(
                 times[k] = res.solve_time
                 notes[k] = res.diagnosis or ""
                 record(values, k, res.report)
+                record(values, k, {"input_violation": res.input_violation})
                 record(rows, k, res.constraints)
                 record(extras, k, res.extras)
             U[k] = u

@@ -2,8 +2,11 @@
 
 A candidate is *feasible* when every hard row and every bound holds at it:
 
-* bounds: ``lower <= z <= upper`` up to ``tol`` of the scaled variable (a solver's rounding);
-  the candidate is then clipped into the box and everything below is evaluated there;
+* bounds: the candidate's excess over ``lower <= z <= upper`` is measured as it came from the
+  solver (``bound_excess``, reported as ``FilterResult.input_violation``) and must be at most
+  ``tol`` of the scaled variable (a solver's rounding). The candidate is then clipped into the
+  box, and everything below is evaluated at the clipped point, which is what is returned: the
+  returned input always satisfies its bounds exactly, and the rows are checked at it;
 * rows: ``g_j(z) >= -(tol * ||grad_zeta g_j(z)|| + r_j)``, with ``g_j`` predicted by the plant's
   own ``step``, the gradient a local tangent at ``z`` in scaled variables, and ``r_j`` the
   rounding level of ``g_j`` (see :class:`dtcbf.FilterOptions`). The tolerance is the distance
@@ -31,14 +34,14 @@ class Verdict:
     """The check of one candidate.
 
     Attributes:
-        z: the candidate clipped into the bounds (unchanged when it was inside).
+        z: the point checked and returned: the candidate clipped into the bounds.
         feasible: every hard row and every bound holds (see the module docstring).
         g: the rows at ``z``, predicted with the plant's ``step``.
         tol: each row's tolerance in its own units.
         grad_norm: each row's local gradient norm in scaled variables.
         xs: the prediction ``(horizon + 1, 1, nx)`` under ``z``.
-        bound_excess: how far the unclipped candidate left the bounds, per variable, in its
-            own units (0 inside).
+        bound_excess: how far the candidate, as the solver returned it, left the bounds, per
+            variable, in its own units (0 inside).
         rows_ok: per row, ``g_j >= -tol_j``.
     """
 
@@ -73,14 +76,29 @@ def verify(
     z: np.ndarray,
     hard: np.ndarray,
     options: FilterOptions,
+    *,
+    affine_grad: np.ndarray | None = None,
 ) -> Verdict:
-    """Check candidate ``z`` against every row in ``hard`` and every bound (module docstring)."""
+    """Check candidate ``z`` against every row in ``hard`` and every bound (module docstring).
+
+    ``affine_grad``: the rows' Jacobian ``(n_rows, nz)`` when every row was proven affine
+    (then it is the local gradient everywhere and no tangent stencil is needed).
+    """
     D = ctx.D
     with np.errstate(invalid="ignore", over="ignore"):
         excess = np.maximum(np.maximum(ctx.lower - z, z - ctx.upper), 0.0)
         bounds_ok = bool(np.all(excess <= options.tol * D) and np.isfinite(z).all())
-    zc = np.clip(z, ctx.lower, ctx.upper)
+    zc = np.clip(np.nan_to_num(z), ctx.lower, ctx.upper)
     g, xs = evaluator.rows_exact(ctx, zc)
+    if affine_grad is not None:
+        grad_norm = np.linalg.norm(affine_grad * D[None, :], axis=1)
+        tol = row_tolerance(g, grad_norm, np.zeros((0, g.shape[0])), options.tol)
+        with np.errstate(invalid="ignore"):
+            rows_ok = np.isfinite(g) & (g >= -tol)
+        return Verdict(
+            z=zc, feasible=bool(bounds_ok and np.all(rows_ok[hard])), g=g, tol=tol,
+            grad_norm=grad_norm, xs=xs, bound_excess=excess, rows_ok=rows_ok,
+        )  # fmt: skip
     h = options.grad_step * D
     E = np.diag(h)
     G = evaluator.rows(ctx, np.vstack([zc + E, zc - E]))

@@ -117,16 +117,23 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
         mins = {k: float(v.min()) for k, v in h.barriers.items()}
         lo, hi = np.asarray(a.u_min), np.asarray(a.u_max)
         u_viol = float(max(np.max(lo - h.u), np.max(h.u - hi), 0.0))
+        # the applied torques are clipped into the bounds after the check; what the QP itself
+        # returned is recorded per step, and may exceed a bound only by the tolerance
+        raw = h.values.get("input_violation", np.zeros(0))
+        u_raw = float(np.max(raw, initial=0.0))
+        u_allowed = float(np.min(1e-9 * 0.5 * (hi - lo)))
         joints_ok = all(v >= -1e-9 for v in mins.values())
         direction_ok, direction = _direction_evidence(h)
         claims = [
             Claim(
                 1,
                 "V-D: all four joint constraints and all torque bounds hold at every step.",
-                bool(joints_ok and u_viol <= 0.0),
+                bool(joints_ok and u_viol <= 0.0 and u_raw <= u_allowed),
                 f"min barrier over {h.steps} steps: "
                 + ", ".join(f"{k} = {v:.3g}" for k, v in mins.items())
-                + f"; max torque-bound violation {u_viol:.3g} N m; unfiltered PD: "
+                + f"; max torque-bound violation {u_viol:.3g} N m (the solver's own output: "
+                + f"{u_raw:.3g} N m, tolerance {u_allowed:.3g}); "
+                + "unfiltered PD: "
                 + ", ".join(f"{k} = {v.min():.3g}" for k, v in free.barriers.items()),
             ),
             Claim(

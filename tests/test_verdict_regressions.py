@@ -1,0 +1,558 @@
+"""Regression tests of issue 8: the filter's verdict must be true.
+
+Every reproducer of the issue is checked against the *true* constraint rows, written out here by
+hand (dynamics, barrier and psi chain), never through the library's own evaluation:
+
+* a step reported feasible must satisfy its true rows at the returned ``u`` (within a tiny
+  tolerance taken from the row's own local slope, as the README's check promises), and
+* where a safe input exists, the step must be reported feasible and safe.
+
+Item numbers follow the issue. Tests named ``..._optimum`` check the returned input against a
+known, independently computed optimum; the others check the verdict only.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+import dtcbf
+from dtcbf.solvers import QPSolution
+
+#: relative tolerance of the final check in scaled-input units (the filter's default ``tol``
+#: is 1e-9 of the input range; we allow ten times that).
+CHECK = 1e-8
+
+
+def _row_tol(slope: float, half_range: float, magnitude: float) -> float:
+    """Allowed violation of a row: CHECK * |local slope| * half the input range, plus rounding
+    relative to the magnitude of the terms the row is made of."""
+    return CHECK * abs(slope) * half_range + 1e-12 * abs(magnitude)
+
+
+# ---------------------------------------------------------------------------------------------
+# hand-written rows: sanity checks against known values (from the issue's text)
+# ---------------------------------------------------------------------------------------------
+
+
+def _cubic_row(x: float, u: float) -> float:
+    """Item 1: x+ = x + 0.1 u, h = 1 - x^3, gamma 0.5: psi1 = h(x+) - h(x) + 0.5 h(x)."""
+    h = lambda s: 1.0 - s**3
+    return h(x + 0.1 * u) - h(x) + 0.5 * h(x)
+
+
+def _exp_row(x: float, u: float) -> float:
+    """Item 1b: x+ = x + exp(u), h = 1 - x, gamma 0.5."""
+    h = lambda s: 1.0 - s
+    return h(x + np.exp(u)) - h(x) + 0.5 * h(x)
+
+
+def _circle_row(x, u, c, r, gamma) -> float:
+    """Item 3: x+ = x + u, h = |x - c|^2 - r^2."""
+    x, u, c = (np.asarray(v, dtype=float) for v in (x, u, c))
+
+    def h(s):
+        return (s[0] - c[0]) ** 2 + (s[1] - c[1]) ** 2 - r**2
+
+    return float(h(x + u) - h(x) + gamma * h(x))
+
+
+def _bilinear_row(x: float, u) -> float:
+    """Item 3c: x+ = x + u1 u2, h = x - 0.5, gamma 1."""
+    h = lambda s: s - 0.5
+    return h(x + u[0] * u[1]) - h(x) + 1.0 * h(x)
+
+
+def test_hand_written_rows_match_known_values():
+    # item 1: psi1(0.5, u) = 0.5625 - (0.5 + 0.1 u)^3; at u = 10: 0.5625 - 3.375 = -2.8125
+    assert _cubic_row(0.5, 0.0) == pytest.approx(0.4375, rel=1e-14)
+    assert _cubic_row(0.5, 10.0) == pytest.approx(-2.8125, rel=1e-14)
+    # item 1b: psi1 = 0.25 - exp(u): -0.75 at u = 0 (the issue's value)
+    assert _exp_row(0.5, 0.0) == pytest.approx(-0.75, rel=1e-14)
+    # item 3: u = 0 satisfies the row (0.375); u = (1, 0) lands on the centre (-0.625)
+    assert _circle_row([-1, 0], [0, 0], [0, 0], 0.5, 0.5) == pytest.approx(0.375, rel=1e-14)
+    assert _circle_row([-1, 0], [1, 0], [0, 0], 0.5, 0.5) == pytest.approx(-0.625, rel=1e-14)
+    # item 3b: u = (1, 1) gives +4.55 (the issue's value, 4.54876 to more digits)
+    c = [-0.08, 0.15]
+    assert _circle_row([0.15, 1.12], [1, 1], c, 0.5, 0.2) == pytest.approx(4.54876, rel=1e-12)
+    # item 3c: psi1 = u1 u2 - 0.5 at x = 0
+    assert _bilinear_row(0.0, [1.0, 1.0]) == pytest.approx(0.5, rel=1e-14)
+    assert _bilinear_row(0.0, [0.1, 0.1]) == pytest.approx(-0.49, rel=1e-14)
+
+
+# ---------------------------------------------------------------------------------------------
+# item 1: the tolerance must come from local derivatives, not the wide stencil
+# ---------------------------------------------------------------------------------------------
+
+
+def _item1_filter():
+    s = dtcbf.LinearSystem([[1.0]], [[0.1]])
+    h = dtcbf.Barrier(lambda x: 1.0 - x[0] ** 3, name="h")
+    f = dtcbf.SafetyFilter(s, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_min=[-1e5], u_max=[1e5])
+    return s, f
+
+
+def test_item1_cubic_barrier_feasible_only_when_safe():
+    _, f = _item1_filter()
+    r = f.solve([0.5], [10.0])
+    u = float(r.u[0])
+    slope = -0.3 * (0.5 + 0.1 * u) ** 2
+    tol = _row_tol(slope, 1e5, 1.0)
+    assert r.feasible, (r.status, r.diagnosis)
+    assert _cubic_row(0.5, u) >= -tol, (u, _cubic_row(0.5, u), tol)
+    assert 1.0 - (0.5 + 0.1 * u) ** 3 >= 0.0  # x_next is safe
+    assert -1e5 <= u <= 1e5
+
+
+def test_item1_cubic_barrier_optimum():
+    """The true optimum is the root of the row (the nominal 10 is unsafe): u* = 3.2548..."""
+    _, f = _item1_filter()
+    r = f.solve([0.5], [10.0])
+    u_star = brentq(lambda u: _cubic_row(0.5, u), 0.0, 10.0, xtol=1e-15, rtol=1e-15)
+    assert u_star == pytest.approx(10.0 * (0.5625 ** (1 / 3) - 0.5), rel=1e-12)
+    assert u_star == pytest.approx(3.2548, abs=1e-4)
+    # 1e-6 relative of u*, or 1e-8 of the input range (the filter's tolerance is 1e-9 of it)
+    assert float(r.u[0]) == pytest.approx(u_star, rel=1e-6, abs=1e-8 * 2e5)
+
+
+def test_item1_cubic_barrier_simulation_stays_safe():
+    s, f = _item1_filter()
+    tr = dtcbf.simulate(s, f, [0.5], steps=5, nominal=lambda k, x: np.array([10.0]))
+    assert tr.steps == 5
+    # h(x_k) recomputed by hand from the states, and the states by hand from the inputs
+    x = 0.5
+    for k in range(5):
+        assert tr.x[k, 0] == pytest.approx(x, rel=1e-12)
+        x = x + 0.1 * float(tr.u[k, 0])
+    hk = 1.0 - tr.x[:, 0] ** 3
+    assert np.all(hk >= -1e-9 * 0.875), hk
+    assert tr.feasible.all()  # a safe input (u = 0 keeps h >= 0.5 h) exists at every step
+
+
+def test_item1b_exponential_input_map():
+    s = dtcbf.DiscreteSystem(lambda x, u, k: x + np.exp(u), nx=1, nu=1)
+    h = dtcbf.Barrier(lambda x: 1.0 - x[0], name="h")
+    f = dtcbf.SafetyFilter(s, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_min=[-30.0], u_max=[30.0])
+    r = f.solve([0.5], [0.0])
+    u = float(r.u[0])
+    tol = _row_tol(np.exp(u), 30.0, 1.0)
+    assert r.feasible
+    assert _exp_row(0.5, u) >= -tol, (u, _exp_row(0.5, u), tol)
+    assert 0.5 + np.exp(u) <= 1.0 + 1e-12
+
+
+def test_item1b_exponential_input_map_optimum():
+    s = dtcbf.DiscreteSystem(lambda x, u, k: x + np.exp(u), nx=1, nu=1)
+    h = dtcbf.Barrier(lambda x: 1.0 - x[0], name="h")
+    f = dtcbf.SafetyFilter(s, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_min=[-30.0], u_max=[30.0])
+    r = f.solve([0.5], [0.0])
+    u_star = np.log(0.25)  # psi1 = 0.25 - exp(u)
+    assert float(r.u[0]) == pytest.approx(u_star, rel=1e-6, abs=1e-8 * 60.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# item 2: the verdict must not depend on the barrier's units
+# ---------------------------------------------------------------------------------------------
+
+SCALES = (1.0, 1e-12, 1e-14, 1e14)
+
+
+def test_item2_barrier_units_do_not_change_u_or_verdict():
+    s = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    us, verdicts = [], []
+    for sc in SCALES:
+        h = dtcbf.Barrier(lambda x, sc=sc: sc * (1.0 - x[0]))
+        f = dtcbf.SafetyFilter(s, [dtcbf.HighOrderCBF(h, gammas=(0.5,))])
+        r = f.solve([0.9], [1.0])
+        u = float(r.u[0])
+        # true row: sc (1 - 0.9 - u) - sc 0.1 + 0.5 sc 0.1 = sc (0.05 - u)
+        row = sc * (1.0 - (0.9 + u)) - sc * 0.1 + 0.5 * sc * 0.1
+        assert r.feasible, (sc, r.status, r.diagnosis)
+        assert row >= -sc * 1e-8, (sc, u, row)
+        assert 0.9 + u <= 1.0 * (1 + 1e-12), (sc, u)  # x_next <= 1
+        us.append(u)
+        verdicts.append((r.feasible, r.status))
+    assert len(set(verdicts)) == 1, verdicts
+    np.testing.assert_allclose(us, us[0], rtol=1e-9, atol=0)
+    assert us[0] == pytest.approx(0.05, rel=1e-6)
+
+
+def _nano_filter(h, u_bound):
+    s = dtcbf.DiscreteSystem(lambda x, u, k: x + u, nx=1, nu=1)
+    f = dtcbf.SafetyFilter(
+        s, [dtcbf.HighOrderCBF(dtcbf.Barrier(h, name="h"), gammas=(0.5,))],
+        u_min=[-u_bound], u_max=[u_bound],
+    )  # fmt: skip
+    return s, f
+
+
+@pytest.mark.parametrize("u_bound", [1e-6, 1e-7, 1e-8])
+def test_item2_nano_positioning_stage_si_units_vs_normalised(u_bound):
+    """``h = 1e-14 - x^2`` (SI units, metres) vs the same set written ``1 - (x / 1e-7)^2``;
+    the nominal input pushes outward at 1 um per step, the actuator moves at most
+    ``u_bound`` per step. (On the main of issue 8 the SI writing fails for u_bound = 1e-7 and
+    1e-8: x reaches 5e-7 and 2e-6 with every step reported feasible.)"""
+    lim = 1e-7
+    trs = []
+    for h in (lambda x: 1e-14 - x[0] ** 2, lambda x: 1.0 - (x[0] / 1e-7) ** 2):
+        s, f = _nano_filter(h, u_bound)
+        tr = dtcbf.simulate(s, f, [0.0], steps=200, nominal=lambda k, x: np.array([1e-6]))
+        assert tr.steps == 200
+        xs = tr.x[:, 0]
+        # the states by hand: x_{k+1} = x_k + u_k
+        np.testing.assert_allclose(xs[1:], xs[:-1] + tr.u[:, 0], rtol=0, atol=1e-22)
+        assert np.all(np.abs(tr.u[:, 0]) <= u_bound * (1 + 1e-12))
+        nxt = np.abs(xs[1:])
+        bad = np.flatnonzero(tr.feasible & (nxt > lim * (1 + 1e-9)))
+        assert bad.size == 0, (
+            f"{bad.size} steps reported feasible with |x_next| > 1e-7 (max {nxt.max():.3g})"
+        )
+        # u = 0 is safe at every safe state (psi1 = h(x) / 2 >= 0): every step must be feasible
+        assert tr.feasible.all(), np.flatnonzero(~tr.feasible)[:10]
+        trs.append(tr)
+    a, b = trs
+    np.testing.assert_array_equal(a.feasible, b.feasible)
+    np.testing.assert_allclose(a.x[:, 0], b.x[:, 0], rtol=0, atol=1e-6 * lim)
+
+
+# ---------------------------------------------------------------------------------------------
+# item 3: no false "infeasible" from a linear model of a nonlinear row
+# ---------------------------------------------------------------------------------------------
+
+
+def _single_integrator_filter(c, r, gamma, box=1.0):
+    s = dtcbf.DiscreteSystem(lambda x, u, k: x + u, nx=2, nu=2)
+    c = np.asarray(c, dtype=float)
+    h = dtcbf.Barrier(lambda x: float((x[0] - c[0]) ** 2 + (x[1] - c[1]) ** 2 - r**2), name="obst")
+    return dtcbf.SafetyFilter(
+        s, [dtcbf.HighOrderCBF(h, gammas=(gamma,))], u_min=[-box, -box], u_max=[box, box]
+    )
+
+
+def _assert_safe_circle(res, x, c, r, gamma, box=1.0):
+    assert res.feasible, (res.status, res.u, res.diagnosis)
+    u = np.asarray(res.u, dtype=float)
+    assert np.all(np.abs(u) <= box * (1 + 1e-12)), u
+    xn = np.asarray(x) + u
+    slope = 2.0 * np.linalg.norm(xn - np.asarray(c))
+    row = _circle_row(x, u, c, r, gamma)
+    assert row >= -_row_tol(slope, box, 1.0 + r**2), (u, row)
+    assert (xn[0] - c[0]) ** 2 + (xn[1] - c[1]) ** 2 >= r**2  # not on the obstacle
+
+
+def test_item3_symmetric_obstacle_point():
+    f = _single_integrator_filter([0.0, 0.0], 0.5, 0.5)
+    res = f.solve([-1.0, 0.0], [1.0, 0.0])
+    _assert_safe_circle(res, [-1.0, 0.0], [0.0, 0.0], 0.5, 0.5)
+
+
+def test_item3_symmetric_obstacle_point_optimum():
+    """x + u_nom is the obstacle's centre; every point of the circle |x+| = sqrt(0.625) in the
+    box is an optimum, all at cost |u - u_nom|^2 = 0.625."""
+    f = _single_integrator_filter([0.0, 0.0], 0.5, 0.5)
+    res = f.solve([-1.0, 0.0], [1.0, 0.0])
+    assert res.feasible
+    cost = float(np.sum((res.u - np.array([1.0, 0.0])) ** 2))
+    assert cost == pytest.approx(0.625, rel=1e-6)
+
+
+def test_item3_off_centre_circle():
+    c = [-0.08, 0.15]
+    f = _single_integrator_filter(c, 0.5, 0.2)
+    x = [0.15, 1.12]
+    res = f.solve(x, [-0.35, -1.43])
+    assert _circle_row(x, [1.0, 1.0], c, 0.5, 0.2) > 4.5  # a safe input exists
+    _assert_safe_circle(res, x, c, 0.5, 0.2)
+
+
+def test_item3_bilinear_inputs():
+    s = dtcbf.DiscreteSystem(lambda x, u, k: x + u[0] * u[1], nx=1, nu=2)
+    h = dtcbf.Barrier(lambda x: x[0] - 0.5, name="h")
+    f = dtcbf.SafetyFilter(
+        s, [dtcbf.HighOrderCBF(h, gammas=(1.0,))], u_min=[-1.0, -1.0], u_max=[1.0, 1.0]
+    )
+    res = f.solve([0.0], [0.1, 0.1])
+    assert res.feasible, (res.status, res.u, res.diagnosis)
+    u = np.asarray(res.u)
+    assert np.all(np.abs(u) <= 1.0 * (1 + 1e-12))
+    slope = float(np.hypot(u[0], u[1]))
+    assert _bilinear_row(0.0, u) >= -_row_tol(slope, 1.0, 1.0), u
+    # one verdict: a returned input with no violated row is feasible
+    assert not (res.violation == 0.0 and not res.feasible)
+
+
+def test_item3_bilinear_inputs_optimum():
+    """min |u - (0.1, 0.1)|^2 s.t. u1 u2 >= 0.5 in the box: u = (sqrt 0.5, sqrt 0.5)."""
+    s = dtcbf.DiscreteSystem(lambda x, u, k: x + u[0] * u[1], nx=1, nu=2)
+    h = dtcbf.Barrier(lambda x: x[0] - 0.5, name="h")
+    f = dtcbf.SafetyFilter(
+        s, [dtcbf.HighOrderCBF(h, gammas=(1.0,))], u_min=[-1.0, -1.0], u_max=[1.0, 1.0]
+    )
+    res = f.solve([0.0], [0.1, 0.1])
+    np.testing.assert_allclose(res.u, [np.sqrt(0.5)] * 2, rtol=0, atol=1e-6)
+
+
+def test_item3_least_violation_does_not_drive_into_the_obstacle():
+    """A truly infeasible step (x is inside a large obstacle and the box is small), nominal
+    aimed at the centre from a symmetric point: the least-violation input must not be worse than
+    the clipped nominal (which lands on the centre), nor than the best corner of the box."""
+    x, c, r, g, box = np.array([-0.3, 0.0]), [0.0, 0.0], 1.0, 0.5, 0.3
+    f = _single_integrator_filter(c, r, g, box=box)
+    res = f.solve(x, [0.3, 0.0])
+    # the true row over a fine grid of the box: max is -0.095 (< 0, infeasible)
+    t = np.linspace(-box, box, 601)
+    U1, U2 = np.meshgrid(t, t)
+    rows = (x[0] + U1) ** 2 + (x[1] + U2) ** 2 - r**2 - (1 - g) * (x @ x - r**2)
+    assert rows.max() == pytest.approx(-0.095, abs=1e-12)
+    assert not res.feasible
+    viol = max(0.0, -_circle_row(x, res.u, c, r, g))
+    nominal = max(0.0, -_circle_row(x, [0.3, 0.0], c, r, g))
+    corners = min(
+        max(0.0, -_circle_row(x, [a, b], c, r, g)) for a in (-box, box) for b in (-box, box)
+    )
+    assert nominal == pytest.approx(0.545)
+    assert corners == pytest.approx(0.095)
+    assert viol <= nominal + 1e-9
+    assert viol <= corners + 1e-9, (res.u, viol)
+
+
+# ---------------------------------------------------------------------------------------------
+# item 4: adaptive gains stay in [gamma_min, gamma_max]
+# ---------------------------------------------------------------------------------------------
+
+
+def _item4_run():
+    A = np.eye(3) + np.diag([0.1, 0.1], 1)
+    B = np.array([[0.0], [0.0], [0.1]])
+    s = dtcbf.LinearSystem(A, B)
+    cbf = dtcbf.AdaptiveCBF(
+        dtcbf.upper_limit(0, 1.0, name="h"), 3, gamma0=0.5, gamma_max=0.6, betas=(0.9, 0.1)
+    )
+    f = dtcbf.SafetyFilter(s, [cbf], u_min=[-2.0], u_max=[2.0])
+    tr = dtcbf.simulate(
+        s, f, np.zeros(3), steps=60, nominal=lambda k, x: np.array([5.0 * (2.0 - x[0]) - 2 * x[1]])
+    )
+    return A, B, f, tr
+
+
+def _adaptive_rows(A, B, x, u, c1, c2, v1, v2, g3, gmin, gmax, b_lo, b_hi):
+    """Rows of an AdaptiveCBF with m = 3 and h = 1 - x[0], written out from (22)-(25), (31c).
+
+    ``c1 = (gamma_{1,1}, gamma_{1,2})``, ``c2 = (gamma_{2,1},)`` are the chains at ``k``.
+    """
+    xs = [np.asarray(x, dtype=float)]
+    for _ in range(3):
+        xs.append(A @ xs[-1] + B @ np.atleast_1d(u))
+    h = [1.0 - xi[0] for xi in xs]
+    g1 = [c1[0], c1[0] + c1[1], c1[0] + 2 * c1[1] + v1]  # gamma_1 at k, k+1, k+2
+    g2 = [c2[0], c2[0] + v2]  # gamma_2 at k, k+1
+    p1 = [h[t + 1] - h[t] + g1[t] * h[t] for t in range(3)]
+    p2 = [p1[t + 1] - p1[t] + g2[t] * p1[t] for t in range(2)]
+    p3 = p2[1] - p2[0] + g3 * p2[0]
+
+    def second_order(H, beta):  # relative degree 2 on the chain of gamma_1
+        q = [H[t + 1] - H[t] + beta * H[t] for t in range(2)]
+        return q[1] - q[0] + beta * q[0]
+
+    def first_order(H, beta):
+        return H[1] - H[0] + beta * H[0]
+
+    rows = {
+        "psi3[h]": p3,
+        "gamma1_min[h]": second_order([g - gmin for g in g1], b_lo),
+        "gamma1_max[h]": second_order([gmax - g for g in g1], b_hi),
+        "gamma2_min[h]": first_order([g - gmin for g in g2], b_lo),
+        "gamma2_max[h]": first_order([gmax - g for g in g2], b_hi),
+    }
+    return rows
+
+
+def test_item4_adaptive_gains_stay_in_range():
+    _, _, f, tr = _item4_run()
+    assert tr.steps == 60
+    gmin, gmax = 1e-3, 0.6
+    for name in ("gamma1[h]", "gamma2[h]"):
+        g = tr.values[name]
+        out = np.flatnonzero((g < gmin - 1e-9) | (g > gmax + 1e-9))
+        assert out.size == 0, f"{name} outside [{gmin}, {gmax}] at k = {out}: {g[out]}"
+    # and after the last step
+    assert gmin - 1e-9 <= f.aux[0][0][0] <= gmax + 1e-9
+    assert gmin - 1e-9 <= f.aux[0][1][0] <= gmax + 1e-9
+
+
+def test_item4_adaptive_feasible_steps_satisfy_every_row():
+    """The closed loop of :func:`_item4_run` stepped here by hand (``x+ = A x + B u``), so that
+    each step's chain states are the ones the filter used (``result.aux``: the filter may
+    project the gains into range, so they cannot be rebuilt from the virtual inputs alone)."""
+    A, B, f, tr = _item4_run()
+    gmin, gmax, b_lo, b_hi = 1e-3, 0.6, 0.9, 0.1
+    f.reset()
+    x = np.zeros(3)
+    bad, n_feasible = [], 0
+    for k in range(60):
+        res = f.solve(x, [5.0 * (2.0 - x[0]) - 2 * x[1]], k)
+        c1, c2 = (np.asarray(a, dtype=float) for a in res.aux[0])
+        v1, v2, g3 = (float(res.extras[n]) for n in ("v1[h]", "v2[h]", "gamma3[h]"))
+        u = np.asarray(res.u, dtype=float)
+        # the same run as simulate's
+        np.testing.assert_allclose(x, tr.x[k], rtol=1e-9, atol=1e-12)
+        assert res.feasible == tr.feasible[k]
+        assert gmin - 1e-9 <= c1[0] <= gmax + 1e-9, (k, c1)
+        assert gmin - 1e-9 <= c2[0] <= gmax + 1e-9, (k, c2)
+        rows = _adaptive_rows(A, B, x, u, c1, c2, v1, v2, g3, gmin, gmax, b_lo, b_hi)
+        if res.feasible:
+            n_feasible += 1
+            assert np.all(np.abs(u) <= 2.0 * (1 + 1e-12))
+            assert 1e-6 - 1e-12 <= g3 <= 1 - 1e-6 + 1e-12
+            for name, val in rows.items():
+                if val < -1e-8:
+                    bad.append((k, name, val))
+        x = A @ x + B @ u
+    assert not bad, f"steps reported feasible with violated rows: {bad[:6]}"
+    assert n_feasible > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# item 5
+# ---------------------------------------------------------------------------------------------
+
+
+def _infeasible_adaptive_filter(policy="raise"):
+    """Double integrator, h = 1 - p, at p = 0.999 moving out at 5 with |u| <= 1: psi2 <= 0.01 -
+    0.499 gamma_1(k+1) < 0 whatever (u, v1, gamma_2), since (31c) keeps gamma_1(k+1) >= 0.25."""
+    s = dtcbf.LinearSystem([[1.0, 0.1], [0.0, 1.0]], [[0.0], [0.1]])
+    cbf = dtcbf.AdaptiveCBF(dtcbf.upper_limit(0, 1.0, name="h"), 2, gamma0=0.5)
+    return dtcbf.SafetyFilter(s, [cbf], u_min=[-1.0], u_max=[1.0], infeasible=policy)
+
+
+def test_item5a_raise_leaves_aux_unchanged():
+    f = _infeasible_adaptive_filter("raise")
+    before = tuple(np.array(a, copy=True) for a in f.aux)
+    with pytest.raises(dtcbf.InfeasibleError):
+        f.solve([0.999, 5.0], [0.0])
+    assert len(f.aux) == len(before)
+    for a, b in zip(f.aux, before):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_item5c_barrier_fn_batch_must_agree_with_fn():
+    """A ``fn_batch`` that disagrees with ``fn`` is refused, as a disagreeing step_batch is."""
+    s = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    h = dtcbf.Barrier(lambda x: 1.0 - x[0], name="h", fn_batch=lambda X: 2.0 - X[:, 0])
+    f = dtcbf.SafetyFilter(s, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], check_relative_degree=False)
+    with pytest.raises(dtcbf.ValidationError):
+        f.solve([0.9], [1.0])
+
+
+@pytest.mark.parametrize("x0", [0.9, 0.0])  # constraint active (u = 0.5) / inactive (u = 1)
+def test_item5d_huge_nominal_is_the_same_problem_as_its_clipped_value(x0):
+    s = dtcbf.LinearSystem([[1.0]], [[0.1]])
+    out = []
+    for un in (2.0, 1e308):
+        h = dtcbf.Barrier(lambda x: 1.0 - x[0], name="h")
+        f = dtcbf.SafetyFilter(s, [dtcbf.HighOrderCBF(h, gammas=(0.5,))], u_min=[-1.0], u_max=[1.0])
+        out.append(f.solve([x0], [un]))
+    a, b = out
+    assert a.feasible and b.feasible, (a.status, b.status, b.diagnosis)
+    assert a.status == b.status
+    expected = 0.5 if x0 == 0.9 else 1.0  # psi1 = 0.05 - 0.1 u  /  0.5 - 0.1 u
+    assert float(a.u[0]) == pytest.approx(expected, rel=1e-7)
+    assert float(b.u[0]) == pytest.approx(float(a.u[0]), rel=1e-9)
+
+
+def test_item5e_adaptive_alphas_accept_numbers_like_high_order_cbf():
+    h = dtcbf.upper_limit(0, 1.0, name="h")
+    dtcbf.HighOrderCBF(h, alphas=(1.0, 1.0))  # accepted (linear gains)
+    cbf = dtcbf.AdaptiveCBF(h, 2, alphas=(1.0, 1.0))  # must be accepted too
+    ref = dtcbf.AdaptiveCBF(h, 2)  # identity alphas
+    s = dtcbf.LinearSystem([[1.0, 0.1], [0.0, 1.0]], [[0.0], [0.1]])
+    a = dtcbf.SafetyFilter(s, [cbf], u_min=[-2.0], u_max=[2.0]).solve([0.5, 1.0], [2.0])
+    b = dtcbf.SafetyFilter(s, [ref], u_min=[-2.0], u_max=[2.0]).solve([0.5, 1.0], [2.0])
+    assert a.feasible == b.feasible
+    np.testing.assert_allclose(a.z, b.z, rtol=1e-9, atol=1e-12)
+
+
+def test_item5f_violation_is_the_max_over_soft_rows():
+    """Two CBF rows (all soft), one violated whatever u: ``violation = max_j max(0, -g_j)``."""
+    s = dtcbf.LinearSystem([[1.0]], [[0.1]])
+    cbfs = [
+        dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="hi"), gammas=(0.5,)),
+        dtcbf.HighOrderCBF(dtcbf.lower_limit(0, -10.0, name="lo"), gammas=(0.5,)),
+    ]
+    f = dtcbf.SafetyFilter(s, cbfs, u_min=[-1.0], u_max=[1.0])
+    res = f.solve([1.5], [0.0])
+    u = float(res.u[0])
+    # hand rows: hi: -0.25 - 0.1 u (<= -0.15), lo: 11.5 + 0.1 u - 0.5 * 11.5
+    hi = (1.0 - (1.5 + 0.1 * u)) - 0.5 * (1.0 - 1.5)
+    lo = ((1.5 + 0.1 * u) + 10.0) - 0.5 * (1.5 + 10.0)
+    assert not res.feasible
+    assert res.constraints["psi1[hi]"] == pytest.approx(hi, rel=1e-9)
+    assert res.constraints["psi1[lo]"] == pytest.approx(lo, rel=1e-9)
+    expected = max(max(0.0, -v) for v in res.constraints.values())
+    assert res.violation == pytest.approx(expected, rel=1e-12)
+    assert res.violation == pytest.approx(0.15, rel=1e-6)  # least violation: u = -1
+    assert u == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_item5f_violation_with_adaptive_soft_row():
+    """The adaptive block's soft row is psi_m; the gain rows are hard and must hold."""
+    f = _infeasible_adaptive_filter("least-violation")
+    res = f.solve([0.999, 5.0], [0.0])
+    assert not res.feasible
+    soft = [v for n, v in res.constraints.items() if n.startswith("psi")]
+    assert res.violation == pytest.approx(max(max(0.0, -v) for v in soft), rel=1e-12)
+
+
+def test_item5g_solver_failure_raises_solver_error(monkeypatch):
+    """Every QP (DAQP) and the SciPy fallback fail: under ``"raise"`` that is a SolverError.
+
+    NOTE: this patches ``solve_qp`` wherever a ``dtcbf`` module has imported it (today
+    ``dtcbf.filter``) and ``scipy.optimize.minimize`` (the SLSQP fallback), also where a
+    ``dtcbf`` module imported it by name. If the filter gains another solver path (or imports
+    the solver under another name), this test needs adjusting.
+    """
+    import scipy.optimize
+
+    from dtcbf.solvers import qp as qp_module
+
+    original = qp_module.solve_qp
+
+    def broken(H, f, A, b, lb, ub, **kw):
+        return QPSolution(
+            z=np.zeros(np.shape(f)[0]), status="failed", lam=np.zeros(0), iterations=0,
+            flag=-4, message="DAQP: iteration limit reached",
+        )  # fmt: skip
+
+    class _Failed:
+        def __init__(self, x0):
+            self.x = np.asarray(x0, dtype=float)
+            self.success = False
+            self.status = 9
+            self.message = "Iteration limit reached"
+            self.fun = np.nan
+            self.nit = 0
+
+    def broken_minimize(fun, x0, *args, **kwargs):
+        return _Failed(x0)
+
+    for name, mod in list(sys.modules.items()):
+        if (name == "dtcbf" or name.startswith("dtcbf.")) and getattr(
+            mod, "solve_qp", None
+        ) is original:
+            monkeypatch.setattr(mod, "solve_qp", broken)
+    real_minimize = scipy.optimize.minimize
+    for name, mod in list(sys.modules.items()):
+        if (name == "dtcbf" or name.startswith("dtcbf.")) and getattr(
+            mod, "minimize", None
+        ) is real_minimize:
+            monkeypatch.setattr(mod, "minimize", broken_minimize)
+    monkeypatch.setattr(scipy.optimize, "minimize", broken_minimize)
+
+    s = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.5,))
+    f = dtcbf.SafetyFilter(s, [cbf], u_min=[-1.0], u_max=[1.0], infeasible="raise")
+    with pytest.raises(dtcbf.SolverError):
+        f.solve([0.9], [1.0])
