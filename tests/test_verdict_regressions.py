@@ -556,3 +556,19 @@ def test_item5g_solver_failure_raises_solver_error(monkeypatch):
     f = dtcbf.SafetyFilter(s, [cbf], u_min=[-1.0], u_max=[1.0], infeasible="raise")
     with pytest.raises(dtcbf.SolverError):
         f.solve([0.9], [1.0])
+
+
+@pytest.mark.parametrize("c", [1e-300, 1e-200, 1e-160, 1e-14, 1.0, 1e14, 1e160, 1e200, 1e300])
+def test_verdict_and_u_free_of_barrier_units_to_the_float_range(c):
+    """Norms of rows computed without squaring overflow/underflow: a barrier of size 1e300 or
+    1e-300 gives the optimum of the unit barrier (an adversarial review found u = 0 beyond
+    1e155 and 'no feasible input found' below 1e-160)."""
+    system = dtcbf.DiscreteSystem(lambda x, u, k: x + 0.1 * u, nx=1, nu=1)
+    barrier = dtcbf.Barrier(lambda x, c=c: c * (1.0 - x[0] ** 2), name="h")
+    flt = dtcbf.SafetyFilter(
+        system, [dtcbf.HighOrderCBF(barrier, gammas=(0.5,))], u_min=[-1.0], u_max=[1.0]
+    )
+    res = flt.solve([0.9], [1.0])
+    u_star = (np.sqrt(1.0 - 0.5 * (1.0 - 0.81)) - 0.9) / 0.1  # psi_1 = 0 by hand
+    assert res.feasible and res.status is dtcbf.Status.SOLVED, res.message
+    np.testing.assert_allclose(res.u, [u_star], rtol=0, atol=1e-7, err_msg=f"scale {c:g}")

@@ -15,7 +15,7 @@ import numpy as np
 
 from .blocks import ConstraintBlock
 from .errors import ValidationError
-from .problem import StepContext
+from .problem import StepContext, row_norms
 from .systems import DiscreteSystem
 
 __all__ = ["HostEvaluator"]
@@ -182,7 +182,7 @@ def affinity(
     with np.errstate(invalid="ignore", over="ignore"):
         pred = g0[None, :] + (Z - z0[None, :]) @ J.T
         err = np.abs(G - pred)
-        norms = np.linalg.norm(J * D[None, :], axis=1)
+        norms = row_norms(J * D[None, :])
         mag = np.maximum(np.abs(G), np.abs(g0)[None, :]) + np.abs(pred)
         thr = affine_tol * norms[None, :] * dist[:, None] + 1e3 * _EPS * mag
         ok = np.isfinite(G).all(axis=0) & np.isfinite(J).all(axis=1) & np.all(err <= thr, axis=0)

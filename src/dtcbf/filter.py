@@ -43,7 +43,7 @@ from .errors import InfeasibleError, SolverError, ValidationError, as_vector, kn
 from .evaluate import HostEvaluator, affinity, probe_points
 from .infeasibility import describe, diagnose, least_violation
 from .options import FilterOptions
-from .problem import StepContext, StepProblem, scaled_cost
+from .problem import StepContext, StepProblem, row_norms, scaled_cost
 from .solvers.qp import solve_qp
 from .solvers.sqp import min_max_violation, normalised_rows, sqp
 from .systems import DiscreteSystem
@@ -406,7 +406,7 @@ class SafetyFilter:
         if not np.isfinite(J).all():
             _, Jt = ev.tangent(ctx, z0, opts.grad_step)  # the wide stencil left the domain
             J = np.where(np.isfinite(J), J, np.where(np.isfinite(Jt), Jt, 0.0))
-        norms = np.linalg.norm(J * D[None, :], axis=1)
+        norms = row_norms(J * D[None, :])
         with np.errstate(invalid="ignore"):
             spread = np.nanmax(np.abs(np.where(np.isfinite(G), G - g0[None, :], np.nan)), axis=0)
         spread = np.where(np.isfinite(spread), spread, 0.0)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .problem import row_norms
 from .verify import Verdict
 
 __all__ = ["least_violation", "diagnose", "describe"]
@@ -103,7 +104,7 @@ def diagnose(
         # best value of c + a z over the box (a variable the row does not read contributes 0)
         with np.errstate(invalid="ignore"):
             best = c[j] + np.sum(np.where(a > 0, a * upper, np.where(a < 0, a * lower, 0.0)))
-        if not np.isfinite(best) or best >= -tol * np.linalg.norm(a * D):
+        if not np.isfinite(best) or best >= -tol * row_norms((a * D)[None, :])[0]:
             continue
         nzc = np.flatnonzero(scaled > 1e-9 * np.max(scaled))
         if nzc.size == 1 and nzc[0] < nu:

@@ -7,7 +7,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["StepContext", "StepProblem", "scaled_cost"]
+__all__ = ["StepContext", "StepProblem", "scaled_cost", "row_norms"]
+
+
+def row_norms(M: np.ndarray, axis: int = 1) -> np.ndarray:
+    """Euclidean norms along ``axis`` without overflow or underflow of the squares (a row of
+    size 1e160 or 1e-200 has the norm it has, not inf or 0)."""
+    M = np.asarray(M, dtype=float)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        top = np.max(np.abs(M), axis=axis, keepdims=True, initial=0.0)
+        safe = np.where((top > 0) & np.isfinite(top), top, 1.0)
+        out = np.linalg.norm(M / safe, axis=axis) * np.squeeze(safe, axis=axis)
+    return np.where(np.isfinite(np.squeeze(top, axis=axis)), out, np.inf)
 
 
 def scaled_cost(

@@ -22,7 +22,7 @@ import numpy as np
 
 from .evaluate import HostEvaluator
 from .options import FilterOptions
-from .problem import StepContext
+from .problem import StepContext, row_norms
 
 __all__ = ["Verdict", "verify"]
 
@@ -91,7 +91,7 @@ def verify(
     zc = np.clip(np.nan_to_num(z), ctx.lower, ctx.upper)
     g, xs = evaluator.rows_exact(ctx, zc)
     if affine_grad is not None:
-        grad_norm = np.linalg.norm(affine_grad * D[None, :], axis=1)
+        grad_norm = row_norms(affine_grad * D[None, :])
         tol = row_tolerance(g, grad_norm, np.zeros((0, g.shape[0])), options.tol)
         with np.errstate(invalid="ignore"):
             rows_ok = np.isfinite(g) & (g >= -tol)
@@ -112,7 +112,7 @@ def verify(
         )
         Jz = np.where(np.isfinite(central), central, one_sided) * D[:, None]  # (nz, rows), scaled
     Jz = np.where(np.isfinite(Jz), Jz, 0.0)
-    grad_norm = np.linalg.norm(Jz, axis=0)
+    grad_norm = row_norms(Jz, axis=0)
     finite_stencil = np.where(np.isfinite(G), G, 0.0)
     tol = row_tolerance(g, grad_norm, finite_stencil, options.tol)
     with np.errstate(invalid="ignore"):

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..options import FilterOptions
-from ..problem import StepContext
+from ..problem import StepContext, row_norms
 from .qp import solve_qp
 
 __all__ = ["SQPResult", "sqp", "normalised_rows", "min_max_violation"]
@@ -29,7 +29,7 @@ def normalised_rows(
     the rounding level of their value (``live``), and ``A``, ``b`` of the live rows.
     """
     Js = J * D[None, :]
-    norms = np.linalg.norm(Js, axis=1)
+    norms = row_norms(Js)
     live = norms > 64 * _EPS * np.abs(g)
     live &= norms > 0
     A = Js[live] / norms[live, None]
