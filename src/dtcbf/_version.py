@@ -1,6 +1,3 @@
-from importlib.metadata import PackageNotFoundError, version
+"""The package version (the one place it is written; pyproject.toml reads it)."""
 
-try:
-    __version__ = version("dtcbf")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0+unknown"
+__version__ = "0.1.0"

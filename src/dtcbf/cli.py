@@ -2,33 +2,42 @@
 
 Exit codes: 0 success; 1 an experiment failed (its reason on stderr); 2 bad arguments or
 configuration (a one-line message, no traceback); 130 interrupted (partial results kept).
+
+The interrupt handler is installed on the first line of :func:`main`, before NumPy, SciPy or
+Matplotlib are imported (``import dtcbf`` itself is light): a Ctrl-C at any moment gives one
+line and exit 130. A Ctrl-C that arrives while results are being written is deferred until the
+write is complete; a further one while the partial results are saved is acknowledged (the save
+completes) and said on the same line.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import re
+import signal
 import sys
-import tempfile
-import time
-import warnings
 from collections.abc import Sequence
-from pathlib import Path
-from typing import NoReturn
 
-from ._version import __version__
+from . import _interrupts as _io
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (mypy reads the name)
+
+if TYPE_CHECKING:  # pragma: no cover
+    import argparse
+    from pathlib import Path
+    from typing import Any
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 MAX_MESSAGE = 300  # characters of an error's text on its one line
 
-_LONG_ARRAY = re.compile(r"\[[^\[\]]{60,}\]")
+_LONG_ARRAY = r"\[[^\[\]]{60,}\]"
 
 
 def one_line(text: object, limit: int = MAX_MESSAGE) -> str:
     """``text`` on a single line: whitespace collapsed, long array reprs elided, length capped."""
+    import re
+
     s = " ".join(str(text).split())
-    s = _LONG_ARRAY.sub(lambda m: m.group(0)[:40].rstrip() + " ...]", s)
+    s = re.sub(_LONG_ARRAY, lambda m: m.group(0)[:40].rstrip() + " ...]", s)
     return s if len(s) <= limit else s[: limit - 3].rstrip() + "..."
 
 
@@ -38,6 +47,8 @@ def _reason(exc: BaseException) -> str:
 
 def _check_writable(out: Path) -> str | None:
     """Create ``out`` and write (then remove) a file in it; the problem, or ``None``."""
+    import tempfile
+
     try:
         out.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".dtcbf-write-test.", dir=out)
@@ -48,13 +59,16 @@ def _check_writable(out: Path) -> str | None:
     return None
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, no usage dump
-        self.exit(EXIT_USAGE, f"dtcbf: error: {message} (see 'dtcbf --help')\n")
-
-
 def _parser() -> argparse.ArgumentParser:
+    import argparse
+    from pathlib import Path
+
+    from ._version import __version__
     from .experiments import REGISTRY
+
+    class _Parser(argparse.ArgumentParser):
+        def error(self, message: str) -> Any:  # one line, no usage dump
+            self.exit(EXIT_USAGE, f"dtcbf: error: {message} (see 'dtcbf --help')\n")
 
     p = _Parser(
         prog="dtcbf",
@@ -129,6 +143,9 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     systems and filters); 1 when a run fails while running (``ExperimentFailed``: its partial
     results are kept) or anything else goes wrong; 130 on Ctrl-C. Every message is one line.
     """
+    import time
+    import warnings
+
     from .errors import ConfigError, DTCBFError, ValidationError
     from .experiments import get
     from .experiments.common import (
@@ -146,7 +163,12 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
             file=sys.stderr,
         )
         return EXIT_USAGE
-    if out.exists() and not out.is_dir():
+    try:
+        not_a_folder = out.exists() and not out.is_dir()
+    except OSError as exc:  # e.g. a name too long for the file system
+        print(f"dtcbf: error: --out {one_line(out, 80)}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if not_a_folder:
         print(f"dtcbf: error: --out {out} exists and is not a folder", file=sys.stderr)
         return EXIT_USAGE
     configs = {}
@@ -165,7 +187,8 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     problem = _check_writable(out)
     if problem is not None:
         print(
-            f"dtcbf: error: --out {out}: cannot create or write to it ({problem})", file=sys.stderr
+            f"dtcbf: error: --out {one_line(out, 80)}: cannot create or write to it ({problem})",
+            file=sys.stderr,
         )
         return EXIT_USAGE
     status = EXIT_OK
@@ -178,14 +201,15 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
                 result = get(name).run(out, config=configs[name], fmt=fmt)
             except ExperimentInterrupted as exc:
                 print(
-                    f"\ndtcbf: {name} interrupted; partial results kept in {out / name}",
+                    f"\ndtcbf: {name} interrupted; partial results kept in {out / name}"
+                    + _acknowledged(),
                     file=sys.stderr,
                 )
                 for f in exc.files:
                     print(f"  {f}", file=sys.stderr)
                 return EXIT_INTERRUPTED
             except KeyboardInterrupt:
-                print(f"\ndtcbf: {name} interrupted", file=sys.stderr)
+                print(f"\ndtcbf: {name} interrupted" + _acknowledged(), file=sys.stderr)
                 return EXIT_INTERRUPTED
             except ExperimentFailed as exc:
                 kept = f"; partial results kept in {out / name}" if exc.files else ""
@@ -203,6 +227,9 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
                 status = EXIT_FAILED
                 continue
             except Exception as exc:  # anything else: still one line, no traceback
+                if _io.interrupts():  # an interrupt re-raised as another error (an import)
+                    print(f"\ndtcbf: {name} interrupted" + _acknowledged(), file=sys.stderr)
+                    return EXIT_INTERRUPTED
                 print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
                 status = EXIT_FAILED
                 continue
@@ -222,11 +249,80 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     return status
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _on_interrupt(signum: int, frame: object) -> None:
+    """SIGINT: the first raises ``KeyboardInterrupt`` (deferred while results are written);
+    the second is acknowledged, so the partial results it would cut short are saved; a third
+    outside a save raises again (a way out should anything swallow the first)."""
+    n = _io.note_interrupt()
+    if _io.is_saving():
+        _io.defer_interrupt()
+        return
+    if n == 2:
+        return
+    raise KeyboardInterrupt
+
+
+def _acknowledged() -> str:
+    n = _io.interrupts()
+    return f" ({n - 1} further interrupt(s) acknowledged; the save completed)" if n > 1 else ""
+
+
+def _quiet_stdout() -> None:
+    """Point file descriptor 1 at /dev/null, so the interpreter's last flush cannot fail."""
     try:
-        return _main(argv)
-    except BrokenPipeError:  # e.g. piped into head
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def console_main() -> int:
+    """The ``dtcbf`` executable: :func:`main`, then SIGINT ignored while the interpreter exits
+    (a Ctrl-C after the last line must not turn exit status 0 into death by signal)."""
+    return main(_restore_handler=False)
+
+
+def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) -> int:
+    """Run the command line; returns the exit code (see the module docstring)."""
+    try:
+        previous = signal.signal(signal.SIGINT, _on_interrupt)
+    except ValueError:  # not the main thread (an embedding application): keep its handler
+        previous = None
+    try:
+        try:
+            code = _main(argv)
+        except KeyboardInterrupt:
+            print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        except RuntimeError:
+            if not _io.interrupts():
+                raise
+            print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:  # e.g. piped into head: not an error
+            _quiet_stdout()
+        except OSError as exc:  # e.g. stdout on a full disk
+            _quiet_stdout()
+            print(f"dtcbf: error: cannot write to standard output ({exc.strerror or exc})",
+                  file=sys.stderr)  # fmt: skip
+            code = code or EXIT_FAILED
+        return code
+    except BrokenPipeError:
+        _quiet_stdout()
         return EXIT_OK
+    except OSError as exc:
+        if exc.errno is None or getattr(exc, "filename", None) is not None:
+            raise
+        _quiet_stdout()
+        print(f"dtcbf: error: cannot write to standard output ({exc.strerror or exc})",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_FAILED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous if _restore_handler else signal.SIG_IGN)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -263,4 +359,4 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(console_main())

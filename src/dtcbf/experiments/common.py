@@ -12,10 +12,11 @@ from typing import Any
 
 import numpy as np
 
+from .._interrupts import interrupts, saving
 from .._version import __version__
 from ..errors import DTCBFError
 from ..io import atomic_write, write_json
-from ..simulate import SimulationInterrupted, Trajectory, simulate
+from ..simulation import SimulationInterrupted, Trajectory, simulate
 
 __all__ = [
     "Claim",
@@ -288,37 +289,69 @@ def execute(
             for n, tr in trajs.items()
         ]
 
-    def keep_partial(partial: Trajectory | None, name: str, why: str) -> None:
-        if isinstance(partial, Trajectory):
-            trajs[name] = partial
-            files.append(partial.save(out / f"{name}.npz"))
+    def mark(why: str) -> Path:
         doc = summary_document(experiment, config, summaries(), [], partial=True, stopped=why)
-        files.append(write_json(out / "summary.json", doc))
+        return write_json(out / "summary.json", doc)
+
+    def keep_partial(partial: Trajectory | None, name: str | None, why: str) -> None:
+        with saving():
+            if isinstance(partial, Trajectory) and name is not None:
+                trajs[name] = partial
+                files.append(partial.save(out / f"{name}.npz"))
+            files.append(mark(why))
 
     for spec in specs:  # building-time checks: before any step of any run
         if spec.filter is not None and getattr(spec.filter, "_check_rd", True):
             spec.filter.check_relative_degree(spec.x0)
-    for spec in specs:
-        meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
-        try:
-            tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
-        except SimulationInterrupted as exc:
-            keep_partial(exc.trajectory, spec.name, f"run {spec.name!r} interrupted")
-            raise ExperimentInterrupted(files) from exc
-        except (DTCBFError, ArithmeticError, ValueError) as exc:
-            why = " ".join(f"run {spec.name!r} failed: {type(exc).__name__}: {exc}".split())[:300]
-            keep_partial(getattr(exc, "trajectory", None), spec.name, why)
-            raise ExperimentFailed(experiment, spec.name, exc, files) from exc
-        trajs[spec.name] = tr
-        files.append(tr.save(out / f"{spec.name}.npz"))
+    stage = "before its first run"
     try:
-        claims, figures = conclude(trajs, out)
-    except (DTCBFError, ArithmeticError, ValueError, LookupError) as exc:
-        raise ExperimentFailed(experiment, None, exc, files) from exc
+        # From here on the folder's summary belongs to this invocation: the previous one (if
+        # any) is replaced at once by a partial one, so no reader pairs an old summary with
+        # new runs.
+        with saving():
+            mark("in progress: this invocation has not finished (or was killed)")
+        for spec in specs:
+            stage = f"in run {spec.name!r}"
+            meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
+            try:
+                tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
+            except SimulationInterrupted as exc:
+                keep_partial(exc.trajectory, spec.name, f"run {spec.name!r} interrupted")
+                raise ExperimentInterrupted(files) from exc
+            except (DTCBFError, ArithmeticError, ValueError) as exc:
+                why = f"run {spec.name!r} failed: {type(exc).__name__}: {exc}"
+                keep_partial(getattr(exc, "trajectory", None), spec.name, _line(why))
+                raise ExperimentFailed(experiment, spec.name, exc, files) from exc
+            with saving():
+                trajs[spec.name] = tr
+                files.append(tr.save(out / f"{spec.name}.npz"))
+                mark(f"in progress: {len(trajs)} of {len(specs)} runs done")
+            stage = f"after run {spec.name!r} was saved"
+        stage = "while concluding (claims and figures)"
+        seen = interrupts()
+        try:
+            claims, figures = conclude(trajs, out)
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # a figure path that is a folder, a full disk, a plot error
+            if interrupts() > seen:  # an interrupt re-raised as another error (an import)
+                raise KeyboardInterrupt from exc
+            keep_partial(None, None, _line(f"concluding failed: {type(exc).__name__}: {exc}"))
+            raise ExperimentFailed(experiment, None, exc, files) from exc
+    except ExperimentInterrupted:
+        raise
+    except KeyboardInterrupt as exc:
+        keep_partial(None, None, f"interrupted {stage}")
+        raise ExperimentInterrupted(files) from exc
     files.extend(figures)
     doc = summary_document(experiment, config, summaries(), claims, partial=False)
-    files.append(write_json(out / "summary.json", doc))
+    with saving():
+        files.append(write_json(out / "summary.json", doc))
     return ExperimentOutput(summary=doc, files=files)
+
+
+def _line(text: str) -> str:
+    return " ".join(text.split())[:300]
 
 
 def _coerce(current: Any, value: Any, key: str) -> Any:
@@ -409,6 +442,10 @@ def parse_assignments(items: Sequence[str]) -> dict[str, Any]:
             value = json.loads(raw)
         except ValueError:  # not JSON (JSONDecodeError), or an integer too long to read
             value = raw
+        except RecursionError as exc:
+            raise ConfigError(
+                f"--set {key.strip()}=...: the JSON value is nested too deeply to read"
+            ) from exc
         parts = key.strip().split(".")
         if not all(parts):
             raise ConfigError(f"--set {item!r}: empty part in the key {key!r}")

@@ -18,7 +18,7 @@ from ..cbf import HighOrderCBF
 from ..errors import ConfigError, RelativeDegreeError
 from ..filter import SafetyFilter
 from ..plotting import new_figure, plot_inputs
-from ..simulate import Trajectory
+from ..simulation import Trajectory
 from ..systems import LinearSystem
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 

@@ -15,7 +15,7 @@ from ..cbf import HighOrderCBF
 from ..errors import ConfigError
 from ..filter import SafetyFilter
 from ..plotting import plot_inputs, plot_states
-from ..simulate import Trajectory
+from ..simulation import Trajectory
 from .arm import ArmSetup, build_system, initial_state, limit_barrier, pd_nominal, reference
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 

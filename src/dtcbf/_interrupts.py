@@ -1,0 +1,64 @@
+"""Interrupt bookkeeping shared by the command line and the experiments (no heavy imports).
+
+The command line's SIGINT handler counts every interrupt and defers one that arrives inside a
+:func:`saving` section (results being written), so a Ctrl-C never leaves a half-saved folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+__all__ = ["saving", "is_saving", "defer_interrupt", "interrupts", "note_interrupt"]
+
+_SAVING = [0]  # depth of nested saving() sections
+_PENDING = [False]  # an interrupt arrived inside a saving() section and was deferred
+_INTERRUPTS = [0]
+
+
+@contextlib.contextmanager
+def saving() -> Iterator[None]:
+    """Mark a section that writes results which must not be cut short.
+
+    The command line's interrupt handler defers a Ctrl-C that arrives inside such a section
+    (:func:`defer_interrupt`). When the outermost section ends, a deferred interrupt is raised
+    as :class:`KeyboardInterrupt` — unless the process was already stopping on an earlier
+    interrupt, in which case the extra one is only counted (acknowledged).
+    """
+    entered_with = _INTERRUPTS[0]
+    _SAVING[0] += 1
+    try:
+        yield
+    finally:
+        _SAVING[0] -= 1
+        pending = _PENDING[0] and _SAVING[0] == 0
+        if pending:
+            _PENDING[0] = False
+    if pending and entered_with == 0:
+        raise KeyboardInterrupt
+
+
+def is_saving() -> bool:
+    """Whether a :func:`saving` section is running."""
+    return _SAVING[0] > 0
+
+
+def defer_interrupt() -> None:
+    """Called by an interrupt handler inside a :func:`saving` section instead of raising."""
+    _PENDING[0] = True
+
+
+def note_interrupt() -> int:
+    """Count a Ctrl-C (the command line's handler calls this); returns the count so far."""
+    _INTERRUPTS[0] += 1
+    return _INTERRUPTS[0]
+
+
+def interrupts() -> int:
+    """How many Ctrl-C's this process received through the command line's handler.
+
+    An interrupt that arrives inside an import is re-raised by Python as another exception
+    (e.g. ``RuntimeError: Error calling __set_name__``): a caller that sees an exception after
+    an interrupt treats it as the interrupt.
+    """
+    return _INTERRUPTS[0]
