@@ -358,5 +358,15 @@ def _main(argv: Sequence[str] | None) -> int:
     return _reproduce(names, args.out, args.format, overrides)
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(console_main())
+if __name__ == "__main__":  # pragma: no cover - python -m dtcbf.cli
+    # Under ``python -m`` CPython ends the process by SIGINT if a KeyboardInterrupt was ever
+    # raised inside code that an extension module ran while importing (its "unhandled
+    # interrupt" flag is then never reset), even though main handled it and returned 130:
+    # leave with the status main returned, after flushing what was written.
+    _code = console_main()
+    for _stream in (sys.stdout, sys.stderr):
+        try:
+            _stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(_code)
