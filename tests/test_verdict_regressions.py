@@ -572,3 +572,29 @@ def test_verdict_and_u_free_of_barrier_units_to_the_float_range(c):
     u_star = (np.sqrt(1.0 - 0.5 * (1.0 - 0.81)) - 0.9) / 0.1  # psi_1 = 0 by hand
     assert res.feasible and res.status is dtcbf.Status.SOLVED, res.message
     np.testing.assert_allclose(res.u, [u_star], rtol=0, atol=1e-7, err_msg=f"scale {c:g}")
+
+
+def _upper_limit_filter(**kw):
+    system = dtcbf.LinearSystem([[1.0]], [[1.0]])
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))
+    return dtcbf.SafetyFilter(system, [cbf], check_relative_degree=False, **kw)
+
+
+@pytest.mark.parametrize("u_nom, u_star", [(1e308, 0.25), (-1e308, -1.0), (1e-300, 1e-300)])
+def test_extreme_nominal_inputs_within_bounds(u_nom, u_star):
+    """x+ = x + u, h = 1 - x, x = 0.5: psi_1 = 0.25 - u (u <= 0.25), |u| <= 1. No overflow
+    warning (the suite turns RuntimeWarnings from dtcbf into errors)."""
+    res = _upper_limit_filter(u_min=[-1.0], u_max=[1.0]).solve([0.5], [u_nom])
+    assert res.feasible and res.status is dtcbf.Status.SOLVED, res.message
+    np.testing.assert_allclose(res.u, [u_star], rtol=1e-9, atol=1e-9)
+
+
+def test_a_row_constant_near_the_nominal_is_not_called_proven_for_unbounded_inputs():
+    """x = 1e300: u of size 1 cannot move h = 1 - x in floating point, but u = -5e299 can. With
+    an unbounded input that is no proof of infeasibility; with input_scale it is solved."""
+    res = _upper_limit_filter().solve([1e300], [0.0])
+    assert not res.feasible and res.status is dtcbf.Status.NO_FEASIBLE_FOUND, res.message
+    assert "not shown constant along the unbounded inputs" in res.diagnosis
+    res = _upper_limit_filter(input_scale=[1e300]).solve([1e300], [0.0])
+    assert res.feasible, res.message
+    assert 1.0 - (1e300 + res.u[0]) >= 0.5 * (1.0 - 1e300) * (1 + 1e-9), "psi_1 >= 0 by hand"

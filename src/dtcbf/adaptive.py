@@ -41,16 +41,13 @@ from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .cbf import psi_table, require_relative_degree
 from .classk import ClassK, as_class_k
-from .errors import ClassKError, ValidationError, known_kwargs
+from .errors import ClassKError, ValidationError, _short, as_real, known_kwargs, real_array
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
 
 
 def _in_unit(value: Any, name: str, *, closed: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+    v = as_real(value, name)
     ok = (0.0 <= v <= 1.0) if closed else (0.0 < v < 1.0)
     if not np.isfinite(v) or not ok:
         raise ValidationError(
@@ -60,10 +57,7 @@ def _in_unit(value: Any, name: str, *, closed: bool = False) -> float:
 
 
 def _nonneg(value: Any, name: str, *, positive: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+    v = as_real(value, name)
     if not np.isfinite(v) or v < 0 or (positive and v == 0):
         raise ValidationError(
             f"{name} = {value!r}; it must be a finite number {'> 0' if positive else '>= 0'}"
@@ -71,15 +65,39 @@ def _nonneg(value: Any, name: str, *, positive: bool = False) -> float:
     return v
 
 
+def _pair(value: Any, name: str, example: str) -> tuple[Any, Any]:
+    """The two entries of a ``(low, high)``-like argument ``name``."""
+    items: list[Any] | None = None
+    if not isinstance(value, (str, bytes)):
+        try:
+            items = list(value)
+        except TypeError:
+            items = None
+    if items is None or len(items) != 2:
+        got = (
+            "not a sequence"
+            if items is None
+            else f"{len(items)} entr{'y' if len(items) == 1 else 'ies'}"
+        )
+        raise ValidationError(
+            f"{name} = {_short(value)} ({got}); give a pair of two numbers, e.g. {name}={example}"
+        )
+    return items[0], items[1]
+
+
 def _per_gain(value: Any, n: int, name: str) -> np.ndarray:
-    """One number per gain ``gamma_1 .. gamma_n`` (a number applies to all)."""
+    """One finite number per gain ``gamma_1 .. gamma_n`` (a number applies to all)."""
+    arr = real_array(value, name, what=f"a number or one per gain, m - 1 = {n} numbers")
     try:
-        arr = np.asarray(value, dtype=float)
-        return np.broadcast_to(arr, (n,)).copy()
-    except (TypeError, ValueError) as exc:
+        out = np.broadcast_to(arr, (n,)).copy()
+    except ValueError as exc:
         raise ValidationError(
             f"{name} = {value!r}; give a number or one per gain, m - 1 = {n} numbers"
         ) from exc
+    if not np.isfinite(out).all():
+        i = int(np.flatnonzero(~np.isfinite(out))[0])
+        raise ValidationError(f"{name}[{i}] is {out[i]}; {name} must be finite")
+    return out
 
 
 @dataclass(frozen=True)
@@ -103,12 +121,18 @@ class GainCLF:
     rate: str = "value"
 
     def __post_init__(self) -> None:
-        if self.rate not in ("literal", "value"):
+        if not isinstance(self.rate, str) or self.rate not in ("literal", "value"):
             raise ValidationError(
                 f"rate = {self.rate!r}; use 'literal' (c3 gamma^2) or 'value' (c3 V)"
             )
         _nonneg(self.c3, "GainCLF c3", positive=True)
         _nonneg(self.weight, "GainCLF weight", positive=True)
+        targets = real_array(self.targets, "GainCLF targets", what="a number or one per gain")
+        if targets.ndim > 1 or not np.isfinite(targets).all():
+            raise ValidationError(
+                f"GainCLF targets = {self.targets!r}; give a finite number or one per gain "
+                "gamma_1 .. gamma_(m-1)"
+            )
 
 
 GainCLF.__init__ = known_kwargs(GainCLF.__init__)  # type: ignore[method-assign]
@@ -177,16 +201,18 @@ class AdaptiveCBF(ConstraintBlock):
                     f"[{self.gamma_min}, {self.gamma_max}]"
                 )
         self.gamma0 = g0
-        lo, hi = (float(b) for b in gamma_m_bounds)
+        lo_, hi_ = _pair(gamma_m_bounds, "gamma_m_bounds", "(1e-6, 0.999999) for (low, high)")
+        lo, hi = as_real(lo_, "gamma_m_bounds[0]"), as_real(hi_, "gamma_m_bounds[1]")
         if not (0.0 < lo < hi < 1.0):
             raise ValidationError(
                 f"gamma_m_bounds = {gamma_m_bounds}; need 0 < low < high < 1 (gamma_m in (0, 1))"
             )
         self.gamma_m_bounds = (lo, hi)
         self.gamma_m_target = _in_unit(gamma_m_target, "gamma_m_target")
+        b_lo, b_hi = _pair(betas, "betas", "(0.5, 0.5) for (beta_lo, beta_hi)")
         self.betas = (
-            _in_unit(betas[0], "betas[0]", closed=True),
-            _in_unit(betas[1], "betas[1]", closed=True),
+            _in_unit(b_lo, "betas[0]", closed=True),
+            _in_unit(b_hi, "betas[1]", closed=True),
         )
         if min(self.betas) <= 0:
             raise ClassKError(f"betas = {betas}; each beta must lie in (0, 1]")
@@ -206,6 +232,11 @@ class AdaptiveCBF(ConstraintBlock):
             # the same conversion (and checks and messages) as HighOrderCBF(alphas=...)
             self.alphas = tuple(
                 as_class_k(a, f"alpha_{i + 1} of {self.name}") for i, a in enumerate(alphas)
+            )
+        if clf is not None and not isinstance(clf, GainCLF):
+            raise ValidationError(
+                f"clf = {_short(clf)}; give a dtcbf.GainCLF (the DT-CLF on the adaptive gains, "
+                "e.g. clf=GainCLF(targets=0.8)) or None"
             )
         self.clf = clf
         if clf is not None:
@@ -361,6 +392,13 @@ class AdaptiveCBF(ConstraintBlock):
         for i in range(1, self.m):
             out[f"gamma{i}[{self.name}]"] = float(aux[i - 1][0])
         return out
+
+    def check_system(self, system: Any) -> None:
+        """Raise :class:`ValidationError` if the barrier reads more states than ``system`` has
+        (a helper barrier built on an index beyond ``nx``, a half-space of the wrong size)."""
+        self.barrier.check_state_size(
+            system.nx, f"AdaptiveCBF {self.name!r} on {getattr(system, 'name', 'the system')}"
+        )
 
     def check_relative_degree(
         self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0

@@ -11,7 +11,23 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ShapeError, ValidationError, as_vector, known_kwargs
+from .errors import (
+    DTCBFError,
+    ShapeError,
+    ValidationError,
+    _is_float_array,
+    _short,
+    as_real,
+    as_vector,
+    known_kwargs,
+    real_array,
+    returned_array,
+)
+
+# The ordinary ways a user's h fails on a state it cannot read (an index beyond the state, a
+# matmul of the wrong size, a type it does not handle): reported as a ValidationError naming
+# the barrier, with the original exception chained.
+_EVAL_ERRORS = (LookupError, TypeError, ValueError, ArithmeticError, AttributeError)
 
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
 
@@ -33,7 +49,9 @@ class Barrier:
 
     Raises:
         ValidationError: from :meth:`batch`, if ``fn_batch`` disagrees with ``fn`` or a barrier
-            declared ``affine=True`` fails the midpoint identity.
+            declared ``affine=True`` fails the midpoint identity; from :meth:`__call__` and
+            :meth:`batch`, if ``fn`` (or ``fn_batch``) fails on the state or returns anything
+            but real numbers (a string, complex values, ...).
     """
 
     @known_kwargs
@@ -56,9 +74,53 @@ class Barrier:
         # one-time checks of fn_batch against fn and of the affine claim (see batch)
         self._batch_checked = fn_batch is None
         self._affine_checked = not self.affine
+        # the state size the barrier reads, when known (set by the helpers): at least
+        # _needs_nx entries (x[_needs_nx - 1] is read), or exactly _exact_nx entries
+        self._needs_nx: int | None = None
+        self._exact_nx: int | None = None
+
+    def check_state_size(self, nx: int, where: str = "") -> None:
+        """Raise :class:`ValidationError` unless the barrier can read a state of ``nx`` entries.
+
+        Only the helpers (:func:`half_space`, :func:`upper_limit`, :func:`lower_limit`,
+        :func:`box`, :func:`joint_limits`) know the size they read; a barrier built from a
+        plain function passes. ``where`` says what is being checked, for the message.
+        """
+        ctx = f" ({where})" if where else ""
+        s = "" if nx == 1 else "s"
+        if self._exact_nx is not None and self._exact_nx != nx:
+            raise ValidationError(
+                f"barrier {self.name!r} is a half-space with a normal of length {self._exact_nx}, "
+                f"but the system has nx = {nx} state{s}{ctx}; give half_space a normal with one "
+                f"entry per state ({nx})"
+            )
+        if self._needs_nx is not None and self._needs_nx > nx:
+            raise ValidationError(
+                f"barrier {self.name!r} reads x[{self._needs_nx - 1}] but the system has "
+                f"nx = {nx} state{s}{ctx}; build it on "
+                + ("the state index 0" if nx == 1 else f"a state index from 0 to {nx - 1}")
+            )
+
+    def _failed(self, exc: Exception, shape: tuple[int, ...], what: str) -> ValidationError:
+        hint = ""
+        if isinstance(exc, IndexError) and self._needs_nx is not None:
+            hint = f" (it reads x[{self._needs_nx - 1}])"
+        return ValidationError(
+            f"barrier {self.name!r} failed at {what} of shape {shape}{hint}: "
+            f"{type(exc).__name__}: {exc}; h must accept a state vector with the system's nx "
+            "entries and return one real number"
+        )
 
     def __call__(self, x: np.ndarray) -> float:
-        value = np.asarray(self.fn(x), dtype=float)
+        try:
+            raw = self.fn(x)
+        except DTCBFError:
+            raise
+        except _EVAL_ERRORS as exc:
+            raise self._failed(exc, np.shape(x), "a state") from exc
+        if isinstance(raw, float):  # the common case (np.float64 is a float): nothing to check
+            return float(raw)
+        value = returned_array(raw, f"barrier {self.name!r}", "one real number h(x)")
         if value.size != 1:
             raise ShapeError(
                 f"barrier {self.name!r} returned shape {value.shape}; a barrier must return one "
@@ -68,10 +130,30 @@ class Barrier:
 
     def batch(self, X: np.ndarray) -> np.ndarray:
         """Evaluate on the rows of ``X`` (any leading shape, last axis ``nx``)."""
+        X = real_array(X, "X", what="an array of states")
+        if X.ndim < 1:
+            raise ShapeError(
+                f"X has shape {X.shape}; batch evaluates the rows of an array of states, "
+                "shape (..., nx)"
+            )
         lead = X.shape[:-1]
         flat = X.reshape(-1, X.shape[-1])
         if self.fn_batch is not None:
-            out = np.asarray(self.fn_batch(flat), dtype=float)
+            try:
+                raw = self.fn_batch(flat)
+            except DTCBFError:
+                raise
+            except _EVAL_ERRORS as exc:
+                raise self._failed(exc, flat.shape, "the batch (fn_batch) of states") from exc
+            out = (
+                raw
+                if _is_float_array(raw)
+                else returned_array(
+                    raw,
+                    f"barrier {self.name!r} (fn_batch)",
+                    f"one real number per state, shape ({flat.shape[0]},)",
+                )
+            )
         else:
             out = np.array([self(x) for x in flat])
         if out.shape != (flat.shape[0],):
@@ -157,11 +239,14 @@ class Barrier:
 def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     """``h(x) = offset - normal . x`` (safe where ``normal . x <= offset``)."""
     a = as_vector(normal, "normal")
-    b = float(offset)
+    if a.shape[0] == 0:
+        raise ShapeError("normal is empty; give one entry per state (normal . x <= offset)")
+    b = as_real(offset, "offset")
     if not np.isfinite(b):
         raise ValidationError(f"offset is {offset!r}; it must be finite")
-
-    return Barrier(lambda x: b - a @ x, name=name, fn_batch=lambda X: b - X @ a, affine=True)
+    out = Barrier(lambda x: b - a @ x, name=name, fn_batch=lambda X: b - X @ a, affine=True)
+    out._exact_nx = a.shape[0]
+    return out
 
 
 def _index(index: int, name: str) -> int:
@@ -170,31 +255,48 @@ def _index(index: int, name: str) -> int:
     return int(index)
 
 
+def _limit(value: Any, kind: str) -> float:
+    try:
+        v = as_real(value, "value")
+    except ValidationError as exc:
+        raise ValidationError(f"value is {_short(value)}; {kind} must be a finite number") from exc
+    if not np.isfinite(v):
+        raise ValidationError(f"value is {value!r}; {kind} must be finite")
+    return v
+
+
+def _reads(barrier: Barrier, index: int) -> Barrier:
+    barrier._needs_nx = index + 1
+    return barrier
+
+
 def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier:
     """``h(x) = value - x[index]`` (safe where ``x[index] <= value``)."""
     i = _index(index, "index")
-    v = float(value)
-    if not np.isfinite(v):
-        raise ValidationError(f"value is {value!r}; an upper limit must be finite")
-    return Barrier(
-        lambda x: v - x[i],
-        name=name or f"x{i}_max",
-        fn_batch=lambda X: v - X[:, i],
-        affine=True,
+    v = _limit(value, "an upper limit")
+    return _reads(
+        Barrier(
+            lambda x: v - x[i],
+            name=name or f"x{i}_max",
+            fn_batch=lambda X: v - X[:, i],
+            affine=True,
+        ),
+        i,
     )
 
 
 def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier:
     """``h(x) = x[index] - value`` (safe where ``x[index] >= value``)."""
     i = _index(index, "index")
-    v = float(value)
-    if not np.isfinite(v):
-        raise ValidationError(f"value is {value!r}; a lower limit must be finite")
-    return Barrier(
-        lambda x: x[i] - v,
-        name=name or f"x{i}_min",
-        fn_batch=lambda X: X[:, i] - v,
-        affine=True,
+    v = _limit(value, "a lower limit")
+    return _reads(
+        Barrier(
+            lambda x: x[i] - v,
+            name=name or f"x{i}_min",
+            fn_batch=lambda X: X[:, i] - v,
+            affine=True,
+        ),
+        i,
     )
 
 
@@ -215,7 +317,23 @@ def box(
     """
     lo = as_vector(lower, "lower", allow_inf=True)
     hi = as_vector(upper, "upper", lo.shape[0], allow_inf=True)
-    idx = list(range(lo.shape[0])) if indices is None else [int(i) for i in indices]
+    if indices is None:
+        idx = list(range(lo.shape[0]))
+    else:
+        if isinstance(indices, (str, bytes)) or not hasattr(indices, "__iter__"):
+            raise ValidationError(
+                f"indices = {_short(indices)}; give a sequence of state indices, one per limit"
+            )
+        idx = [_index(i, f"indices[{j}]") for j, i in enumerate(indices)]
+    if (
+        not isinstance(names, (tuple, list))
+        or len(names) != 2
+        or not all(isinstance(n, str) for n in names)
+    ):
+        raise ValidationError(
+            f"names = {_short(names)}; give two format strings (lower, upper), e.g. "
+            "('x{i}_min', 'x{i}_max')"
+        )
     if len(idx) != lo.shape[0]:
         raise ShapeError(f"indices has {len(idx)} entries, expected {lo.shape[0]} (one per limit)")
     bad = lo > hi
@@ -226,10 +344,17 @@ def box(
         )
     out: list[Barrier] = []
     for j, i in enumerate(idx):
+        try:
+            lo_name, hi_name = (n.format(i=j + 1) for n in names)
+        except (LookupError, ValueError) as exc:
+            raise ValidationError(
+                f"names = {names!r}: {exc}; the only field a name may use is {{i}} (the "
+                "position counted from 1), e.g. ('x{i}_min', 'x{i}_max')"
+            ) from exc
         if np.isfinite(lo[j]):
-            out.append(lower_limit(i, lo[j], name=names[0].format(i=j + 1)))
+            out.append(lower_limit(i, lo[j], name=lo_name))
         if np.isfinite(hi[j]):
-            out.append(upper_limit(i, hi[j], name=names[1].format(i=j + 1)))
+            out.append(upper_limit(i, hi[j], name=hi_name))
     return out
 
 

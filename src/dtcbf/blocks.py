@@ -83,6 +83,11 @@ class ConstraintBlock(abc.ABC):
         """The auxiliary state at ``k + 1`` once ``extras`` were applied at ``k``."""
         return aux
 
+    def check_system(self, system: Any) -> None:
+        """Raise :class:`dtcbf.ValidationError` if the block cannot read ``system``'s states
+        (e.g. a barrier on ``x[5]`` of a 1-state system). Default: nothing to check."""
+        return None
+
     def check_relative_degree(
         self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0
     ) -> None:

@@ -25,7 +25,7 @@ import numpy as np
 from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .classk import ClassK, as_class_k
-from .errors import RelativeDegreeError, ValidationError, known_kwargs
+from .errors import RelativeDegreeError, ValidationError, _short, as_vector, known_kwargs
 from .systems import DiscreteSystem
 
 __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
@@ -76,12 +76,29 @@ def detect_relative_degree(
     ``input_scale``) and returns the first ``i >= 1`` at which ``h(x_{k+i})`` depends on
     ``u_k``, or ``None`` if it does not within ``max_degree`` steps (default ``nx + 1``).
     """
+    if not isinstance(system, DiscreteSystem):
+        raise ValidationError(
+            f"system must be a DiscreteSystem (or LinearSystem), got {type(system).__name__}"
+        )
+    if not isinstance(barrier, Barrier):
+        raise ValidationError(f"barrier must be a dtcbf.Barrier, got {_short(barrier)}")
     nu = system.nu
-    horizon = int(max_degree if max_degree is not None else system.nx + 1)
+    if max_degree is None:
+        horizon = system.nx + 1
+    elif (
+        not isinstance(max_degree, (int, np.integer))
+        or isinstance(max_degree, bool)
+        or max_degree < 1
+    ):
+        raise ValidationError(f"max_degree = {max_degree!r}; it must be an integer >= 1 or None")
+    else:
+        horizon = int(max_degree)
+    x = as_vector(x, "x", system.nx)
+    scale = as_vector(input_scale, "input_scale", nu)
+    barrier.check_state_size(system.nx, f"probing its relative degree for {system.name!r}")
     rng = np.random.default_rng(seed)
-    scale = np.broadcast_to(np.asarray(input_scale, dtype=float), (nu,))
     U = np.vstack([np.zeros(nu), np.eye(nu) * scale, rng.standard_normal((3, nu)) * scale])
-    xs = system.rollout(np.asarray(x, dtype=float), U, k, horizon)
+    xs = system.rollout(x, U, k, horizon)
     with np.errstate(invalid="ignore"):
         hs = barrier.batch(xs)  # (horizon + 1, B)
     for i in range(1, horizon + 1):
@@ -226,6 +243,13 @@ class HighOrderCBF(ConstraintBlock):
         for j in range(1, self.relative_degree + 1):
             out[f"psi{j}[{self.name}]"] = float(table[j][0, 0])
         return out
+
+    def check_system(self, system: DiscreteSystem) -> None:
+        """Raise :class:`ValidationError` if the barrier reads more states than ``system`` has
+        (a helper barrier built on an index beyond ``nx``, a half-space of the wrong size)."""
+        self.barrier.check_state_size(
+            system.nx, f"HighOrderCBF {self.name!r} on {getattr(system, 'name', 'the system')}"
+        )
 
     def check_relative_degree(
         self, system: DiscreteSystem, x: Any, k: int = 0, *, input_scale: Any = 1.0

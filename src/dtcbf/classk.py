@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ClassKError, known_kwargs
+from .errors import ClassKError, ValidationError, as_real, known_kwargs, returned_array
 
 __all__ = ["ClassK", "Linear", "as_class_k"]
 
@@ -44,9 +44,9 @@ class ClassK:
         if not callable(fn):
             raise ClassKError(f"{name} must be callable r -> alpha(r), got {fn!r}")
         self.fn = fn
-        self.name = name
+        self.name = str(name)
         if linear_gain is not None:
-            g = float(linear_gain)
+            g = as_real(linear_gain, f"{name}: linear_gain", error=ClassKError)
             if not np.isfinite(g) or not 0.0 < g <= 1.0:
                 raise ClassKError(
                     f"{name}: linear_gain = {linear_gain!r} is outside (0, 1]; a discrete-time "
@@ -60,13 +60,22 @@ class ClassK:
     def _check(self) -> None:
         name = self.name
         try:
-            at0 = float(np.asarray(self.fn(np.zeros(1)), dtype=float).reshape(-1)[0])
-            vals = np.asarray(self.fn(_PROBES.copy()), dtype=float).reshape(-1)
+            raw0 = self.fn(np.zeros(1))
+            raw = self.fn(_PROBES.copy())
         except Exception as exc:  # noqa: BLE001 - report any failure of the user's function
             raise ClassKError(
                 f"{name} failed when called on an array of arguments: {exc!r}; "
                 "class-K functions must accept NumPy arrays element-wise"
             ) from exc
+        want = "real numbers, one per argument"
+        try:
+            v0 = returned_array(raw0, name, want).reshape(-1)
+            vals = returned_array(raw, name, want).reshape(-1)
+        except ValidationError as exc:
+            raise ClassKError(str(exc)) from exc
+        if v0.size < 1:
+            raise ClassKError(f"{name} must return finite values of the same shape as its argument")
+        at0 = float(v0[0])
         if vals.shape != _PROBES.shape or not np.isfinite(vals).all() or not np.isfinite(at0):
             raise ClassKError(f"{name} must return finite values of the same shape as its argument")
         if abs(at0) > 1e-12:
@@ -89,7 +98,10 @@ class ClassK:
     def __call__(self, r: Any) -> np.ndarray:
         if self.linear_gain is not None:
             return self.linear_gain * np.asarray(r, dtype=float)
-        return np.asarray(self.fn(np.asarray(r, dtype=float)), dtype=float)
+        try:
+            return returned_array(self.fn(np.asarray(r, dtype=float)), self.name, "real numbers")
+        except ValidationError as exc:
+            raise ClassKError(str(exc)) from exc
 
     @property
     def is_linear(self) -> bool:
@@ -109,8 +121,10 @@ def Linear(gamma: float, *, name: str = "gamma") -> ClassK:
         ClassKError: if ``gamma`` is not a finite number in ``(0, 1]``.
     """
     try:
-        g = float(gamma)
-    except (TypeError, ValueError) as exc:
+        g = as_real(gamma, name, error=ClassKError)
+    except ClassKError as exc:
+        if isinstance(gamma, (complex, np.complexfloating)):
+            raise
         raise ClassKError(f"{name} must be a number in (0, 1], got {gamma!r}") from exc
     if not np.isfinite(g) or not 0.0 < g <= 1.0:
         raise ClassKError(

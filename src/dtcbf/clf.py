@@ -16,7 +16,17 @@ from typing import Any
 import numpy as np
 
 from .blocks import ConstraintBlock
-from .errors import ValidationError, known_kwargs
+from .errors import (
+    DTCBFError,
+    ShapeError,
+    ValidationError,
+    _short,
+    as_real,
+    known_kwargs,
+    returned_array,
+)
+
+_EVAL_ERRORS = (LookupError, TypeError, ValueError, ArithmeticError, AttributeError)
 
 __all__ = ["CLF", "clf_decrease"]
 
@@ -27,10 +37,7 @@ def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) 
 
 
 def _positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(f"{name} must be a number, got {value!r}") from exc
+    v = as_real(value, name)
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValidationError(f"{name} = {value!r}; it must be a finite number {bound}")
@@ -69,7 +76,11 @@ class CLF(ConstraintBlock):
     ) -> None:
         if not callable(V):
             raise ValidationError(f"V must be callable x -> V(x), got {V!r}")
-        if rate not in ("norm", "value"):
+        if V_batch is not None and not callable(V_batch):
+            raise ValidationError(
+                f"V_batch must be callable X (B, nx) -> (B,) or None, got {_short(V_batch)}"
+            )
+        if not isinstance(rate, str) or rate not in ("norm", "value"):
             raise ValidationError(f"rate = {rate!r}; use 'norm' (c3 ||x||^2) or 'value' (c3 V(x))")
         self.V = V
         self.V_batch = V_batch
@@ -77,7 +88,7 @@ class CLF(ConstraintBlock):
         self.weight = _positive(weight, "weight")
         self.rate = rate
         self.relaxed = bool(relaxed)
-        self.name = name
+        self.name = str(name)
 
     # -- block protocol ---------------------------------------------------------------------
     @property
@@ -106,10 +117,44 @@ class CLF(ConstraintBlock):
     def soft_rows(self) -> list[bool]:
         return [not self.relaxed]  # the slack always satisfies a relaxed CLF
 
+    def _eval(self, fn: Any, arg: np.ndarray, label: str) -> Any:
+        try:
+            return fn(arg)
+        except DTCBFError:
+            raise
+        except _EVAL_ERRORS as exc:
+            raise ValidationError(
+                f"CLF {self.name!r}: {label} failed at {'a batch of states' if label == 'V_batch' else 'a state'} "
+                f"of shape {arg.shape}: {type(exc).__name__}: {exc}; {label} must accept "
+                + ("an array of states (B, nx)" if label == "V_batch" else "a state vector (nx,)")
+            ) from exc
+
     def _values(self, X: np.ndarray) -> np.ndarray:
+        """``V`` on the rows of ``X (B, nx)``, checked: one real number per state."""
         if self.V_batch is not None:
-            return np.asarray(self.V_batch(X), dtype=float).reshape(X.shape[0])
-        return np.array([float(np.asarray(self.V(x), dtype=float).reshape(())) for x in X])
+            out = returned_array(
+                self._eval(self.V_batch, X, "V_batch"),
+                f"CLF {self.name!r} (V_batch)",
+                f"one real number per state, shape ({X.shape[0]},)",
+            )
+            if out.size != X.shape[0]:
+                raise ShapeError(
+                    f"CLF {self.name!r}: V_batch returned shape {out.shape} for {X.shape[0]} "
+                    f"states, expected ({X.shape[0]},); V_batch must return one number per state"
+                )
+            return out.reshape(X.shape[0])
+        vals = []
+        for x in X:
+            v = returned_array(
+                self._eval(self.V, x, "V"), f"CLF {self.name!r} (V)", "one real number V(x)"
+            )
+            if v.size != 1:
+                raise ShapeError(
+                    f"CLF {self.name!r}: V returned shape {v.shape}; V must return one number "
+                    "V(x) per state (a scalar Lyapunov function)"
+                )
+            vals.append(float(v.reshape(())))
+        return np.array(vals)
 
     def _rate_term(self, x: np.ndarray, v_now: float) -> float:
         return float(x @ x) if self.rate == "norm" else v_now

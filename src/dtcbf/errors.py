@@ -112,6 +112,142 @@ class SolverError(DTCBFError):
     """A numerical solver failed for a reason other than infeasibility."""
 
 
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a long array stays readable in a message)."""
+    try:
+        text = repr(value)
+    except Exception:  # noqa: BLE001 - a broken __repr__ must not hide the real error
+        text = f"<{type(value).__name__} object>"
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_float_array(value: Any) -> bool:
+    """Whether ``value`` is a float64 array: real numbers, nothing to convert or check."""
+    return isinstance(value, np.ndarray) and value.dtype == np.float64
+
+
+class _NotReal(Exception):
+    """Internal: ``value`` cannot be read as real numbers; ``reason`` says why."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _float_array(value: Any, *, strings: bool = True) -> np.ndarray:
+    """``np.asarray(value, dtype=float)`` without its silent conversions.
+
+    NumPy casts complex numbers to their real part (with only a warning) and ``None`` to NaN;
+    both are refused here, and so are strings when ``strings`` is false (a function that
+    returns ``"1.5"`` is broken even though the text reads as a number).
+
+    Raises:
+        _NotReal: with ``reason`` one of ``"complex"``, ``"string"``, ``"none"``, ``"other"``.
+    """
+    if isinstance(value, np.ndarray):  # the common cases first: they are on hot paths
+        if value.dtype == np.float64:
+            return value
+        if value.dtype.kind in "iub":
+            return value.astype(float)
+    elif isinstance(value, (float, int, np.floating, np.integer)):
+        return np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError, OverflowError) as exc:  # ragged nesting, odd objects
+        raise _NotReal("other") from exc
+    kind = arr.dtype.kind
+    if kind == "c":
+        raise _NotReal("complex")
+    if kind in "US" and not strings:
+        raise _NotReal("string")
+    if kind == "O":
+        items = list(arr.flat)
+        if any(v is None for v in items):
+            raise _NotReal("none")
+        if any(isinstance(v, (str, bytes)) for v in items) and not strings:
+            raise _NotReal("string")
+        if any(np.iscomplexobj(v) for v in items):
+            raise _NotReal("complex")
+    try:
+        return arr.astype(float)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise _NotReal("other") from exc
+
+
+_COMPLEX_FIX = "imaginary parts are never dropped silently: pass np.real(...) if they are zero"
+
+
+def real_array(value: Any, name: str, *, what: str = "an array of numbers") -> np.ndarray:
+    """``value`` (an argument called ``name``) as a float array, refusing complex values.
+
+    Raises:
+        ValidationError: if ``value`` holds complex values, ``None`` or anything that is not a
+            number. Nothing else is checked (shape and finiteness are the caller's).
+    """
+    try:
+        return _float_array(value)
+    except _NotReal as exc:
+        if exc.reason == "complex":
+            raise ValidationError(
+                f"{name} holds complex values ({_short(value)}); {name} must be real "
+                f"({_COMPLEX_FIX})"
+            ) from None
+        raise ValidationError(f"{name} must be {what}, got {_short(value)}") from exc.__cause__
+
+
+def returned_array(value: Any, source: str, expected: str) -> np.ndarray:
+    """What a user's function ``source`` returned, as a float array.
+
+    Args:
+        value: the returned object.
+        source: the function, as messages name it (e.g. ``"plant.step"``, ``"barrier 'h'"``).
+        expected: what the function must return (e.g. ``"the next state as a vector of
+            nx = 2 real numbers"``).
+
+    Raises:
+        ValidationError: if ``value`` is a string, ``None``, holds complex values or anything
+            else that is not real numbers. Shape and finiteness are the caller's to check.
+    """
+    try:
+        return _float_array(value, strings=False)
+    except _NotReal as exc:
+        what = {
+            "complex": "complex values",
+            "string": "a string",
+            "none": "None" if value is None else "None entries",
+        }.get(exc.reason, f"a {type(value).__name__}, not numbers")
+        fix = f" ({_COMPLEX_FIX})" if exc.reason == "complex" else ""
+        raise ValidationError(
+            f"{source} returned {what}: {_short(value)}; it must return {expected}{fix}"
+        ) from exc.__cause__
+
+
+def as_real(value: Any, name: str, *, error: type[ValidationError] | None = None) -> float:
+    """``float(value)`` for a numeric argument ``name``, refusing complex numbers.
+
+    Raises:
+        ValidationError (or ``error``): if ``value`` is not a real number (finiteness and range
+            are the caller's to check).
+    """
+    cls = error or ValidationError
+    if isinstance(value, (complex, np.complexfloating)) or (
+        isinstance(value, np.ndarray) and value.dtype.kind == "c"
+    ):
+        raise cls(
+            f"{name} = {_short(value)} is complex; {name} must be a real number ({_COMPLEX_FIX})"
+        )
+    if value is None or isinstance(value, (bytes, bytearray)):
+        raise cls(f"{name} must be a number, got {_short(value)}")
+    try:
+        arr = np.asarray(value)
+        if arr.ndim != 0:
+            raise TypeError("not a scalar")
+        return float(arr) if arr.dtype.kind in "fiub" else float(value)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise cls(f"{name} must be a number, got {_short(value)}") from exc
+
+
 def as_vector(
     value: Any, name: str, size: int | None = None, *, allow_inf: bool = False
 ) -> np.ndarray:
@@ -119,12 +255,10 @@ def as_vector(
 
     Raises:
         ShapeError: if the array is not one-dimensional of length ``size``.
-        ValidationError: if it holds NaN (or inf, unless ``allow_inf``).
+        ValidationError: if it holds NaN (or inf, unless ``allow_inf``), complex values,
+            ``None`` or anything that is not a number.
     """
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(f"{name} must be an array of numbers, got {value!r}") from exc
+    arr = real_array(value, name)
     if arr.ndim == 0 and size is not None:
         arr = np.full(size, float(arr))
     if arr.ndim != 1 or (size is not None and arr.shape[0] != size):
@@ -142,10 +276,7 @@ def as_vector(
 
 def as_matrix(value: Any, name: str, shape: tuple[int | None, int | None]) -> np.ndarray:
     """Convert ``value`` to a finite float matrix of the given shape (``None`` = any)."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(f"{name} must be a matrix of numbers, got {value!r}") from exc
+    arr = real_array(value, name, what="a matrix of numbers")
     if arr.ndim == 1 and shape[1] == 1:
         arr = arr.reshape(-1, 1)
     ok = arr.ndim == 2 and all(s is None or s == a for s, a in zip(shape, arr.shape))

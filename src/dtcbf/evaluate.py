@@ -155,10 +155,12 @@ def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.0, 1.0, (n, ctx.z0.shape[0]))
     finite = np.isfinite(ctx.lower) & np.isfinite(ctx.upper)
-    lo = np.where(finite, ctx.lower, ctx.z0 - ctx.D)
-    hi = np.where(finite, ctx.upper, ctx.z0 + ctx.D)
-    P = lo + R * (hi - lo)
-    return np.vstack([P, 0.5 * (P + ctx.z0[None, :])])
+    with np.errstate(over="ignore"):  # z0 +- D beyond the float range: clipped to it
+        big = np.finfo(float).max
+        lo = np.where(finite, ctx.lower, np.clip(ctx.z0 - ctx.D, -big, big))
+        hi = np.where(finite, ctx.upper, np.clip(ctx.z0 + ctx.D, -big, big))
+    P = lo * (1.0 - R) + hi * R  # (not lo + R (hi - lo): hi - lo may overflow)
+    return np.vstack([P, 0.5 * P + 0.5 * ctx.z0[None, :]])
 
 
 def affinity(

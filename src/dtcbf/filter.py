@@ -242,6 +242,8 @@ class SafetyFilter:
         self.blocks = _check_blocks(_as_list(cbfs), "cbfs") + _check_blocks(
             [] if clf is None else _as_list(clf), "clf"
         )
+        for b in self.blocks:
+            b.check_system(system)
         if not self.blocks and u_min is None and u_max is None:
             raise ValidationError(
                 "the filter has no constraint: pass cbfs=[...], clf=..., or input bounds"
@@ -508,9 +510,9 @@ class SafetyFilter:
         failure: str | None = None
         # a row proven constant (affine with no gradient) and negative: nothing can fix it
         constant_bad = affine & ~live & (g0 < 0)
-        if constant_bad.any():
+        if constant_bad.any() and self._constant_everywhere(ctx, g0, constant_bad):
             proven = True
-        elif affine.all():
+        elif affine.all() and not constant_bad.any():
             # every row affine: the QP is the exact problem, one solve decides it
             for shift in (margin, -tol):
                 sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, b + shift, lbs, ubs)
@@ -524,7 +526,7 @@ class SafetyFilter:
                         )
                 elif sol.status == "infeasible":
                     if shift < 0:  # even the rows relaxed by tol admit no point: proven
-                        proven = True
+                        proven = self._qp_proof_holds(ctx, g0, J, b)
                 else:
                     failure = f"{sol.message} while solving the step's QP"
                     break
@@ -536,7 +538,7 @@ class SafetyFilter:
             if flat.any() and not flat.all():
                 sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A[flat], b[flat] - tol, lbs, ubs)
                 iterations += 1
-                proven = sol.status == "infeasible"
+                proven = sol.status == "infeasible" and self._qp_proof_holds(ctx, g0, J, b[flat])
         if not proven and failure is None:
             found, its = self._search(
                 ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried
@@ -551,6 +553,48 @@ class SafetyFilter:
         )  # fmt: skip
         return self._infeasible(ctx, status, failure, iterations, g0, J, A, b, live, affine,
                                 row_scale, evaluated, tried)  # fmt: skip
+
+    def _constant_everywhere(self, ctx: StepContext, g0, rows) -> bool:
+        """Whether ``rows`` (constant at the probes) stay constant along every unbounded
+        variable too: probed at ``z0 +- 10^(3 j) D`` up to the float range (the probes of the
+        affinity test cover a bounded variable's whole range, an unbounded one's only one
+        scaled unit)."""
+        D, z0 = ctx.D, ctx.z0
+        free = np.flatnonzero(~(np.isfinite(ctx.lower) & np.isfinite(ctx.upper)))
+        if free.size == 0:
+            return True
+        pts = []
+        for i in free:
+            for e in range(3, 301, 3):
+                for sign in (1.0, -1.0):
+                    p = z0.copy()
+                    with np.errstate(over="ignore"):
+                        p[i] = z0[i] + sign * 10.0**e * D[i]
+                    if np.isfinite(p[i]) and ctx.lower[i] <= p[i] <= ctx.upper[i]:
+                        pts.append(p)
+        if not pts:
+            return True
+        G = self._evaluator.rows(ctx, np.array(pts))[:, rows]
+        ref = g0[rows][None, :]
+        with np.errstate(invalid="ignore"):
+            same = np.abs(G - ref) <= 64 * np.finfo(float).eps * np.abs(ref)
+        return bool(np.all(np.isfinite(G) & same))
+
+    def _qp_proof_holds(self, ctx: StepContext, g0, J, b) -> bool:
+        """Whether DAQP's "infeasible" on the (exact) affine rows is a proof.
+
+        It is, while the rows ask for moves DAQP can represent (``|b| <= 1e12`` scaled units;
+        beyond, its arithmetic overflows and it reports infeasibility it has not shown), or
+        when one affine row is unsatisfiable over the box by interval arithmetic alone.
+        """
+        if np.max(np.abs(b), initial=0.0) <= 1e12:
+            return True
+        with np.errstate(invalid="ignore", over="ignore"):
+            c = g0 - J @ ctx.z0
+            best = c + np.sum(
+                np.where(J > 0, J * ctx.upper, np.where(J < 0, J * ctx.lower, 0.0)), axis=1
+            )
+        return bool(np.any(np.isfinite(best) & (best < 0)))
 
     def _starts(self, ctx: StepContext, A, b, live) -> list[tuple[str, np.ndarray]]:
         """Starting points of the search, the clipped nominal first (see FilterOptions)."""
@@ -618,14 +662,17 @@ class SafetyFilter:
             text = diagnose(
                 g0, J, ctx.z0, affine, ctx.lower, ctx.upper, ctx.D, opts.tol, self.system.nu,
                 self.row_names, [nominal, *evaluated], self._soft,
+                status is Status.INFEASIBLE,
             )  # fmt: skip
             if status is Status.NO_FEASIBLE_FOUND:
-                text += (
-                    "; no feasible input found (infeasibility not proven: rows "
-                    + ", ".join(n for n, a in zip(self.row_names, affine) if not a)
-                    + " are nonlinear). Tried: "
-                    + "; ".join(tried)
+                curved = [n for n, a in zip(self.row_names, affine) if not a]
+                why = (
+                    "rows " + ", ".join(curved) + " are nonlinear"
+                    if curved
+                    else "the affine rows' linear model could not be solved to a proof"
                 )
+                text += f"; no feasible input found (infeasibility not proven: {why}). Tried: "
+                text += "; ".join(tried)
         if self.policy == "nominal-clipped":
             chosen, policy = nominal, "nominal-clipped"
             text += ". At u_nom clipped: " + self._describe(nominal, ctx)

@@ -70,13 +70,15 @@ def diagnose(
     row_names: Sequence[str],
     evaluated: Sequence[Verdict],
     soft: np.ndarray,
+    constant_proven: bool = True,
 ) -> str:
     """Which rows conflict with the bounds, each on its own and how far.
 
     ``g0``, ``J``: the rows and their Jacobian at ``z0`` (exact for the ``affine`` rows);
     ``evaluated``: the candidates checked, for the best value found of nonlinear rows;
     ``soft``: the rows that may be violated (a nonlinear hard row, such as a relaxed CLF, is
-    satisfiable by its own variables and not reported).
+    satisfiable by its own variables and not reported); ``constant_proven``: whether a row
+    without gradient was shown constant along every unbounded variable too.
     """
     c = g0 - J @ z0
     parts = []
@@ -95,10 +97,16 @@ def diagnose(
         a = J[j]
         scaled = np.abs(a * D)
         if not np.any(scaled > 0):
-            if g0[j] < 0:
+            if g0[j] < 0 and constant_proven:
                 parts.append(
                     f"{name} = {g0[j]:.6g} < 0 does not depend on the decision variables "
                     "(checked along the axes and in random directions)"
+                )
+            elif g0[j] < 0:
+                parts.append(
+                    f"{name} = {g0[j]:.6g} < 0 does not change within one scaled unit of the "
+                    "nominal, but was not shown constant along the unbounded inputs (pass "
+                    "input_scale of the size the inputs need)"
                 )
             continue
         # best value of c + a z over the box (a variable the row does not read contributes 0)

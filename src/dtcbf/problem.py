@@ -27,11 +27,15 @@ def scaled_cost(
     """Diagonal Hessian and gradient of ``sum w (z - t)^2`` in ``zeta = z / D``.
 
     Divided by its largest curvature (the minimiser is unchanged): ``2 w D^2`` reaches 1e11 for
-    ``|u| ~ 3e5``, where DAQP declares feasible QPs infeasible.
+    ``|u| ~ 3e5``, where DAQP declares feasible QPs infeasible. The ratios
+    ``r_i = w_i D_i^2 / max_j w_j D_j^2`` are formed from logarithms, so no square overflows
+    (bounds of 1e200 are bounds like any other); the gradient is ``-r_i t_i / D_i``.
     """
-    Hs = 2.0 * weight * D**2
-    cost_scale = max(Hs.max(initial=0.0), 1e-300)
-    return np.maximum(Hs / cost_scale, 1e-12), -2.0 * weight * D * (target / cost_scale)
+    with np.errstate(divide="ignore"):
+        log_c = np.log(weight) + 2.0 * np.log(D)
+    top = np.max(log_c, initial=-np.inf)
+    r = np.exp(log_c - top) if np.isfinite(top) else np.ones_like(weight)
+    return np.maximum(r, 1e-12), -r * (target / D)
 
 
 @dataclass(frozen=True)

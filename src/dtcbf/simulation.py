@@ -12,7 +12,15 @@ from typing import Any
 import numpy as np
 
 from .barriers import Barrier
-from .errors import DTCBFError, ShapeError, ValidationError, as_vector, known_kwargs
+from .errors import (
+    DTCBFError,
+    ShapeError,
+    ValidationError,
+    _short,
+    as_vector,
+    known_kwargs,
+    returned_array,
+)
 from .filter import SafetyFilter
 from .io import atomic_write
 from .systems import DiscreteSystem
@@ -20,6 +28,10 @@ from .systems import DiscreteSystem
 __all__ = ["simulate", "Trajectory", "SimulationInterrupted"]
 
 NominalFn = Callable[[int, np.ndarray], Any]
+
+
+class _BadFile(Exception):
+    """Internal: a file read by :meth:`Trajectory.load` is not a saved trajectory."""
 
 
 @dataclass
@@ -74,6 +86,7 @@ class Trajectory:
 
     # -- persistence ------------------------------------------------------------------------
     _GROUPS = ("barriers", "values", "constraints", "extras")
+    _REQUIRED = ("t", "x", "u", "u_nom", "feasible", "status", "policy", "solve_time")
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Save to ``.npz`` atomically: arrays ``t, x, u, u_nom, feasible, ...`` plus groups
@@ -88,27 +101,95 @@ class Trajectory:
             for name, arr in getattr(self, g).items():
                 arrays[f"{g}/{name}"] = arr
         meta = dict(self.meta, partial=bool(self.partial))
-        arrays["meta"] = np.array(json.dumps(meta))
+        try:
+            arrays["meta"] = np.array(json.dumps(meta))
+        except (TypeError, ValueError) as exc:
+            raise ValidationError(
+                f"Trajectory.meta cannot be saved: {exc}; meta must hold JSON values only "
+                "(str, numbers, bool, None, lists and dicts with string keys)"
+            ) from exc
         return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))  # type: ignore[arg-type]
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Trajectory:
-        """Load a trajectory written by :meth:`save`."""
-        with np.load(path, allow_pickle=False) as data:
-            groups: dict[str, dict[str, np.ndarray]] = {g: {} for g in cls._GROUPS}
-            for key in data.files:
-                if "/" in key:
-                    g, name = key.split("/", 1)
-                    if g in groups:
-                        groups[g][name] = data[key]
-            meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
-            return cls(
-                t=data["t"], x=data["x"], u=data["u"], u_nom=data["u_nom"],
-                feasible=data["feasible"].astype(bool), status=data["status"],
-                policy=data["policy"], solve_time=data["solve_time"],
-                diagnosis=data["diagnosis"] if "diagnosis" in data.files else np.full(data["u"].shape[0], ""),
-                partial=bool(meta.pop("partial", False)), meta=meta, **groups,
-            )  # fmt: skip
+        """Load a trajectory written by :meth:`save`.
+
+        Raises:
+            FileNotFoundError: if there is no file at ``path`` (other ``OSError`` s, such as a
+                permission error or a folder, pass through as well).
+            ValidationError: if the file is not a trajectory written by :meth:`save` (not an
+                ``.npz`` archive, an archive without the trajectory's arrays, arrays of
+                inconsistent shapes, or an unreadable ``meta``).
+        """
+        where = f"{os.fspath(path)!r} is not a trajectory written by Trajectory.save"
+        try:
+            data = np.load(path, allow_pickle=False)
+        except OSError:
+            raise  # a missing or unreadable file: the operating system's error says it best
+        except Exception as exc:  # noqa: BLE001 - whatever np.load makes of a foreign file
+            # np.load reads what is neither .npz nor .npy as a pickle, and refuses it
+            why = (
+                "its content is neither an .npz archive nor an .npy array"
+                if "pickle" in str(exc)
+                else f"{type(exc).__name__}: {exc}"
+            )
+            raise ValidationError(f"{where}: it is not a NumPy .npz archive ({why})") from exc
+        if not hasattr(data, "files"):  # a .npy file: one array, not an archive
+            raise ValidationError(
+                f"{where}: it holds a single array of shape {np.shape(data)}, not an .npz archive"
+            )
+        with data:
+            try:
+                return cls._from_npz(data)
+            except _BadFile as exc:
+                raise ValidationError(f"{where}: {exc}") from None
+            except DTCBFError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a corrupt member, a meta that is not JSON
+                raise ValidationError(f"{where}: {type(exc).__name__}: {exc}") from exc
+
+    @classmethod
+    def _from_npz(cls, data: Any) -> Trajectory:
+        """The trajectory in an open ``.npz`` archive; :class:`_BadFile` says what is wrong."""
+        files = list(data.files)
+        missing = [k for k in cls._REQUIRED if k not in files]
+        if missing:
+            raise _BadFile(f"it has no {', '.join(missing)} array{'s' if len(missing) > 1 else ''}")
+        groups: dict[str, dict[str, np.ndarray]] = {g: {} for g in cls._GROUPS}
+        for key in files:
+            if "/" in key:
+                g, name = key.split("/", 1)
+                if g in groups:
+                    groups[g][name] = data[key]
+        meta = json.loads(str(data["meta"])) if "meta" in files else {}
+        if not isinstance(meta, dict):
+            raise _BadFile(f"its meta is {type(meta).__name__}, not a JSON object")
+        t, x, u = data["t"], data["x"], data["u"]
+        if x.ndim != 2 or u.ndim != 2:
+            raise _BadFile(f"x has shape {x.shape} and u {u.shape}; both must be 2-D")
+        n = u.shape[0]
+        if x.shape[0] != n + 1 or t.shape != (n + 1,):
+            raise _BadFile(
+                f"t has shape {t.shape}, x {x.shape} and u {u.shape}: they must hold N + 1 "
+                "times and states for N inputs"
+            )
+        per_step = ["u_nom", "feasible", "status", "policy", "solve_time"]
+        per_step += ["diagnosis"] if "diagnosis" in files else []
+        for key in per_step:
+            if data[key].shape[:1] != (n,):
+                raise _BadFile(f"{key} has shape {data[key].shape}, expected {n} steps")
+        for g, arrays in groups.items():
+            want = n + 1 if g == "barriers" else n
+            for name, arr in arrays.items():
+                if arr.shape[:1] != (want,):
+                    raise _BadFile(f"{g}/{name} has shape {arr.shape}, expected {want} rows")
+        return cls(
+            t=t, x=x, u=u, u_nom=data["u_nom"],
+            feasible=data["feasible"].astype(bool), status=data["status"],
+            policy=data["policy"], solve_time=data["solve_time"],
+            diagnosis=data["diagnosis"] if "diagnosis" in files else np.full(n, ""),
+            partial=bool(meta.pop("partial", False)), meta=meta, **groups,
+        )  # fmt: skip
 
     def to_pandas(self) -> Any:
         """A ``pandas.DataFrame`` with one row per step ``k = 0..N-1`` (needs pandas)."""
@@ -147,6 +228,94 @@ def _barriers_of(flt: SafetyFilter | None) -> list[Barrier]:
         return []
     bars = [getattr(b, "barrier", None) for b in flt.blocks]
     return [b for b in bars if isinstance(b, Barrier)]
+
+
+def _recorded_barriers(barriers: Any) -> list[Barrier]:
+    """``simulate(barriers=...)``: one Barrier or a sequence of them."""
+    if isinstance(barriers, Barrier):
+        return [barriers]
+    if isinstance(barriers, (str, bytes)):
+        items = None
+    else:
+        try:
+            items = list(barriers)
+        except TypeError:
+            items = None
+    if items is None:
+        raise ValidationError(
+            f"barriers = {_short(barriers)}; give a sequence of dtcbf.Barrier to record, e.g. "
+            "barriers=[dtcbf.upper_limit(0, 1.0)], or None for the filter's barriers"
+        )
+    for i, b in enumerate(items):
+        if not isinstance(b, Barrier):
+            raise ValidationError(
+                f"barriers[{i}] is {_short(b)} ({type(b).__name__}); every recorded barrier must "
+                "be a dtcbf.Barrier (e.g. dtcbf.Barrier(lambda x: 1.0 - x[0], name='h'))"
+            )
+    return items
+
+
+def _call_nominal(nominal: NominalFn, k: int, x: np.ndarray) -> Any:
+    try:
+        return nominal(k, x)
+    except DTCBFError:
+        raise
+    except (LookupError, TypeError, ValueError, ArithmeticError, AttributeError) as exc:
+        raise ValidationError(
+            f"nominal failed at k={k}, x={x}: {type(exc).__name__}: {exc}; nominal must accept "
+            "the time step k and the state x (nx,), in that order, and return u_nom (nu,)"
+        ) from exc
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available now: ``MemAvailable`` of ``/proc/meminfo`` when it exists,
+    else the physical memory; ``None`` when neither can be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    parts = line.split()
+                    scale = 1024 if len(parts) > 2 and parts[2].lower() == "kb" else 1
+                    return int(parts[1]) * scale
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _format_bytes(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _trajectory_bytes(N: int, nx: int, nu: int, filter: Any, n_barriers: int) -> int:
+    """A lower bound of the bytes :func:`simulate` allocates for ``N`` steps: states, applied and
+    nominal inputs, flags, three per-step text columns (object pointers), times, the recorded
+    barriers and one float per step for each value the filter reports."""
+    per_step_values = 0
+    if filter is not None:
+        n_extra = max(int(getattr(filter, "nz", nu)) - nu, 0)
+        per_step_values = len(getattr(filter, "row_names", ())) + n_extra + 1
+    floats = (N + 1) * nx + 2 * N * nu + N + (N + 1) * n_barriers + N * per_step_values
+    return 8 * floats + N * (1 + 3 * 8)
+
+
+def _check_memory(N: int, nx: int, nu: int, filter: Any, n_barriers: int) -> None:
+    need = _trajectory_bytes(N, nx, nu, filter, n_barriers)
+    if need < 64 * 2**20:  # small runs: not worth reading /proc
+        return
+    have = _available_memory()
+    if have is not None and need > have:
+        raise ValidationError(
+            f"steps = {N} needs at least {_format_bytes(need)} for the trajectory, more than "
+            f"the {_format_bytes(have)} of memory available; simulate fewer steps (e.g. in "
+            "chunks: pass the last state as x0)"
+        )
 
 
 @known_kwargs
@@ -188,9 +357,28 @@ def simulate(
         raise ValidationError(f"steps = {steps!r}; it must be a non-negative integer")
     if not callable(nominal):
         raise ValidationError(f"nominal must be callable (k, x) -> u_nom, got {nominal!r}")
+    if progress is not None and not callable(progress):
+        raise ValidationError(
+            f"progress must be callable (k_done, N) -> None or None, got {_short(progress)}"
+        )
+    if meta is not None and not isinstance(meta, dict):
+        raise ValidationError(
+            f"meta must be a dict (JSON-serialisable) or None, got {type(meta).__name__}"
+        )
     x0 = as_vector(x0, "x0", system.nx)
-    bars = list(barriers) if barriers is not None else _barriers_of(filter)
+    if barriers is not None:
+        bars = _recorded_barriers(barriers)
+        where = "simulate(barriers=...)"
+    else:
+        bars = _barriers_of(filter)
+        where = "a barrier of the filter, recorded by simulate"
     nx, nu, N = system.nx, system.nu, int(steps)
+    _check_memory(N, nx, nu, filter, len(bars))
+    for b in bars:
+        b.check_state_size(nx, f"{where}, system {system.name!r}")
+        # fail before the run, not when the trajectory is assembled (the scalar form: the
+        # one-time check of fn_batch against fn is left to a batch with more than one state)
+        b(x0)
     dt = system.dt if system.dt is not None else 1.0
     X = np.full((N + 1, nx), np.nan)
     X[0] = x0
@@ -232,7 +420,11 @@ def simulate(
     try:
         for k in range(N):
             x = X[k]
-            un = np.asarray(nominal(k, x.copy()), dtype=float)
+            un = returned_array(
+                _call_nominal(nominal, k, x.copy()),
+                "nominal",
+                f"the nominal input as a vector of nu = {nu} numbers",
+            )
             if un.shape != (nu,):
                 raise ShapeError(f"nominal returned shape {un.shape} at k={k}, expected ({nu},)")
             Un[k] = un

@@ -18,9 +18,28 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ShapeError, ValidationError, as_matrix, as_vector, known_kwargs
+from .errors import (
+    DTCBFError,
+    ShapeError,
+    ValidationError,
+    _is_float_array,
+    _short,
+    as_matrix,
+    as_real,
+    as_vector,
+    known_kwargs,
+    real_array,
+    returned_array,
+)
 
 __all__ = ["DiscreteSystem", "LinearSystem"]
+
+# what each user function must accept, for the message when it fails on its arguments
+_ARGS = {
+    "step": "x of shape ({nx},), u of shape ({nu},) and the time step k",
+    "step_batch": "X of shape (B, {nx}), U of shape (B, {nu}) and the time step k",
+    "control_affine": "x of shape ({nx},) and the time step k, and return (f0, G)",
+}
 
 StepFn = Callable[[np.ndarray, np.ndarray, int], Any]
 BatchStepFn = Callable[[np.ndarray, np.ndarray, int], Any]
@@ -65,7 +84,13 @@ class DiscreteSystem:
                 f"control_affine must be callable or None, got {control_affine!r}"
             )
         if dt is not None:
-            dt_f = float(dt)
+            try:
+                dt_f = as_real(dt, "dt")
+            except ValidationError as exc:
+                raise ValidationError(
+                    f"dt = {_short(dt)}; the sampling time must be a finite number > 0 in "
+                    "seconds (or None for unitless steps)"
+                ) from exc
             if not np.isfinite(dt_f) or dt_f <= 0:
                 raise ValidationError(f"dt = {dt!r}; the sampling time must be a finite number > 0")
             dt = dt_f
@@ -75,21 +100,63 @@ class DiscreteSystem:
         self._control_affine = control_affine
         self.nx = int(nx)
         self.nu = int(nu)
-        self.name = name
+        self.name = str(name)
 
     @property
     def is_control_affine(self) -> bool:
         """Whether the system exposes ``x_{k+1} = f0(x, k) + G(x, k) u``."""
         return self._control_affine is not None
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
-        """Return ``x_{k+1}`` of shape ``(nx,)``, checked for shape and finiteness."""
-        out = np.asarray(self._step(x, u, k), dtype=float)
+    def _call(self, fn: Any, label: str, *args: Any) -> Any:
+        """Call the user's ``fn``; its ordinary failures become a :class:`ValidationError`."""
+        try:
+            return fn(*args)
+        except DTCBFError:
+            raise
+        except (LookupError, TypeError, ValueError, ArithmeticError, AttributeError) as exc:
+            shapes = ", ".join(str(np.shape(a)) for a in args[:-1])
+            raise ValidationError(
+                f"{self.name}.{label} failed on arguments of shapes {shapes} at k={args[-1]}: "
+                f"{type(exc).__name__}: {exc}; the {label} function must accept "
+                f"{_ARGS[label].format(nx=self.nx, nu=self.nu)}"
+            ) from exc
+
+    def _checked_state(self, value: Any, label: str) -> np.ndarray:
+        """What ``step`` returned: real numbers of shape ``(nx,)`` (finiteness not checked)."""
+        if _is_float_array(value):
+            out = value
+        else:
+            out = returned_array(
+                value,
+                f"{self.name}.{label}",
+                f"the next state as a vector of nx = {self.nx} real numbers",
+            )
         if out.shape != (self.nx,):
             raise ShapeError(
-                f"{self.name}.step returned shape {out.shape}, expected ({self.nx},); "
+                f"{self.name}.{label} returned shape {out.shape}, expected ({self.nx},); "
                 "the step function must return the next state as a vector of length nx"
             )
+        return out
+
+    def _arg(self, value: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        arr = real_array(value, name)
+        if arr.ndim == 0 and shape == (1,):  # a number for a one-entry vector
+            arr = arr.reshape(1)
+        if arr.shape != shape:
+            raise ShapeError(f"{name} has shape {arr.shape}, expected {shape}")
+        return arr
+
+    def step(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
+        """Return ``x_{k+1}`` of shape ``(nx,)``, checked for shape and finiteness.
+
+        Raises:
+            ShapeError: if ``x`` or ``u`` has the wrong shape, or the step function returns one.
+            ValidationError: if the step function returns anything but real numbers (a string,
+                complex values, ...), a non-finite state, or fails on its arguments.
+        """
+        x = self._arg(x, "x", (self.nx,))
+        u = self._arg(u, "u", (self.nu,))
+        out = self._checked_state(self._call(self._step, "step", x, u, k), "step")
         if not np.isfinite(out).all():
             raise ValidationError(
                 f"{self.name}.step returned a non-finite state {out} at k={k} "
@@ -101,22 +168,68 @@ class DiscreteSystem:
         """Apply the step to a batch: ``X (B, nx)``, ``U (B, nu)`` -> ``(B, nx)``.
 
         Non-finite entries are returned as they are: callers decide what they mean.
+
+        Raises:
+            ShapeError: if ``X`` or ``U`` has the wrong shape, or the step function returns one.
+            ValidationError: if the step function returns anything but real numbers.
         """
+        X = real_array(X, "X")
+        if X.ndim != 2 or X.shape[1] != self.nx:
+            raise ShapeError(f"X has shape {X.shape}, expected (B, {self.nx})")
+        U = self._arg(U, "U", (X.shape[0], self.nu))
+        return self._batch(X, U, k)
+
+    def _batch(self, X: np.ndarray, U: np.ndarray, k: int) -> np.ndarray:
+        """:meth:`step_batch` on arguments already checked."""
         if self._step_batch is not None:
-            out = np.asarray(self._step_batch(X, U, k), dtype=float)
+            out = self._call(self._step_batch, "step_batch", X, U, k)
+            if not _is_float_array(out):
+                out = returned_array(
+                    out,
+                    f"{self.name}.step_batch",
+                    f"the next states as an array of shape {X.shape} of real numbers",
+                )
             if out.shape != X.shape:
                 raise ShapeError(
                     f"{self.name}.step_batch returned shape {out.shape}, expected {X.shape}"
                 )
             return out
-        rows = [np.asarray(self._step(x, u, k), dtype=float) for x, u in zip(X, U)]
-        for r in rows:
-            if r.shape != (self.nx,):
-                raise ShapeError(
-                    f"{self.name}.step returned shape {r.shape}, expected ({self.nx},); "
-                    "the step function must return the next state as a vector of length nx"
-                )
+        rows = [
+            self._checked_state(self._call(self._step, "step", x, u, k), "step")
+            for x, u in zip(X, U)
+        ]
         return np.array(rows).reshape(X.shape)
+
+    def _affine(self, x: np.ndarray, k: int, *, finite: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(f0, G)`` from ``control_affine``, checked: real numbers of shapes ``(nx,)`` and
+        ``(nx, nu)``, and finite when ``finite``."""
+        assert self._control_affine is not None
+        out = self._call(self._control_affine, "control_affine", x, k)
+        if not isinstance(out, (tuple, list)) or len(out) != 2:
+            raise ValidationError(
+                f"{self.name}.control_affine returned {_short(out)}; it must return a pair "
+                f"(f0, G) with f0 of shape ({self.nx},) and G of shape ({self.nx}, {self.nu})"
+            )
+        f0, G = out
+        label = f"{self.name}.control_affine"
+        if finite:
+            return (
+                as_vector(f0, f"{label} f0", self.nx),
+                as_matrix(G, f"{label} G", (self.nx, self.nu)),
+            )
+        want = (
+            f"real numbers, f0 of shape ({self.nx},) and G of shape ({self.nx}, {self.nu}), "
+            "with x_(k+1) = f0 + G u"
+        )
+        f0_ = f0 if _is_float_array(f0) else returned_array(f0, f"{label} (f0)", want)
+        G_ = G if _is_float_array(G) else returned_array(G, f"{label} (G)", want)
+        if G_.ndim == 1 and self.nu == 1:
+            G_ = G_.reshape(-1, 1)
+        if f0_.shape != (self.nx,):
+            raise ShapeError(f"{label} f0 has shape {f0_.shape}, expected ({self.nx},)")
+        if G_.shape != (self.nx, self.nu):
+            raise ShapeError(f"{label} G has shape {G_.shape}, expected ({self.nx}, {self.nu})")
+        return f0_, G_
 
     def affine_terms(self, x: np.ndarray, k: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(f0, G)`` with ``x_{k+1} = f0 + G u``.
@@ -129,11 +242,8 @@ class DiscreteSystem:
                 f"{self.name} does not expose a control-affine structure; "
                 "pass control_affine=(x, k) -> (f0, G) to DiscreteSystem"
             )
-        f0, G = self._control_affine(x, k)
-        return (
-            as_vector(f0, f"{self.name}.control_affine f0", self.nx),
-            as_matrix(G, f"{self.name}.control_affine G", (self.nx, self.nu)),
-        )
+        x = self._arg(x, "x", (self.nx,))
+        return self._affine(x, k, finite=True)
 
     def rollout(self, x: np.ndarray, U: np.ndarray, k: int, horizon: int) -> np.ndarray:
         """Predict ``horizon`` steps ahead from ``x`` for each input in ``U``, holding it.
@@ -151,18 +261,25 @@ class DiscreteSystem:
             system exposes its control-affine structure, the first step of a batch is computed
             from one evaluation of ``(f0, G)``.
         """
+        x = self._arg(x, "x", (self.nx,))
+        U = real_array(U, "U")
+        if U.ndim != 2 or U.shape[1] != self.nu:
+            raise ShapeError(f"U has shape {U.shape}, expected (B, {self.nu})")
+        if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 0:
+            raise ValidationError(f"horizon = {horizon!r}; it must be an integer >= 0")
         B = U.shape[0]
         out = np.empty((horizon + 1, B, self.nx))
         out[0] = x
         start = 0
-        if self._control_affine is not None and horizon > 0 and B > 1:
-            # one evaluation of (f0, G) gives x_{k+1} for every candidate input
-            f0, G = self._control_affine(x, k)
-            out[1] = np.asarray(f0, dtype=float) + U @ np.asarray(G, dtype=float).T
-            start = 1
         with np.errstate(over="ignore", invalid="ignore"):  # callers check finiteness
+            if self._control_affine is not None and horizon > 0 and B > 1:
+                # one evaluation of (f0, G) gives x_{k+1} for every candidate input; its shapes
+                # are checked, its values are not (non-finite predictions are the callers')
+                f0, G = self._affine(x, k, finite=False)
+                out[1] = f0 + U @ G.T
+                start = 1
             for i in range(start, horizon):
-                out[i + 1] = self.step_batch(out[i], U, k + i)
+                out[i + 1] = self._batch(out[i], U, k + i)
         return out
 
     def __repr__(self) -> str:
