@@ -14,11 +14,18 @@ def row_norms(M: np.ndarray, axis: int = 1) -> np.ndarray:
     """Euclidean norms along ``axis`` without overflow or underflow of the squares (a row of
     size 1e160 or 1e-200 has the norm it has, not inf or 0)."""
     M = np.asarray(M, dtype=float)
-    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        top = np.max(np.abs(M), axis=axis, keepdims=True, initial=0.0)
-        safe = np.where((top > 0) & np.isfinite(top), top, 1.0)
-        out = np.linalg.norm(M / safe, axis=axis) * np.squeeze(safe, axis=axis)
-    return np.where(np.isfinite(np.squeeze(top, axis=axis)), out, np.inf)
+    with np.errstate(over="ignore", under="ignore"):
+        out = np.sqrt(np.einsum("ij,ij->i", M, M) if axis == 1 else np.einsum("ij,ij->j", M, M))
+    # squares out of the normal range: redo those entries with a scaled norm
+    redo = ~((out > 1e-150) & (out < 1e150))
+    if redo.any():
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            top = np.max(np.abs(M), axis=axis, keepdims=True, initial=0.0)
+            safe = np.where((top > 0) & np.isfinite(top), top, 1.0)
+            scaled = np.linalg.norm(M / safe, axis=axis) * np.squeeze(safe, axis=axis)
+            scaled = np.where(np.isfinite(np.squeeze(top, axis=axis)), scaled, np.inf)
+        out = np.where(redo, scaled, out)
+    return out
 
 
 def scaled_cost(
