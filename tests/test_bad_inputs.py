@@ -623,3 +623,330 @@ def test_simulate_precheck_leaves_the_fn_batch_check_to_a_full_batch():
         dtcbf.simulate(
             one_state(), None, [0.0], steps=4, nominal=lambda k, x: [0.1], barriers=[bar]
         )
+
+
+# -- any exception raised inside a user function is wrapped and chained ------------------------
+class Boom(Exception):
+    """A user's own exception class."""
+
+
+def _boom(*args, **kwargs):
+    raise Boom("bang")
+
+
+def _raises_wrapped(call, pattern, cause=Boom):
+    with pytest.raises(dtcbf.ValidationError, match=pattern) as info:
+        call()
+    assert isinstance(info.value.__cause__, cause), info.value.__cause__
+    assert "Boom" in str(info.value) or cause is not Boom
+
+
+@pytest.mark.parametrize("cause", [Boom, RuntimeError, AssertionError, Exception])
+def test_any_exception_in_system_functions_is_wrapped(cause):
+    def raiser(*args):
+        raise cause("bang")
+
+    _raises_wrapped(
+        lambda: plant(raiser).step(np.zeros(2), np.zeros(1)), r"^plant\.step failed", cause
+    )
+    sys_b = plant(lambda x, u, k: x, step_batch=raiser)
+    _raises_wrapped(
+        lambda: sys_b.step_batch(np.zeros((2, 2)), np.zeros((2, 1))),
+        r"^plant\.step_batch failed",
+        cause,
+    )
+    sys_a = plant(lambda x, u, k: x, control_affine=raiser)
+    _raises_wrapped(
+        lambda: sys_a.affine_terms(np.zeros(2)), r"^plant\.control_affine failed", cause
+    )
+    _raises_wrapped(
+        lambda: dtcbf.simulate(plant(raiser), None, [0.0, 0.0], steps=2, nominal=zero_nominal),
+        r"^plant\.step failed",
+        cause,
+    )
+
+
+def test_any_exception_in_barrier_clf_and_class_k_functions_is_wrapped():
+    _raises_wrapped(lambda: dtcbf.Barrier(_boom, name="hb")(np.zeros(1)), r"^barrier 'hb' failed")
+    fb = dtcbf.Barrier(lambda x: 0.0, fn_batch=_boom, name="hb")
+    _raises_wrapped(lambda: fb.batch(np.zeros((2, 1))), r"^barrier 'hb' failed at the batch")
+    clf = dtcbf.CLF(_boom, c3=0.1, name="Vb")
+    _raises_wrapped(lambda: clf.report(np.zeros((2, 1, 1)), None), r"^CLF 'Vb': V failed")
+    clf_b = dtcbf.CLF(lambda x: 0.0, c3=0.1, V_batch=_boom, name="Vb")
+    _raises_wrapped(lambda: clf_b.report(np.zeros((2, 1, 1)), None), r"^CLF 'Vb': V_batch failed")
+    with pytest.raises(dtcbf.ClassKError, match=r"^ak failed .*Boom") as info:
+        dtcbf.ClassK(_boom, name="ak")
+    assert isinstance(info.value.__cause__, Boom)
+
+    def only_positive(r):  # passes the construction probes (r >= 0), fails below 0
+        if np.any(r < 0):
+            raise Boom("negative")
+        return 0.5 * r
+
+    ak = dtcbf.ClassK(only_positive, name="ak")
+    with pytest.raises(dtcbf.ClassKError, match=r"^ak failed on an array .*Boom: negative") as info:
+        ak(np.array([-1.0]))
+    assert isinstance(info.value.__cause__, Boom)
+
+
+def test_any_exception_in_nominal_and_progress_is_wrapped():
+    sys1 = one_state()
+    _raises_wrapped(
+        lambda: dtcbf.simulate(sys1, None, [0.0], steps=2, nominal=_boom), r"^nominal failed at k=0"
+    )
+    with pytest.raises(dtcbf.ValidationError, match=r"^progress failed at k_done=1") as info:
+        dtcbf.simulate(sys1, None, [0.0], steps=2, nominal=lambda k, x: [0.0], progress=_boom)
+    assert isinstance(info.value.__cause__, Boom)
+    assert info.value.trajectory.partial and info.value.trajectory.steps == 1
+
+
+def test_a_dtcbf_error_raised_inside_a_user_function_passes_unchanged():
+    err = dtcbf.InfeasibleError("mine")
+
+    def raiser(*args):
+        raise err
+
+    with pytest.raises(dtcbf.InfeasibleError) as info:
+        plant(raiser).step(np.zeros(2), np.zeros(1))
+    assert info.value is err
+    with pytest.raises(dtcbf.InfeasibleError) as info:
+        dtcbf.Barrier(raiser)(np.zeros(1))
+    assert info.value is err
+    with pytest.raises(dtcbf.InfeasibleError) as info:
+        dtcbf.simulate(one_state(), None, [0.0], steps=1, nominal=raiser)
+    assert info.value is err
+
+
+def test_keyboard_interrupt_in_a_user_function_is_not_wrapped():
+    def interrupt(*args):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt) as info:
+        dtcbf.Barrier(interrupt)(np.zeros(1))
+    assert not isinstance(info.value, dtcbf.DTCBFError)
+    with pytest.raises(dtcbf.SimulationInterrupted):
+        dtcbf.simulate(one_state(), None, [0.0], steps=2, nominal=interrupt)
+
+
+# -- the time axis must be finite -----------------------------------------------------------
+def test_simulate_time_axis_beyond_the_float_range_names_dt_and_steps():
+    s = dtcbf.LinearSystem(np.eye(2), np.ones((2, 1)), dt=1e308)
+    with pytest.raises(dtcbf.ValidationError, match=r"^dt = 1e\+308 and steps = 3 .*float range"):
+        dtcbf.simulate(s, None, [0.0, 0.0], steps=3, nominal=zero_nominal)
+    tr = dtcbf.simulate(s, None, [0.0, 0.0], steps=1, nominal=zero_nominal)  # 1e308: finite
+    assert np.isfinite(tr.t).all()
+
+
+# -- huge Python integers -------------------------------------------------------------------
+HUGE = 10**400
+
+
+@pytest.mark.parametrize(
+    "call, pattern",
+    [
+        (lambda: as_vector(HUGE, "x", 2), r"^x = .* too large for a float"),
+        (lambda: as_vector([HUGE, 1], "x"), r"^x = .* too large for a float"),
+        (lambda: as_matrix([[HUGE]], "A", (1, 1)), r"^A = .* too large for a float"),
+        (lambda: dtcbf.errors.as_real(HUGE, "a"), r"^a = .* too large for a float"),
+        (lambda: dtcbf.half_space([1.0], HUGE), r"^offset = .* too large"),
+        (lambda: dtcbf.half_space([HUGE], 1.0), r"^normal = .* too large"),
+        (lambda: dtcbf.upper_limit(0, HUGE), r"^value is .*an upper limit"),
+        (lambda: dtcbf.box([HUGE], [HUGE]), r"^lower = .* too large"),
+        (lambda: dtcbf.joint_limits([0.0], [HUGE]), r"^upper = .* too large"),
+        (lambda: dtcbf.GainCLF(targets=HUGE), r"^GainCLF targets = .* too large"),
+        (lambda: dtcbf.GainCLF(c3=HUGE), r"^GainCLF c3 = .* too large"),
+        (lambda: dtcbf.AdaptiveCBF(BAR, 2, gamma0=HUGE), r"^gamma0 = .* too large"),
+        (lambda: dtcbf.AdaptiveCBF(BAR, 3, gamma0=[HUGE, 0.5]), r"^gamma0 = .* too large"),
+        (lambda: dtcbf.AdaptiveCBF(BAR, 2, gamma_min=HUGE), r"^gamma_min = .* too large"),
+        (lambda: dtcbf.AdaptiveCBF(BAR, 2, betas=(HUGE, 1)), r"^betas\[0\] = .* too large"),
+        (lambda: dtcbf.CLF(lambda x: 0.0, c3=HUGE), r"^c3 = .* too large"),
+        (lambda: dtcbf.HighOrderCBF(BAR, (HUGE,)), r"^gamma_1 of h must be a number"),
+        (lambda: dtcbf.LinearSystem(np.eye(1), np.eye(1), dt=HUGE), r"^dt = "),
+        (
+            lambda: plant(lambda x, u, k: HUGE, nx=1).step([0.0], [0.0]),
+            r"^plant\.step returned a number too large",
+        ),
+        (
+            lambda: dtcbf.simulate(one_state(), None, [0.0], steps=2, nominal=lambda k, x: HUGE),
+            r"^nominal returned a number too large",
+        ),
+        (
+            lambda: dtcbf.simulate(one_state(), None, [0.0], steps=HUGE, nominal=zero_nominal),
+            r"^steps = .* more than any trajectory can hold",
+        ),
+    ],
+)
+def test_huge_python_integers_are_validation_errors(call, pattern):
+    with pytest.raises(dtcbf.ValidationError, match=pattern):
+        call()
+
+
+# -- names must be strings, flags booleans ----------------------------------------------------
+ARR2 = np.array([1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda name: dtcbf.upper_limit(0, 1.0, name=name),
+        lambda name: dtcbf.lower_limit(0, 1.0, name=name),
+        lambda name: dtcbf.half_space([1.0], 1.0, name=name),
+        lambda name: dtcbf.Barrier(lambda x: 0.0, name=name),
+        lambda name: dtcbf.HighOrderCBF(BAR, (0.5,), name=name),
+        lambda name: dtcbf.AdaptiveCBF(BAR, 2, name=name),
+        lambda name: dtcbf.CLF(lambda x: 0.0, c3=0.1, name=name),
+        lambda name: dtcbf.DiscreteSystem(lambda x, u, k: x, nx=1, nu=1, name=name),
+        lambda name: dtcbf.LinearSystem(np.eye(1), np.eye(1), name=name),
+        lambda name: dtcbf.ClassK(lambda r: 0.5 * r, name=name),
+        lambda name: dtcbf.Linear(0.5, name=name),
+    ],
+)
+@pytest.mark.parametrize("bad", [ARR2, [1, 2], 3, b"h"])
+def test_names_must_be_strings(call, bad):
+    with pytest.raises(dtcbf.ValidationError, match=r"^name = .*name must be a str"):
+        call(bad)
+
+
+@pytest.mark.parametrize("bad", [np.array([1, 0]), "False", None, 2, 0.5])
+def test_flags_must_be_booleans(bad):
+    with pytest.raises(dtcbf.ValidationError, match=r"^affine = .*must be True or False"):
+        dtcbf.Barrier(lambda x: 0.0, affine=bad)
+    with pytest.raises(dtcbf.ValidationError, match=r"^relaxed = .*must be True or False"):
+        dtcbf.CLF(lambda x: 0.0, c3=0.1, relaxed=bad)
+
+
+@pytest.mark.parametrize(
+    "good, want", [(True, True), (np.bool_(False), False), (1, True), (0, False)]
+)
+def test_flags_accept_bools_and_zero_one(good, want):
+    assert dtcbf.errors.as_flag(good, "f") is want
+    assert dtcbf.CLF(lambda x: 0.0, c3=0.1, relaxed=good).relaxed is want
+    assert dtcbf.Barrier(lambda x: 0.0, affine=good).affine is want
+
+
+# -- 0-d arrays where a sequence is expected ---------------------------------------------------
+def test_zero_dimensional_arrays_for_sequences():
+    with pytest.raises(dtcbf.ValidationError, match=r"^indices = array\(0\); give a sequence"):
+        dtcbf.box([0.0], [1.0], indices=np.array(0))
+    with pytest.raises(dtcbf.ValidationError, match=r"^indices = array\(0\); give a sequence"):
+        dtcbf.joint_limits([0.0], [1.0], indices=np.array(0))
+    with pytest.raises(dtcbf.ShapeError, match=r"^lower has shape \(\)"):
+        dtcbf.joint_limits(np.array(0.0), np.array(1.0))
+    with pytest.raises(dtcbf.ValidationError, match=r"^gammas = array\(0\.5\); give one class-K"):
+        dtcbf.HighOrderCBF(BAR, np.array(0.5))
+    with pytest.raises(dtcbf.ValidationError, match=r"^alphas = array\(0\.5\); give one class-K"):
+        dtcbf.AdaptiveCBF(BAR, 2, alphas=np.array(0.5))
+    # 1-d arrays still work
+    assert len(dtcbf.box([0.0], [1.0], indices=np.array([1]))) == 2
+    assert dtcbf.HighOrderCBF(BAR, np.array([0.5, 0.5])).relative_degree == 2
+
+
+# -- check_aux --------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "aux, pattern",
+    [
+        ({1}, r"^aux = \{1\} \(set\); AdaptiveCBF 'h' \(m = 3\) expects .*shapes \(2,\), \(1,\)"),
+        (b"x", r"^aux = b'x' \(bytes\)"),
+        ("ab", r"^aux = 'ab' \(str\)"),
+        ({0: 1}, r"^aux = \{0: 1\} \(dict\)"),
+        (None, r"^aux = None"),
+        ((np.zeros(2),), r"^aux has 1 entries"),
+        ((np.array([np.nan, 1.0]), np.zeros(1)), r"^aux\[0\] = .* is not finite"),
+        ((np.zeros(2), np.zeros(2)), r"^aux\[1\] has shape \(2,\), expected \(1,\)"),
+        ((np.zeros(2), "a"), r"^aux\[1\] = 'a' is not real numbers"),
+        ((np.zeros(2), np.ones(1) * 1j), r"^aux\[1\] = .* is not real numbers"),
+    ],
+)
+def test_adaptive_check_aux_names_the_entry_and_the_shapes(aux, pattern):
+    blk = dtcbf.AdaptiveCBF(BAR, 3)
+    with pytest.raises(dtcbf.ValidationError, match=pattern):
+        blk.check_aux(aux)
+    with pytest.raises(dtcbf.ValidationError, match=r"^aux\[2\]"):
+        blk.check_aux(aux, "aux[2]")
+
+
+def test_adaptive_check_aux_normalises_a_good_state():
+    blk = dtcbf.AdaptiveCBF(BAR, 3)
+    init = blk.initial_aux()
+    out = blk.check_aux(init)
+    assert isinstance(out, tuple) and all(a.dtype == np.float64 for a in out)
+    assert all(np.array_equal(a, b) and a is not b for a, b in zip(out, init))
+    out = blk.check_aux([[0.5, 0], 0.1])
+    np.testing.assert_array_equal(out[0], [0.5, 0.0])
+    np.testing.assert_array_equal(out[1], [0.1])
+    assert dtcbf.AdaptiveCBF(BAR, 1).check_aux(None) == ()
+    assert dtcbf.AdaptiveCBF(BAR, 1).check_aux(()) == ()
+
+
+@pytest.mark.parametrize(
+    "blk",
+    [dtcbf.HighOrderCBF(BAR, (0.5,)), dtcbf.CLF(lambda x: 0.0, c3=0.1, name="V")],
+    ids=["hocbf", "clf"],
+)
+def test_stateless_blocks_accept_only_none_as_aux(blk):
+    assert blk.check_aux(None) is None
+    for bad in [(), 0.5, [np.zeros(1)]]:
+        with pytest.raises(
+            dtcbf.ValidationError,
+            match=rf"^aux = .*block '{blk.name}' .*no auxiliary state; pass None",
+        ):
+            blk.check_aux(bad)
+
+
+# -- GainCLF stores the converted numbers -----------------------------------------------------
+def test_gain_clf_stores_floats():
+    g = dtcbf.GainCLF(c3="1.0", weight="2", targets=[0.1, 0.2])
+    assert type(g.c3) is float and g.c3 == 1.0
+    assert type(g.weight) is float and g.weight == 2.0
+    assert isinstance(g.targets, np.ndarray) and g.targets.dtype == np.float64
+    np.testing.assert_array_equal(g.targets, [0.1, 0.2])
+    assert g == dtcbf.GainCLF(c3=1.0, weight=2.0, targets=(0.1, 0.2))
+    assert g != dtcbf.GainCLF(c3=1.0, weight=2.0, targets=(0.1, 0.3))
+    assert hash(g) == hash(dtcbf.GainCLF(c3=1.0, weight=2.0, targets=(0.1, 0.2)))
+    # usable by an AdaptiveCBF (failed on HEAD with a UFuncTypeError when the rows were built)
+    blk = dtcbf.AdaptiveCBF(BAR, 2, clf=dtcbf.GainCLF(c3="0.5", weight="1.0"))
+    xs = np.zeros((3, 1, 1))
+    rows = blk.rows(xs, np.array([[0.0, 0.5, 0.0]]), blk.initial_aux())
+    assert np.isfinite(rows).all()
+
+
+# -- masked arrays ------------------------------------------------------------------------------
+def test_masked_arrays_are_refused():
+    mx = np.ma.masked_array([0.0, 1.0], mask=[0, 1])
+    with pytest.raises(dtcbf.ValidationError, match=r"^x is a masked array .*x\.filled\(value\)"):
+        as_vector(mx, "x", 2)
+    with pytest.raises(dtcbf.ValidationError, match=r"^A is a masked array"):
+        as_matrix(np.ma.masked_array(np.eye(2)), "A", (2, 2))
+    sys_ = dtcbf.LinearSystem(np.eye(2), np.ones((2, 1)))
+    with pytest.raises(dtcbf.ValidationError, match=r"^x is a masked array"):
+        sys_.step(mx, [0.0])
+    with pytest.raises(dtcbf.ValidationError, match=r"^x0 is a masked array"):
+        dtcbf.simulate(sys_, None, mx, steps=1, nominal=zero_nominal)
+    with pytest.raises(dtcbf.ValidationError, match=r"^a is a masked array"):
+        dtcbf.errors.as_real(np.ma.masked_array(1.0), "a")
+
+
+# -- Trajectory paths -------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [None, True, b"x", 1.5, ""])
+def test_trajectory_save_and_load_need_a_path(tmp_path, bad):
+    tr = dtcbf.simulate(one_state(), None, [0.0], steps=1, nominal=zero_nominal)
+    with pytest.raises(
+        dtcbf.ValidationError, match=r"^path = .*Trajectory\.load needs a file path"
+    ):
+        dtcbf.Trajectory.load(bad)
+    with pytest.raises(
+        dtcbf.ValidationError, match=r"^path = .*Trajectory\.save needs a file path"
+    ):
+        tr.save(bad)
+
+
+def test_trajectory_save_nested_too_deeply(tmp_path):
+    tr = dtcbf.simulate(one_state(), None, [0.0], steps=1, nominal=zero_nominal)
+    deep = os.path.join(tmp_path, *["a"] * 2000, "t.npz")
+    try:
+        tr.save(deep)
+    except dtcbf.ValidationError as exc:
+        assert str(exc).startswith("path = ") and "nested too deeply" in str(exc)
+        assert isinstance(exc.__cause__, RecursionError)
+    except OSError:
+        pass  # the file system's own answer (e.g. a path too long) may stay an OSError

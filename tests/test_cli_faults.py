@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -152,6 +153,10 @@ def test_odd_arguments_exit_2_with_one_line(tmp_path, capsys, args, fragment):
     assert code == 2 and len(message_lines(err)) == 1 and fragment in err, err
 
 
+@pytest.mark.skipif(
+    not (os.path.exists("/dev/full") and stat.S_ISCHR(os.stat("/dev/full").st_mode)),
+    reason="needs the /dev/full character device",
+)
 def test_stdout_on_a_full_device_is_one_line(tmp_path):
     with open("/dev/full", "w") as full:
         proc = subprocess.run(
@@ -181,7 +186,7 @@ STARTS = (
 
 
 def _interrupt_at(
-    tmp_path: Path, delays: list[float], steps: int, start: list[str]
+    tmp_path: Path, delays: list[float], steps: int, start: list[str], sig: int = signal.SIGINT
 ) -> tuple[int, str]:
     proc = subprocess.Popen(
         [*start, "reproduce", "hocbf", "--set", f"arm.steps={steps}", "--out", str(tmp_path)],
@@ -191,7 +196,7 @@ def _interrupt_at(
     for d in delays:
         time.sleep(max(0.0, t0 + d - time.perf_counter()))
         if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
     return proc.returncode, err
 
@@ -213,10 +218,11 @@ def _fuzz_cases() -> list[tuple[float, ...]]:
 @pytest.mark.parametrize("delays", _fuzz_cases(), ids=lambda d: "+".join(f"{x:.3f}" for x in d))
 def test_interrupt_at_any_moment_keeps_the_contract(tmp_path, delays):
     start = STARTS[int(delays[0] * 1000) % 2]
+    sig = signal.SIGTERM if int(delays[0] * 1000) % 5 == 0 else signal.SIGINT
     # a first complete invocation, so that a stale summary would be there to be paired
     out = tmp_path / "out"
     assert cli.main(["reproduce", "hocbf", "--set", "arm.steps=25", "--out", str(out)]) == 0
-    code, err = _interrupt_at(out, list(delays), steps=300, start=start)
+    code, err = _interrupt_at(out, list(delays), steps=300, start=start, sig=sig)
     assert code in EXITS, (code, err)
     assert "Traceback" not in err, err
     lines = message_lines(err)

@@ -41,7 +41,19 @@ from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .cbf import psi_table, require_relative_degree
 from .classk import ClassK, as_class_k
-from .errors import ClassKError, ValidationError, _short, as_real, known_kwargs, real_array
+from .errors import (
+    ClassKError,
+    ShapeError,
+    ValidationError,
+    _float_array,
+    _NotReal,
+    _short,
+    as_items,
+    as_name,
+    as_real,
+    known_kwargs,
+    real_array,
+)
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
 
@@ -125,14 +137,33 @@ class GainCLF:
             raise ValidationError(
                 f"rate = {self.rate!r}; use 'literal' (c3 gamma^2) or 'value' (c3 V)"
             )
-        _nonneg(self.c3, "GainCLF c3", positive=True)
-        _nonneg(self.weight, "GainCLF weight", positive=True)
+        c3 = _nonneg(self.c3, "GainCLF c3", positive=True)
+        weight = _nonneg(self.weight, "GainCLF weight", positive=True)
         targets = real_array(self.targets, "GainCLF targets", what="a number or one per gain")
         if targets.ndim > 1 or not np.isfinite(targets).all():
             raise ValidationError(
-                f"GainCLF targets = {self.targets!r}; give a finite number or one per gain "
+                f"GainCLF targets = {_short(self.targets)}; give a finite number or one per gain "
                 "gamma_1 .. gamma_(m-1)"
             )
+        targets = np.array(targets, dtype=float)  # a copy the caller cannot change
+        targets.setflags(write=False)
+        # store the converted values: a GainCLF(c3="1.0") holds the float 1.0
+        object.__setattr__(self, "c3", c3)
+        object.__setattr__(self, "weight", weight)
+        object.__setattr__(self, "targets", targets)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, GainCLF):
+            return NotImplemented
+        return (
+            (self.c3, self.weight, self.rate) == (other.c3, other.weight, other.rate)
+            and self.targets.shape == other.targets.shape
+            and bool(np.array_equal(self.targets, other.targets))
+        )
+
+    def __hash__(self) -> int:
+        t = np.asarray(self.targets)
+        return hash((t.shape, tuple(t.ravel().tolist()), self.c3, self.weight, self.rate))
 
 
 GainCLF.__init__ = known_kwargs(GainCLF.__init__)  # type: ignore[method-assign]
@@ -187,7 +218,7 @@ class AdaptiveCBF(ConstraintBlock):
         if not isinstance(m, (int, np.integer)) or isinstance(m, bool) or m < 1:
             raise ValidationError(f"relative_degree = {m!r}; it must be an integer >= 1")
         self.barrier = barrier
-        self.name = name or barrier.name
+        self.name = as_name(name, default=barrier.name)
         self.m = int(m)
         self.gamma_min = _in_unit(gamma_min, "gamma_min")
         self.gamma_max = _in_unit(gamma_max, "gamma_max")
@@ -222,16 +253,17 @@ class AdaptiveCBF(ConstraintBlock):
             )
         else:
             example = ", ".join(["0.5"] * self.m) + ("," if self.m == 1 else "")
-            if isinstance(alphas, (str, bytes)) or not hasattr(alphas, "__len__"):
+            items = as_items(alphas)
+            if items is None:
                 raise ValidationError(
-                    f"alphas = {alphas!r}; give one class-K function per order, m = {self.m} "
-                    f"of them, e.g. alphas=({example})"
+                    f"alphas = {_short(alphas)}; give one class-K function per order, "
+                    f"m = {self.m} of them, e.g. alphas=({example})"
                 )
-            if len(alphas) != self.m:
-                raise ValidationError(f"alphas has {len(alphas)} entries, expected m = {self.m}")
+            if len(items) != self.m:
+                raise ValidationError(f"alphas has {len(items)} entries, expected m = {self.m}")
             # the same conversion (and checks and messages) as HighOrderCBF(alphas=...)
             self.alphas = tuple(
-                as_class_k(a, f"alpha_{i + 1} of {self.name}") for i, a in enumerate(alphas)
+                as_class_k(a, f"alpha_{i + 1} of {self.name}") for i, a in enumerate(items)
             )
         if clf is not None and not isinstance(clf, GainCLF):
             raise ValidationError(
@@ -304,6 +336,52 @@ class AdaptiveCBF(ConstraintBlock):
             np.concatenate([[self.gamma0[i - 1]], np.zeros(self.m - i - 1)])
             for i in range(1, self.m)
         )
+
+    def check_aux(self, aux: Any, label: str = "aux") -> tuple[np.ndarray, ...]:
+        """``aux`` (a user-supplied auxiliary state of this block) checked and normalised.
+
+        The state is a tuple (or list) of ``m - 1`` arrays, the ``i``-th (from 1) of shape
+        ``(m - i,)``: the chain ``(gamma_{i,1}, ..., gamma_{i,m-i})`` of gain ``gamma_i``, as
+        :meth:`initial_aux` returns it. With ``m = 1`` there is no gain chain: ``()`` (or
+        ``None``). ``label`` is how messages name the argument (e.g. ``"aux[2]"``).
+
+        Returns:
+            The state as a tuple of new float arrays.
+
+        Raises:
+            ValidationError: naming ``label``, the block and the expected shapes.
+        """
+        n = self.m - 1
+        shapes = [(self.m - i,) for i in range(1, self.m)]
+        want = (
+            f"AdaptiveCBF {self.name!r} (m = {self.m}) expects its auxiliary state as a tuple "
+            f"of m - 1 = {n} real finite arrays"
+            + (f" of shapes {', '.join(str(s) for s in shapes)}" if n else " (i.e. ())")
+            + ", the chain state of each adaptive gain (see initial_aux())"
+        )
+        if aux is None and n == 0:
+            return ()
+        if not isinstance(aux, (tuple, list)):
+            raise ValidationError(f"{label} = {_short(aux)} ({type(aux).__name__}); {want}")
+        if len(aux) != n:
+            raise ValidationError(f"{label} has {len(aux)} entries; {want}")
+        out = []
+        for i, (entry, shape) in enumerate(zip(aux, shapes)):
+            where = f"{label}[{i}]"
+            try:
+                arr = _float_array(entry, strings=False)
+            except _NotReal as exc:
+                raise ValidationError(
+                    f"{where} = {_short(entry)} is not real numbers ({exc.reason}); {want}"
+                ) from None
+            if arr.ndim == 0 and shape == (1,):
+                arr = arr.reshape(1)
+            if arr.shape != shape:
+                raise ShapeError(f"{where} has shape {arr.shape}, expected {shape}; {want}")
+            if not np.isfinite(arr).all():
+                raise ValidationError(f"{where} = {_short(entry)} is not finite; {want}")
+            out.append(np.array(arr, dtype=float))
+        return tuple(out)
 
     def next_aux(self, aux: tuple[np.ndarray, ...], extras: np.ndarray) -> tuple[np.ndarray, ...]:
         return tuple(

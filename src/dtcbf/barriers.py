@@ -17,6 +17,9 @@ from .errors import (
     ValidationError,
     _is_float_array,
     _short,
+    as_flag,
+    as_items,
+    as_name,
     as_real,
     as_vector,
     known_kwargs,
@@ -24,10 +27,10 @@ from .errors import (
     returned_array,
 )
 
-# The ordinary ways a user's h fails on a state it cannot read (an index beyond the state, a
-# matmul of the wrong size, a type it does not handle): reported as a ValidationError naming
-# the barrier, with the original exception chained.
-_EVAL_ERRORS = (LookupError, TypeError, ValueError, ArithmeticError, AttributeError)
+# Any Exception raised by a user's h (an index beyond the state, a matmul of the wrong size, a
+# type it does not handle, the user's own exception class) is reported as a ValidationError
+# naming the barrier, with the original exception chained; a DTCBFError passes unchanged.
+_EVAL_ERRORS = (Exception,)
 
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
 
@@ -63,14 +66,15 @@ class Barrier:
         fn_batch: Callable[[np.ndarray], Any] | None = None,
         affine: bool = False,
     ) -> None:
+        name = as_name(name)
         if not callable(fn):
             raise ValidationError(f"barrier {name!r}: fn must be callable x -> h(x), got {fn!r}")
         if fn_batch is not None and not callable(fn_batch):
             raise ValidationError(f"barrier {name!r}: fn_batch must be callable or None")
         self.fn = fn
         self.fn_batch = fn_batch
-        self.name = str(name)
-        self.affine = bool(affine)
+        self.name = name
+        self.affine = as_flag(affine, "affine")
         # one-time checks of fn_batch against fn and of the affine claim (see batch)
         self._batch_checked = fn_batch is None
         self._affine_checked = not self.affine
@@ -244,6 +248,7 @@ def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     b = as_real(offset, "offset")
     if not np.isfinite(b):
         raise ValidationError(f"offset is {offset!r}; it must be finite")
+    name = as_name(name)
     out = Barrier(lambda x: b - a @ x, name=name, fn_batch=lambda X: b - X @ a, affine=True)
     out._exact_nx = a.shape[0]
     return out
@@ -274,10 +279,11 @@ def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     """``h(x) = value - x[index]`` (safe where ``x[index] <= value``)."""
     i = _index(index, "index")
     v = _limit(value, "an upper limit")
+    name = as_name(name, default=f"x{i}_max")
     return _reads(
         Barrier(
             lambda x: v - x[i],
-            name=name or f"x{i}_max",
+            name=name,
             fn_batch=lambda X: v - X[:, i],
             affine=True,
         ),
@@ -289,10 +295,11 @@ def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     """``h(x) = x[index] - value`` (safe where ``x[index] >= value``)."""
     i = _index(index, "index")
     v = _limit(value, "a lower limit")
+    name = as_name(name, default=f"x{i}_min")
     return _reads(
         Barrier(
             lambda x: x[i] - v,
-            name=name or f"x{i}_min",
+            name=name,
             fn_batch=lambda X: X[:, i] - v,
             affine=True,
         ),
@@ -320,11 +327,12 @@ def box(
     if indices is None:
         idx = list(range(lo.shape[0]))
     else:
-        if isinstance(indices, (str, bytes)) or not hasattr(indices, "__iter__"):
+        items = as_items(indices)
+        if items is None:
             raise ValidationError(
                 f"indices = {_short(indices)}; give a sequence of state indices, one per limit"
             )
-        idx = [_index(i, f"indices[{j}]") for j, i in enumerate(indices)]
+        idx = [_index(i, f"indices[{j}]") for j, i in enumerate(items)]
     if (
         not isinstance(names, (tuple, list))
         or len(names) != 2

@@ -79,6 +79,24 @@ class ConstraintBlock(abc.ABC):
         """The auxiliary state at ``k = 0``."""
         return None
 
+    def check_aux(self, aux: Any, label: str = "aux") -> Any:
+        """A user-supplied auxiliary state ``aux`` for this block, checked and normalised.
+
+        Default (a stateless block): only ``None`` is accepted, and returned. ``label`` is how
+        messages name the argument (e.g. ``"aux[1]"``).
+
+        Raises:
+            ValidationError: for anything else.
+        """
+        if aux is None:
+            return None
+        from .errors import ValidationError, _short
+
+        raise ValidationError(
+            f"{label} = {_short(aux)}: block {getattr(self, 'name', '?')!r} "
+            f"({type(self).__name__}) has no auxiliary state; pass None"
+        )
+
     def next_aux(self, aux: Any, extras: np.ndarray) -> Any:
         """The auxiliary state at ``k + 1`` once ``extras`` were applied at ``k``."""
         return aux

@@ -25,7 +25,15 @@ import numpy as np
 from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .classk import ClassK, as_class_k
-from .errors import RelativeDegreeError, ValidationError, _short, as_vector, known_kwargs
+from .errors import (
+    RelativeDegreeError,
+    ValidationError,
+    _short,
+    as_items,
+    as_name,
+    as_vector,
+    known_kwargs,
+)
 from .systems import DiscreteSystem
 
 __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
@@ -180,6 +188,8 @@ class HighOrderCBF(ConstraintBlock):
         alphas: Sequence[Any] | None = None,
         name: str | None = None,
     ) -> None:
+        if name is not None:
+            name = as_name(name)
         if not isinstance(barrier, Barrier):
             if not callable(barrier):
                 raise ValidationError(f"barrier must be a Barrier or a callable, got {barrier!r}")
@@ -190,12 +200,12 @@ class HighOrderCBF(ConstraintBlock):
             )
         given = gammas if gammas is not None else alphas
         label = "gammas" if gammas is not None else "alphas"
-        if isinstance(given, (str, bytes)) or not hasattr(given, "__len__"):
+        spec = as_items(given)
+        if spec is None:
             raise ValidationError(
-                f"{label} = {given!r}; give one class-K gain per order, e.g. {label}=(0.5,) for "
-                f"relative degree 1 or {label}=(0.5, 0.5) for relative degree 2"
+                f"{label} = {_short(given)}; give one class-K gain per order, e.g. "
+                f"{label}=(0.5,) for relative degree 1 or {label}=(0.5, 0.5) for relative degree 2"
             )
-        spec = list(given)  # type: ignore[arg-type]
         if len(spec) < 1:
             raise ValidationError(
                 "gammas/alphas is empty; the relative degree m = len(gammas) must be >= 1"

@@ -12,7 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ClassKError, ValidationError, as_real, known_kwargs, returned_array
+from .errors import (
+    ClassKError,
+    DTCBFError,
+    ValidationError,
+    as_name,
+    as_real,
+    known_kwargs,
+    returned_array,
+)
 
 __all__ = ["ClassK", "Linear", "as_class_k"]
 
@@ -41,10 +49,11 @@ class ClassK:
     def __init__(
         self, fn: Callable[[Any], Any], *, name: str = "alpha", linear_gain: float | None = None
     ):
+        name = as_name(name)
         if not callable(fn):
             raise ClassKError(f"{name} must be callable r -> alpha(r), got {fn!r}")
         self.fn = fn
-        self.name = str(name)
+        self.name = name
         if linear_gain is not None:
             g = as_real(linear_gain, f"{name}: linear_gain", error=ClassKError)
             if not np.isfinite(g) or not 0.0 < g <= 1.0:
@@ -62,6 +71,8 @@ class ClassK:
         try:
             raw0 = self.fn(np.zeros(1))
             raw = self.fn(_PROBES.copy())
+        except DTCBFError:
+            raise
         except Exception as exc:  # noqa: BLE001 - report any failure of the user's function
             raise ClassKError(
                 f"{name} failed when called on an array of arguments: {exc!r}; "
@@ -98,8 +109,19 @@ class ClassK:
     def __call__(self, r: Any) -> np.ndarray:
         if self.linear_gain is not None:
             return self.linear_gain * np.asarray(r, dtype=float)
+        arg = np.asarray(r, dtype=float)
         try:
-            return returned_array(self.fn(np.asarray(r, dtype=float)), self.name, "real numbers")
+            raw = self.fn(arg)
+        except DTCBFError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
+            raise ClassKError(
+                f"{self.name} failed on an array of shape {arg.shape}: "
+                f"{type(exc).__name__}: {exc}; class-K functions must accept NumPy arrays "
+                "element-wise (including negative arguments outside the safe set)"
+            ) from exc
+        try:
+            return returned_array(raw, self.name, "real numbers")
         except ValidationError as exc:
             raise ClassKError(str(exc)) from exc
 
@@ -120,6 +142,7 @@ def Linear(gamma: float, *, name: str = "gamma") -> ClassK:
     Raises:
         ClassKError: if ``gamma`` is not a finite number in ``(0, 1]``.
     """
+    name = as_name(name)
     try:
         g = as_real(gamma, name, error=ClassKError)
     except ClassKError as exc:

@@ -21,12 +21,15 @@ from .errors import (
     ShapeError,
     ValidationError,
     _short,
+    as_flag,
+    as_name,
     as_real,
     known_kwargs,
     returned_array,
 )
 
-_EVAL_ERRORS = (LookupError, TypeError, ValueError, ArithmeticError, AttributeError)
+# any Exception raised by V / V_batch is wrapped (chained); a DTCBFError passes unchanged
+_EVAL_ERRORS = (Exception,)
 
 __all__ = ["CLF", "clf_decrease"]
 
@@ -74,6 +77,7 @@ class CLF(ConstraintBlock):
         V_batch: Callable[[np.ndarray], Any] | None = None,
         name: str = "V",
     ) -> None:
+        name = as_name(name)
         if not callable(V):
             raise ValidationError(f"V must be callable x -> V(x), got {V!r}")
         if V_batch is not None and not callable(V_batch):
@@ -87,8 +91,8 @@ class CLF(ConstraintBlock):
         self.c3 = _positive(c3, "c3")
         self.weight = _positive(weight, "weight")
         self.rate = rate
-        self.relaxed = bool(relaxed)
-        self.name = str(name)
+        self.relaxed = as_flag(relaxed, "relaxed")
+        self.name = name
 
     # -- block protocol ---------------------------------------------------------------------
     @property

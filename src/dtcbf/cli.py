@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 MAX_MESSAGE = 300  # characters of an error's text on its one line
+_MAX_CONFIG_BYTES = 16 * 2**20
 
 _LONG_ARRAY = r"\[[^\[\]]{60,}\]"
 
@@ -56,6 +57,8 @@ def _check_writable(out: Path) -> str | None:
         os.unlink(probe)
     except OSError as exc:
         return exc.strerror or str(exc)
+    except RecursionError:  # pathlib creates parents recursively: a path thousands deep
+        return "the path is nested too deeply to create"
     return None
 
 
@@ -103,6 +106,22 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--config", type=Path, help="JSON file of settings to override (applied before --set)"
     )
+    bench = sub.add_parser(
+        "bench",
+        help="time the filter step on the benchmark cases, side by side with DAQP alone and "
+        "SciPy SLSQP; writes OUT/bench.json",
+    )
+    bench.add_argument("--out", default="results", type=Path, help="output folder")
+    bench.add_argument(
+        "--cases", default="hocbf,adaptive,example1,unicycle",
+        help="comma-separated cases (default: all of hocbf,adaptive,example1,unicycle)",
+    )  # fmt: skip
+    bench.add_argument(
+        "--states", default=200, type=int, help="states sampled for the side-by-side timings"
+    )
+    bench.add_argument(
+        "--no-reproduce", action="store_true", help="skip timing 'dtcbf reproduce all'"
+    )
     sub.add_parser("list", help="list the experiments")
     show = sub.add_parser("config", help="print an experiment's default settings as JSON")
     show.add_argument("experiment", choices=list(REGISTRY))
@@ -118,9 +137,17 @@ def _load_overrides(config_file: Path | None, items: Sequence[str]) -> dict:
     data: dict = {}
     if config_file is not None:
         try:
-            data = json.loads(config_file.read_text())
+            with open(config_file, "rb") as fh:  # bounded: --config /dev/zero must not hang
+                raw = fh.read(_MAX_CONFIG_BYTES + 1)
         except OSError as exc:
             raise ConfigError(f"--config {config_file}: cannot read it ({exc.strerror})") from exc
+        if len(raw) > _MAX_CONFIG_BYTES:
+            raise ConfigError(
+                f"--config {config_file}: larger than {_MAX_CONFIG_BYTES // 2**20} MiB; "
+                "a settings file is a small JSON object"
+            )
+        try:
+            data = json.loads(raw.decode())
         except (ValueError, RecursionError) as exc:  # JSONDecodeError, not UTF-8, too deep
             raise ConfigError(f"--config {config_file}: not valid JSON ({exc})") from exc
         if not isinstance(data, dict):
@@ -249,8 +276,36 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     return status
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from .bench import CASES, format_bench, run_bench
+
+    cases = [c.strip() for c in str(args.cases).split(",") if c.strip()]
+    unknown = [c for c in cases if c not in CASES]
+    if unknown or not cases:
+        print(
+            f"dtcbf: error: --cases {args.cases!r}: unknown case(s) {unknown}; choose from "
+            + ", ".join(CASES),
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    if args.states < 1:
+        print(f"dtcbf: error: --states {args.states}: give at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    problem = _check_writable(args.out)
+    if problem is not None:
+        print(f"dtcbf: error: --out {one_line(args.out, 80)}: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    doc = run_bench(
+        args.out, cases=cases, states=args.states, reproduce=not args.no_reproduce,
+        progress=lambda name: print(f"dtcbf bench: {name} ...", file=sys.stderr, flush=True),
+    )  # fmt: skip
+    print(format_bench(doc))
+    print(f"-> {args.out / 'bench.json'}")
+    return EXIT_OK
+
+
 def _on_interrupt(signum: int, frame: object) -> None:
-    """SIGINT: the first raises ``KeyboardInterrupt`` (deferred while results are written);
+    """SIGINT (or SIGTERM): the first raises ``KeyboardInterrupt`` (deferred while results are written);
     the second is acknowledged, so the partial results it would cut short are saved; a third
     outside a save raises again (a way out should anything swallow the first)."""
     n = _io.note_interrupt()
@@ -285,10 +340,11 @@ def console_main() -> int:
 
 def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) -> int:
     """Run the command line; returns the exit code (see the module docstring)."""
-    try:
+    try:  # SIGTERM (a scheduler's or `kill`'s stop) is handled like Ctrl-C
         previous = signal.signal(signal.SIGINT, _on_interrupt)
+        previous_term = signal.signal(signal.SIGTERM, _on_interrupt)
     except ValueError:  # not the main thread (an embedding application): keep its handler
-        previous = None
+        previous = previous_term = None
     try:
         try:
             code = _main(argv)
@@ -301,7 +357,8 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
             print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)
             code = EXIT_INTERRUPTED
         try:
-            sys.stdout.flush()
+            if sys.stdout is not None:  # None when started with stdout closed (>&-)
+                sys.stdout.flush()
         except BrokenPipeError:  # e.g. piped into head: not an error
             _quiet_stdout()
         except OSError as exc:  # e.g. stdout on a full disk
@@ -323,6 +380,7 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous if _restore_handler else signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, previous_term if _restore_handler else signal.SIG_IGN)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -346,6 +404,8 @@ def _main(argv: Sequence[str] | None) -> int:
         cfg = get(args.experiment).Config()
         print(json.dumps(finite_or_none(dataclasses.asdict(cfg)), indent=2))
         return EXIT_OK
+    if args.command == "bench":
+        return _bench(args)
     from .errors import ConfigError
     from .experiments import REGISTRY
 

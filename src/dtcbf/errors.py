@@ -28,6 +28,8 @@ __all__ = [
     "ConfigError",
     "ArgumentError",
     "known_kwargs",
+    "as_flag",
+    "as_name",
 ]
 
 
@@ -143,18 +145,26 @@ def _float_array(value: Any, *, strings: bool = True) -> np.ndarray:
     returns ``"1.5"`` is broken even though the text reads as a number).
 
     Raises:
-        _NotReal: with ``reason`` one of ``"complex"``, ``"string"``, ``"none"``, ``"other"``.
+        _NotReal: with ``reason`` one of ``"complex"``, ``"string"``, ``"none"``, ``"masked"``,
+            ``"overflow"`` (an integer beyond the float range), ``"other"``.
     """
     if isinstance(value, np.ndarray):  # the common cases first: they are on hot paths
+        if type(value) is not np.ndarray and isinstance(value, np.ma.MaskedArray):
+            raise _NotReal("masked")  # np.asarray would drop the mask silently
         if value.dtype == np.float64:
             return value
         if value.dtype.kind in "iub":
             return value.astype(float)
     elif isinstance(value, (float, int, np.floating, np.integer)):
-        return np.asarray(value, dtype=float)
+        try:
+            return np.asarray(value, dtype=float)
+        except OverflowError as exc:  # a Python int beyond the float range (10**400)
+            raise _NotReal("overflow") from exc
     try:
         arr = np.asarray(value)
-    except (TypeError, ValueError, OverflowError) as exc:  # ragged nesting, odd objects
+    except OverflowError as exc:
+        raise _NotReal("overflow") from exc
+    except (TypeError, ValueError) as exc:  # ragged nesting, odd objects
         raise _NotReal("other") from exc
     kind = arr.dtype.kind
     if kind == "c":
@@ -171,11 +181,14 @@ def _float_array(value: Any, *, strings: bool = True) -> np.ndarray:
             raise _NotReal("complex")
     try:
         return arr.astype(float)
-    except (TypeError, ValueError, OverflowError) as exc:
+    except OverflowError as exc:
+        raise _NotReal("overflow") from exc
+    except (TypeError, ValueError) as exc:
         raise _NotReal("other") from exc
 
 
 _COMPLEX_FIX = "imaginary parts are never dropped silently: pass np.real(...) if they are zero"
+_OVERFLOW = "a number too large for a float (beyond +-1.8e308)"
 
 
 def real_array(value: Any, name: str, *, what: str = "an array of numbers") -> np.ndarray:
@@ -193,6 +206,15 @@ def real_array(value: Any, name: str, *, what: str = "an array of numbers") -> n
                 f"{name} holds complex values ({_short(value)}); {name} must be real "
                 f"({_COMPLEX_FIX})"
             ) from None
+        if exc.reason == "masked":
+            raise ValidationError(
+                f"{name} is a masked array ({_short(value)}); pass {name}.filled(value) or a "
+                "plain array (masks are never dropped silently)"
+            ) from None
+        if exc.reason == "overflow":
+            raise ValidationError(
+                f"{name} = {_short(value)} holds {_OVERFLOW}; {name} must be {what}"
+            ) from exc.__cause__
         raise ValidationError(f"{name} must be {what}, got {_short(value)}") from exc.__cause__
 
 
@@ -216,6 +238,8 @@ def returned_array(value: Any, source: str, expected: str) -> np.ndarray:
             "complex": "complex values",
             "string": "a string",
             "none": "None" if value is None else "None entries",
+            "masked": "a masked array",
+            "overflow": _OVERFLOW,
         }.get(exc.reason, f"a {type(value).__name__}, not numbers")
         fix = f" ({_COMPLEX_FIX})" if exc.reason == "complex" else ""
         raise ValidationError(
@@ -239,13 +263,71 @@ def as_real(value: Any, name: str, *, error: type[ValidationError] | None = None
         )
     if value is None or isinstance(value, (bytes, bytearray)):
         raise cls(f"{name} must be a number, got {_short(value)}")
+    if isinstance(value, np.ma.MaskedArray):
+        raise cls(
+            f"{name} is a masked array ({_short(value)}); pass {name}.filled(value) or a plain "
+            "number"
+        )
     try:
         arr = np.asarray(value)
         if arr.ndim != 0:
             raise TypeError("not a scalar")
         return float(arr) if arr.dtype.kind in "fiub" else float(value)
-    except (TypeError, ValueError, OverflowError) as exc:
+    except OverflowError as exc:
+        raise cls(
+            f"{name} = {_short(value)} is {_OVERFLOW}; {name} must be a finite number"
+        ) from exc
+    except (TypeError, ValueError) as exc:
         raise cls(f"{name} must be a number, got {_short(value)}") from exc
+
+
+def as_flag(value: Any, name: str) -> bool:
+    """A boolean argument ``name``: ``True``/``False``, a NumPy bool or the integers 0 and 1.
+
+    Anything else (an array, a string such as ``"False"``, ``None``, ``2``) is refused rather
+    than read by its truth value.
+
+    Raises:
+        ValidationError: naming ``name`` and the value.
+    """
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)) and value in (0, 1):
+        return bool(value)
+    raise ValidationError(
+        f"{name} = {_short(value)} ({type(value).__name__}); {name} must be True or False"
+    )
+
+
+def as_name(value: Any, name: str = "name", *, default: str | None = None) -> str:
+    """A label argument ``name``: a ``str`` (``None`` or ``""`` give ``default`` when one is set).
+
+    Raises:
+        ValidationError: if ``value`` is not a string (an array, a list, a number, ...).
+    """
+    if default is not None and (value is None or (isinstance(value, str) and value == "")):
+        return default
+    if not isinstance(value, str):
+        raise ValidationError(
+            f"{name} = {_short(value)} ({type(value).__name__}); {name} must be a str, "
+            f"e.g. {name}='h1'"
+        )
+    return str(value)
+
+
+def as_items(value: Any) -> list[Any] | None:
+    """The entries of a sequence-like ``value`` as a list, or ``None`` if it is not one
+    (a string, bytes, a number, a 0-d array, a mapping, an object that cannot be iterated)."""
+    if isinstance(value, (str, bytes, bytearray, dict)):
+        return None
+    if not (hasattr(value, "__len__") or hasattr(value, "__iter__")):
+        return None
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return None
+    try:
+        return list(value)
+    except Exception:  # noqa: BLE001 - a broken __iter__ / __len__ is "not a sequence"
+        return None
 
 
 def as_vector(

@@ -39,7 +39,14 @@ from typing import Any
 import numpy as np
 
 from .blocks import ConstraintBlock
-from .errors import InfeasibleError, SolverError, ValidationError, as_vector, known_kwargs
+from .errors import (
+    InfeasibleError,
+    SolverError,
+    ValidationError,
+    as_flag,
+    as_vector,
+    known_kwargs,
+)
 from .evaluate import HostEvaluator, affinity, probe_points
 from .infeasibility import describe, diagnose, least_violation
 from .options import FilterOptions
@@ -270,7 +277,7 @@ class SafetyFilter:
                 f"input_weight = {input_weight!r}; it must be a finite number > 0"
             )
         self.input_weight = w
-        if infeasible not in POLICIES:
+        if not isinstance(infeasible, str) or infeasible not in POLICIES:
             raise ValidationError(
                 f"infeasible = {infeasible!r}; choose one of {', '.join(POLICIES)}"
             )
@@ -295,7 +302,7 @@ class SafetyFilter:
             self._input_scale: np.ndarray | None = s
         else:
             self._input_scale = None
-        self._check_rd = bool(check_relative_degree)
+        self._check_rd = as_flag(check_relative_degree, "check_relative_degree")
         self._rd_checked = False
 
         # Layout of z = (u, extras of block 0, extras of block 1, ...).
@@ -344,6 +351,24 @@ class SafetyFilter:
         x = as_vector(x, "x", self.system.nx)
         u_nom = as_vector(u_nom, "u_nom", self.system.nu)
         return x, u_nom
+
+    def _aux(self, aux: Any) -> tuple[Any, ...]:
+        """The blocks' auxiliary states: the filter's own, or a user's, checked per block."""
+        if aux is None:
+            return self.aux
+        if not isinstance(aux, (tuple, list)):
+            raise ValidationError(
+                f"aux = {aux!r}; give a tuple with one entry per block, in the order "
+                f"{[b.name for b in self.blocks]} (use filter.aux as a template)"
+            )
+        if len(aux) != len(self.blocks):
+            raise ValidationError(
+                f"aux has {len(aux)} entries, expected {len(self.blocks)} (one per block, "
+                f"in the order {[b.name for b in self.blocks]}; use filter.aux as a template)"
+            )
+        return tuple(
+            b.check_aux(a, label=f"aux[{j}]") for j, (b, a) in enumerate(zip(self.blocks, aux))
+        )
 
     def check_relative_degree(self, x: Any, k: int = 0) -> None:
         """Check every CBF's declared relative degree against the system at ``x``."""
@@ -425,7 +450,7 @@ class SafetyFilter:
         """The linearised per-step problem at ``(x, u_nom)``, for inspection (see :class:`StepProblem`)."""
         x, u_nom = self._inputs(x, u_nom)
         k = _step_index(k)
-        ctx = self._context(x, k, self.aux if aux is None else tuple(aux), u_nom)
+        ctx = self._context(x, k, self._aux(aux), u_nom)
         g0, J, affine, curvature, _ = self._probe(ctx)
         return StepProblem(
             z0=ctx.z0, J=J, c=g0 - J @ ctx.z0, g0=g0, curvature=curvature, affine=affine,
@@ -441,8 +466,19 @@ class SafetyFilter:
         x = as_vector(x, "x", self.system.nx)
         z = as_vector(z, "z", self.nz)
         k = _step_index(k)
-        ctx = self._context(x, k, self.aux if aux is None else tuple(aux), z[: self.system.nu])
+        ctx = self._context(x, k, self._aux(aux), z[: self.system.nu])
         return self._evaluator.rows_exact(ctx, z)[0]
+
+    def jacobian_at(
+        self, x: Any, z: Any, k: int = 0, *, aux: tuple[Any, ...] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The rows ``g(z)`` and their Jacobian ``dg/dz`` ``(n_rows, nz)`` at ``z``, by the
+        tangent stencil the solver uses (central differences, ``grad_step`` scaled units)."""
+        x = as_vector(x, "x", self.system.nx)
+        z = as_vector(z, "z", self.nz)
+        k = _step_index(k)
+        ctx = self._context(x, k, self._aux(aux), z[: self.system.nu])
+        return self._evaluator.tangent(ctx, z, self.options.grad_step)
 
     # -- the step ---------------------------------------------------------------------------
     @known_kwargs
@@ -473,17 +509,10 @@ class SafetyFilter:
         t0 = time.perf_counter()
         x, u_nom = self._inputs(x, u_nom)
         k = _step_index(k)
+        commit = as_flag(commit, "commit")
         if self._check_rd and not self._rd_checked:
             self.check_relative_degree(x, k)
-        if aux is None:
-            aux = self.aux
-        else:
-            aux = tuple(aux)
-            if len(aux) != len(self.blocks):
-                raise ValidationError(
-                    f"aux has {len(aux)} entries, expected {len(self.blocks)} (one per block, "
-                    f"in the order {[b.name for b in self.blocks]}; use filter.aux as a template)"
-                )
+        aux = self._aux(aux)
         ctx = self._context(x, k, aux, u_nom)
         outcome = self._solve(ctx, t0)
         result = self._finish(ctx, outcome, t0)
@@ -644,6 +673,18 @@ class SafetyFilter:
             iterations += r.iterations
             v = verify(ctx, ev, r.z, everything, opts)
             evaluated.append(v)
+            for _ in range(2):
+                # a feasible end point that is not a KKT point (a restoration step that
+                # stalled, a failed line search): SQP again from there, where the
+                # linearisation admits a point, towards the optimum; kept if no worse
+                if r.converged or not v.feasible:
+                    break
+                r = sqp(ctx, ev, v.z, opts, row_scale, curved=curved)
+                iterations += r.iterations
+                w = verify(ctx, ev, r.z, everything, opts)
+                if not (w.feasible and ctx.cost(w.z[None, :])[0] <= ctx.cost(v.z[None, :])[0]):
+                    break
+                v = w
             if v.feasible:
                 return v, iterations
             tried.append(f"SQP from {label}: {r.reason}")

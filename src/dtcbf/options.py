@@ -58,11 +58,21 @@ class FilterOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise ValidationError(f"{name} must be a number, got {v!r}")
-            if not np.isfinite(v) or v <= 0:
+            try:
+                f = float(v)
+            except OverflowError:
+                f = float("inf")
+            if not np.isfinite(f) or f <= 0:
                 raise ValidationError(f"{name} = {v!r}; it must be a finite number > 0")
+            object.__setattr__(self, name, f)
         if self.margin >= 1:
             raise ValidationError(f"margin = {self.margin!r}; it must lie in (0, 1)")
-        for name, low in (("max_iter", 0), ("max_starts", 1), ("probes", 1), ("seed", 0)):
+        limits = (
+            ("max_iter", 0, 10**6), ("max_starts", 1, 10**4), ("probes", 1, 10**3),
+            ("seed", 0, 2**63 - 1),
+        )  # fmt: skip
+        for name, low, high in limits:
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < low:
-                raise ValidationError(f"{name} = {v!r}; it must be an integer >= {low}")
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not low <= v <= high:
+                raise ValidationError(f"{name} = {v!r}; it must be an integer in [{low}, {high}]")
+            object.__setattr__(self, name, int(v))

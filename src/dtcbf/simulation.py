@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -90,7 +91,17 @@ class Trajectory:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Save to ``.npz`` atomically: arrays ``t, x, u, u_nom, feasible, ...`` plus groups
-        stored as ``<group>/<name>`` and a JSON ``meta`` (with ``partial``)."""
+        stored as ``<group>/<name>`` and a JSON ``meta`` (with ``partial``).
+
+        Missing parent folders are created.
+
+        Raises:
+            ValidationError: if ``path`` is not a str or ``os.PathLike`` file path, is nested
+                too deeply to create, or ``meta`` is not JSON-serialisable.
+            OSError: for the file system's own errors about ``path`` (a folder in its place, a
+                name too long, no permission, a full or failing disk, ...), unchanged.
+        """
+        path = _path(path, "Trajectory.save")
         arrays: dict[str, np.ndarray] = {
             "t": self.t, "x": self.x, "u": self.u, "u_nom": self.u_nom,
             "feasible": self.feasible, "status": self.status.astype(str),
@@ -108,7 +119,13 @@ class Trajectory:
                 f"Trajectory.meta cannot be saved: {exc}; meta must hold JSON values only "
                 "(str, numbers, bool, None, lists and dicts with string keys)"
             ) from exc
-        return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))  # type: ignore[arg-type]
+        try:
+            return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))  # type: ignore[arg-type]
+        except RecursionError as exc:  # creating the parents of a path nested too deeply
+            raise ValidationError(
+                f"path = {_short(path)} is nested too deeply ({len(Path(path).parts)} parts) to "
+                "create its folders; save to a shallower path"
+            ) from exc
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Trajectory:
@@ -117,10 +134,14 @@ class Trajectory:
         Raises:
             FileNotFoundError: if there is no file at ``path`` (other ``OSError`` s, such as a
                 permission error or a folder, pass through as well).
-            ValidationError: if the file is not a trajectory written by :meth:`save` (not an
-                ``.npz`` archive, an archive without the trajectory's arrays, arrays of
-                inconsistent shapes, or an unreadable ``meta``).
+            ValidationError: if ``path`` is not a str or ``os.PathLike`` file path, or the file
+                is not a trajectory written by :meth:`save` (not an ``.npz`` archive, an archive
+                without the trajectory's arrays, arrays of inconsistent shapes, or an unreadable
+                ``meta``).
+            OSError: for the file system's own errors about ``path`` (``FileNotFoundError``, a
+                folder, no permission, a name too long, an I/O error, ...), unchanged.
         """
+        path = _path(path, "Trajectory.load")
         where = f"{os.fspath(path)!r} is not a trajectory written by Trajectory.save"
         try:
             data = np.load(path, allow_pickle=False)
@@ -260,11 +281,46 @@ def _call_nominal(nominal: NominalFn, k: int, x: np.ndarray) -> Any:
         return nominal(k, x)
     except DTCBFError:
         raise
-    except (LookupError, TypeError, ValueError, ArithmeticError, AttributeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
         raise ValidationError(
             f"nominal failed at k={k}, x={x}: {type(exc).__name__}: {exc}; nominal must accept "
             "the time step k and the state x (nx,), in that order, and return u_nom (nu,)"
         ) from exc
+
+
+def _call_progress(progress: Callable[[int, int], None], done: int, N: int) -> None:
+    try:
+        progress(done, N)
+    except DTCBFError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
+        raise ValidationError(
+            f"progress failed at k_done={done} of N={N}: {type(exc).__name__}: {exc}; progress "
+            "must accept (k_done, N), two integers"
+        ) from exc
+
+
+# More steps than any trajectory can hold: refused before any size is computed in floats.
+_MAX_STEPS = 2**48
+
+
+def _path(path: Any, what: str) -> str | os.PathLike[str]:
+    """``path`` of :meth:`Trajectory.save` / :meth:`Trajectory.load`: a str or an
+    ``os.PathLike`` naming a file."""
+    ok = isinstance(path, str) or (isinstance(path, os.PathLike) and isinstance(_fspath(path), str))
+    if not ok or path == "":
+        raise ValidationError(
+            f"path = {_short(path)} ({type(path).__name__}); {what} needs a file path as a str "
+            "or a pathlib.Path, e.g. 'run.npz'"
+        )
+    return path  # type: ignore[no-any-return]
+
+
+def _fspath(path: Any) -> Any:
+    try:
+        return os.fspath(path)
+    except Exception:  # noqa: BLE001 - a broken __fspath__: not a path
+        return None
 
 
 def _available_memory() -> int | None:
@@ -354,7 +410,12 @@ def simulate(
     if filter is not None and filter.system is not system:
         raise ValidationError("filter was built for a different system than the one simulated")
     if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 0:
-        raise ValidationError(f"steps = {steps!r}; it must be a non-negative integer")
+        raise ValidationError(f"steps = {_short(steps)}; it must be a non-negative integer")
+    if int(steps) > _MAX_STEPS:  # compared as Python ints: no float conversion can overflow
+        raise ValidationError(
+            f"steps = {_short(steps)} is more than any trajectory can hold (at most "
+            f"{_MAX_STEPS}); simulate fewer steps (e.g. in chunks: pass the last state as x0)"
+        )
     if not callable(nominal):
         raise ValidationError(f"nominal must be callable (k, x) -> u_nom, got {nominal!r}")
     if progress is not None and not callable(progress):
@@ -373,13 +434,18 @@ def simulate(
         bars = _barriers_of(filter)
         where = "a barrier of the filter, recorded by simulate"
     nx, nu, N = system.nx, system.nu, int(steps)
+    dt = system.dt if system.dt is not None else 1.0
+    if not math.isfinite(N * dt):  # the last time N * dt must be a float
+        raise ValidationError(
+            f"dt = {dt!r} and steps = {N} give a final time N * dt beyond the float range "
+            "(+-1.8e308); use a smaller dt (e.g. seconds instead of a huge unit) or fewer steps"
+        )
     _check_memory(N, nx, nu, filter, len(bars))
     for b in bars:
         b.check_state_size(nx, f"{where}, system {system.name!r}")
         # fail before the run, not when the trajectory is assembled (the scalar form: the
         # one-time check of fn_batch against fn is left to a batch with more than one state)
         b(x0)
-    dt = system.dt if system.dt is not None else 1.0
     X = np.full((N + 1, nx), np.nan)
     X[0] = x0
     U = np.full((N, nu), np.nan)
@@ -446,7 +512,7 @@ def simulate(
             X[k + 1] = system.step(x, u, k)
             done = k + 1
             if progress is not None:
-                progress(done, N)
+                _call_progress(progress, done, N)
     except KeyboardInterrupt as exc:
         raise SimulationInterrupted(build(partial=True)) from exc
     except DTCBFError as exc:

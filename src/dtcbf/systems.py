@@ -25,6 +25,7 @@ from .errors import (
     _is_float_array,
     _short,
     as_matrix,
+    as_name,
     as_real,
     as_vector,
     known_kwargs,
@@ -72,6 +73,7 @@ class DiscreteSystem:
         dt: float | None = None,
         name: str = "system",
     ) -> None:
+        name = as_name(name)
         if not callable(step):
             raise ValidationError(f"step must be callable (x, u, k) -> x_next, got {step!r}")
         for label, n in (("nx", nx), ("nu", nu)):
@@ -108,12 +110,13 @@ class DiscreteSystem:
         return self._control_affine is not None
 
     def _call(self, fn: Any, label: str, *args: Any) -> Any:
-        """Call the user's ``fn``; its ordinary failures become a :class:`ValidationError`."""
+        """Call the user's ``fn``; any ``Exception`` it raises becomes a :class:`ValidationError`
+        naming it (chained), except a :class:`DTCBFError`, which passes through unchanged."""
         try:
             return fn(*args)
         except DTCBFError:
             raise
-        except (LookupError, TypeError, ValueError, ArithmeticError, AttributeError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
             shapes = ", ".join(str(np.shape(a)) for a in args[:-1])
             raise ValidationError(
                 f"{self.name}.{label} failed on arguments of shapes {shapes} at k={args[-1]}: "
@@ -298,6 +301,7 @@ class LinearSystem(DiscreteSystem):
     def __init__(
         self, A: Any, B: Any, *, dt: float | None = None, name: str = "linear system"
     ) -> None:
+        name = as_name(name)
         A_ = as_matrix(A, "A", (None, None))
         if A_.shape[0] != A_.shape[1]:
             raise ShapeError(f"A has shape {A_.shape}, expected a square (nx, nx) matrix")

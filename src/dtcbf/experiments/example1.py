@@ -69,8 +69,8 @@ class Config:
             )
 
 
-def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
-    cfg = config or Config()
+def build(cfg: Config):
+    """The system, the barrier ``M - y``, the initial state and the PD nominal of Example 1."""
     A = np.array([[cfg.a11, cfg.a12], [cfg.a21, cfg.a22]])
     system = LinearSystem(A, np.array([[0.0], [cfg.b]]), dt=cfg.dt, name="example 1")
     barrier = upper_limit(0, cfg.M, name="M-y")
@@ -78,6 +78,19 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
 
     def nominal(k: int, x: np.ndarray) -> np.ndarray:
         return np.array([cfg.kp * (cfg.y_ref - x[0]) - cfg.kd * x[1]])
+
+    return system, barrier, x0, nominal
+
+
+def make_filter(cfg: Config, system, barrier) -> SafetyFilter:
+    """The second-order DT-CBF (20) with the input bounds."""
+    cbf = HighOrderCBF(barrier, gammas=(cfg.gamma1, cfg.gamma2))
+    return SafetyFilter(system, [cbf], u_min=[cfg.u_min], u_max=[cfg.u_max])
+
+
+def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
+    cfg = config or Config()
+    system, barrier, x0, nominal = build(cfg)
 
     # The first-order DT-CBF of Definition 5 must be rejected: eq. (15) has no u in it.
     try:
@@ -88,8 +101,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     except RelativeDegreeError as exc:
         raised, detected = True, exc.detected
 
-    cbf = HighOrderCBF(barrier, gammas=(cfg.gamma1, cfg.gamma2))
-    flt = SafetyFilter(system, [cbf], u_min=[cfg.u_min], u_max=[cfg.u_max])
+    flt = make_filter(cfg, system, barrier)
     lo, hi = [cfg.u_min], [cfg.u_max]
     specs = [
         RunSpec("hocbf", system, flt, x0, cfg.steps, nominal, u_min=lo, u_max=hi),

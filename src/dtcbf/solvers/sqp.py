@@ -132,7 +132,6 @@ def sqp(
     for _ in range(options.max_iter):
         J = np.where(np.isfinite(J), J, 0.0)
         norms, live, A, b = normalised_rows(g, J, zeta * D, D)
-        b = b + options.margin * tol
         dead_bad = ~live & (g < 0)
         if dead_bad.any():
             return SQPResult(
@@ -144,8 +143,15 @@ def sqp(
             Hr = evaluator.hessians(ctx, zeta * D, options.hess_step)
             Hq = Hq + _psd(-np.einsum("j,jab->ab", lam, Hr))
         grad_f = Hs * zeta + fs
-        sol = solve_qp(Hq, grad_f - Hq @ zeta, A, b, lbs, ubs)
-        iterations += 1
+        # rows kept margin * tol inside; where that admits nothing (rows tight against each
+        # other, a feasible set that is a single point along some direction), on the boundary,
+        # then relaxed by half the tolerance the check allows
+        for shift in (options.margin * tol, 0.0, -0.5 * tol):
+            sol = solve_qp(Hq, grad_f - Hq @ zeta, A, b + shift, lbs, ubs)
+            iterations += 1
+            if sol.status != "infeasible":
+                break
+        b = b + shift
         restoring = False
         if sol.status == "infeasible":
             mm = min_max_violation(A, b, np.ones(A.shape[0], dtype=bool), lbs, ubs, zeta)

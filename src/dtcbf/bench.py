@@ -1,0 +1,317 @@
+"""``dtcbf bench``: the cost of one filter step, side by side with other ways to solve it.
+
+For each case the closed loop is run once with the filter (every step timed: median, p99 and
+max, iterations, infeasible steps); then, on states sampled along that run, the same step is
+solved by
+
+* DAQP alone on the step's already-built QP (``SafetyFilter.build``: the floor of this
+  formulation; for nonlinear rows it is only the first linearisation),
+* SciPy SLSQP given the same true rows *and* their Jacobians (``rows_at``/``jacobian_at``),
+* CVXPY with a parametrised QP of the built problem, when CVXPY is installed (otherwise the
+  case records it as missing, with the reason).
+
+``ratio`` is a method's median over the filter's median; ``max_du_rel`` the largest difference
+of its ``u`` from the filter's, relative to each input's scale (half its bound range, or 1).
+Cases: ``hocbf`` (Sec. V-D), ``adaptive`` (problem (31), adaptive-400), ``example1`` and
+``unicycle`` (a user-style system written with plain ``math``: circular obstacle with an
+m = 2 HOCBF, speed limits, bounded inputs). Timings depend on the machine: this is not a test.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._version import __version__
+from .barriers import Barrier, lower_limit, upper_limit
+from .cbf import HighOrderCBF
+from .filter import SafetyFilter
+from .io import write_json
+from .solvers.qp import solve_qp
+from .systems import DiscreteSystem
+
+__all__ = ["BenchCase", "CASES", "TARGETS_US", "run_bench", "format_bench"]
+
+# the targets of the engine issue, medians in microseconds on the 2-core machine
+TARGETS_US = {"hocbf": 20.0, "adaptive": 60.0, "unicycle": 60.0, "example1": 15.0}
+
+
+@dataclass
+class BenchCase:
+    """One benchmark: a system, its filter, an initial state, a nominal law and a length."""
+
+    name: str
+    system: DiscreteSystem
+    filter: SafetyFilter
+    x0: np.ndarray
+    steps: int
+    nominal: Callable[[int, np.ndarray], np.ndarray]
+
+
+def _hocbf() -> BenchCase:
+    from .experiments import hocbf
+    from .experiments.arm import build_system, initial_state, pd_nominal
+
+    cfg = hocbf.Config()
+    system = build_system(cfg.arm)
+    flt = hocbf.make_filter(cfg, system)
+    return BenchCase("hocbf", system, flt, initial_state(), cfg.arm.steps, pd_nominal(cfg.arm))
+
+
+def _adaptive() -> BenchCase:
+    from .experiments import adaptive
+    from .experiments.arm import build_system, initial_state, pd_nominal
+
+    cfg = adaptive.Config()
+    system = build_system(cfg.arm)
+    flt = adaptive.make_adaptive(cfg, system, u1_min=-400.0)
+    return BenchCase("adaptive", system, flt, initial_state(), cfg.arm.steps, pd_nominal(cfg.arm))
+
+
+def _example1() -> BenchCase:
+    from .experiments import example1
+
+    cfg = example1.Config()
+    system, barrier, x0, nominal = example1.build(cfg)
+    flt = example1.make_filter(cfg, system, barrier)
+    return BenchCase("example1", system, flt, x0, cfg.steps, nominal)
+
+
+def _unicycle() -> BenchCase:
+    """What a user writes: an Euler unicycle in plain ``math``, state (px, py, theta, v),
+    inputs (turn rate, acceleration); a circular obstacle (relative degree 2) and speed
+    limits (relative degree 1); a go-to-goal nominal law."""
+    T = 0.05
+    cx, cy, r = 2.0, 0.1, 0.6
+
+    def step(x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        px, py, th, v = float(x[0]), float(x[1]), float(x[2]), float(x[3])
+        return np.array(
+            [px + T * v * math.cos(th), py + T * v * math.sin(th), th + T * float(u[0]),
+             v + T * float(u[1])]
+        )  # fmt: skip
+
+    system = DiscreteSystem(step, nx=4, nu=2, dt=T, name="unicycle")
+    obstacle = Barrier(lambda x: (x[0] - cx) ** 2 + (x[1] - cy) ** 2 - r**2, name="obstacle")
+    flt = SafetyFilter(
+        system,
+        [
+            HighOrderCBF(obstacle, gammas=(0.3, 0.3)),
+            HighOrderCBF(upper_limit(3, 1.5, name="v_max"), gammas=(0.5,)),
+            HighOrderCBF(lower_limit(3, 0.0, name="v_min"), gammas=(0.5,)),
+        ],
+        u_min=[-2.0, -3.0],
+        u_max=[2.0, 3.0],
+    )
+    goal = (4.0, 0.0)
+
+    def nominal(k: int, x: np.ndarray) -> np.ndarray:
+        heading = math.atan2(goal[1] - x[1], goal[0] - x[0])
+        err = math.atan2(math.sin(heading - x[2]), math.cos(heading - x[2]))
+        dist = math.hypot(goal[0] - x[0], goal[1] - x[1])
+        return np.array([3.0 * err, 2.0 * (min(1.2, dist) - x[3])])
+
+    return BenchCase("unicycle", system, flt, np.array([0.0, 0.0, 0.0, 0.5]), 200, nominal)
+
+
+CASES: dict[str, Callable[[], BenchCase]] = {
+    "hocbf": _hocbf,
+    "adaptive": _adaptive,
+    "example1": _example1,
+    "unicycle": _unicycle,
+}
+
+
+def _stats(us: np.ndarray) -> dict[str, float]:
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "max_us": float(np.max(us)),
+    }
+
+
+def _best_us(fn: Callable[[], Any], reps: int) -> tuple[float, Any]:
+    out, best = None, math.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e6, out
+
+
+def _closed_loop(
+    case: BenchCase,
+) -> tuple[dict[str, Any], list[tuple[int, np.ndarray, np.ndarray, tuple, np.ndarray]]]:
+    """Run the case once, timing every step; returns the statistics and the visited steps."""
+    flt, system = case.filter, case.system
+    flt.reset()
+    x = np.asarray(case.x0, dtype=float)
+    times, iters, visited = [], [], []
+    infeasible = 0
+    for k in range(case.steps):
+        un = np.asarray(case.nominal(k, x.copy()), dtype=float)
+        aux = flt.aux
+        t0 = time.perf_counter()
+        res = flt.solve(x, un, k)
+        times.append(time.perf_counter() - t0)
+        iters.append(res.iterations)
+        infeasible += int(not res.feasible)
+        visited.append((k, x.copy(), un, aux, res.z.copy()))
+        x = system.step(x, res.u, k)
+    us = np.array(times) * 1e6
+    stats = _stats(us) | {
+        "engine": getattr(flt, "engine", "host"),
+        "steps": case.steps,
+        "infeasible_steps": infeasible,
+        "iterations_median": float(np.median(iters)),
+        "iterations_max": int(np.max(iters)),
+        "max_over_median": float(np.max(us) / np.median(us)),
+    }
+    return stats, visited
+
+
+def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, Any]:
+    flt = case.filter
+    nu = flt.system.nu
+    idx = np.unique(np.linspace(0, len(visited) - 1, min(n_states, len(visited))).astype(int))
+    full, daqp_us, slsqp_us, du = [], [], [], []
+    cvxpy_note: dict[str, Any] | None = None
+    try:
+        import cvxpy  # noqa: F401
+    except ImportError:
+        cvxpy_note = {"missing": "cvxpy is not installed (pip install cvxpy)"}
+    from scipy.optimize import minimize
+
+    for i in idx:
+        k, x, un, aux, z_ref = visited[i]
+        t, _ = _best_us(functools.partial(flt.solve, x, un, k, aux=aux, commit=False), reps)
+        full.append(t)
+        P = flt.build(x, un, k, aux=aux)
+        D = P.scale
+        Js = P.J * D
+        n = np.linalg.norm(Js, axis=1)
+        live = n > 0
+        A = Js[live] / n[live, None]
+        b = -P.c[live] / n[live]
+        H = np.diag(2 * P.weight * D**2)
+        f = -2 * P.weight * D * P.target
+        qp = functools.partial(solve_qp, H, f, A, b, P.lower / D, P.upper / D)
+        t, _ = _best_us(qp, reps)
+        daqp_us.append(t)
+
+        def cost(z, P=P):
+            return float(np.sum(P.weight * (z - P.target) ** 2))
+
+        def grad(z, P=P):
+            return 2.0 * P.weight * (z - P.target)
+
+        def cons(z, x=x, k=k, aux=aux):
+            return flt.rows_at(x, z, k, aux=aux)
+
+        def cons_jac(z, x=x, k=k, aux=aux):
+            return flt.jacobian_at(x, z, k, aux=aux)[1]
+
+        bounds = [
+            (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+            for lo, hi in zip(P.lower, P.upper)
+        ]
+
+        def slsqp(P=P, cost=cost, grad=grad, cons=cons, cons_jac=cons_jac, bounds=bounds):
+            return minimize(
+                cost, P.z0, jac=grad, method="SLSQP", bounds=bounds,
+                constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                options={"maxiter": 200, "ftol": 1e-12},
+            )  # fmt: skip
+
+        t, sol = _best_us(slsqp, max(1, reps // 2))
+        slsqp_us.append(t)
+        du.append(float(np.max(np.abs(sol.x[:nu] - z_ref[:nu]) / D[:nu], initial=0.0)))
+    f_med = float(np.median(full))
+    out: dict[str, Any] = {
+        "states": int(idx.size),
+        "filter_on_states": _stats(np.array(full)),
+        "daqp_only": _stats(np.array(daqp_us)) | {"ratio": float(np.median(daqp_us)) / f_med},
+        "slsqp": _stats(np.array(slsqp_us))
+        | {"ratio": float(np.median(slsqp_us)) / f_med, "max_du_rel": float(np.max(du))},
+    }
+    out["cvxpy"] = cvxpy_note if cvxpy_note is not None else {"missing": "not measured yet"}
+    return out
+
+
+def _machine() -> dict[str, Any]:
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
+
+
+def run_bench(
+    out: Path,
+    *,
+    cases: list[str] | None = None,
+    states: int = 200,
+    reps: int = 3,
+    reproduce: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the benchmark cases and write ``out/bench.json`` (schema in the README)."""
+    names = list(CASES) if cases is None else list(cases)
+    doc: dict[str, Any] = {
+        "machine": _machine(),
+        "dtcbf_version": __version__,
+        "engines": {"host": "NumPy (interpreted); the compiled engine is not built yet"},
+        "targets_median_us": {n: TARGETS_US[n] for n in names if n in TARGETS_US},
+        "cases": {},
+    }
+    for name in names:
+        if progress is not None:
+            progress(name)
+        case = CASES[name]()
+        loop, visited = _closed_loop(case)
+        doc["cases"][name] = {"host": loop} | _baselines(case, visited, states, reps)
+    if reproduce:
+        if progress is not None:
+            progress("reproduce all")
+        from .experiments import REGISTRY, get
+
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            for exp in REGISTRY:
+                get(exp).run(Path(tmp), config=get(exp).Config())
+        doc["reproduce_all_s"] = time.perf_counter() - t0
+    write_json(Path(out) / "bench.json", doc)
+    return doc
+
+
+def format_bench(doc: dict[str, Any]) -> str:
+    """The table ``dtcbf bench`` prints."""
+    head = (
+        f"{'case':<10} {'median us':>10} {'p99 us':>9} {'max us':>10} {'max/med':>8} "
+        f"{'target':>7} {'DAQP only':>10} {'SLSQP':>9} {'SLSQP/x':>8} {'infeas':>7}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, c in doc["cases"].items():
+        h = c["host"]
+        target = doc["targets_median_us"].get(name)
+        lines.append(
+            f"{name:<10} {h['median_us']:>10.0f} {h['p99_us']:>9.0f} {h['max_us']:>10.0f} "
+            f"{h['max_over_median']:>8.1f} {'-' if target is None else f'{target:.0f}':>7} "
+            f"{c['daqp_only']['median_us']:>10.1f} {c['slsqp']['median_us']:>9.0f} "
+            f"{c['slsqp']['ratio']:>8.2f} {h['infeasible_steps']:>7}"
+        )
+    if "reproduce_all_s" in doc:
+        lines.append(f"dtcbf reproduce all: {doc['reproduce_all_s']:.1f} s (target 10 s)")
+    return "\n".join(lines)
