@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import enum
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -625,39 +625,48 @@ class SafetyFilter:
             )
         return bool(np.any(np.isfinite(best) & (best < 0)))
 
-    def _starts(self, ctx: StepContext, A, b, live) -> list[tuple[str, np.ndarray]]:
-        """Starting points of the search, the clipped nominal first (see FilterOptions)."""
+    def _starts(self, ctx: StepContext, A, b, live) -> Iterator[tuple[str, np.ndarray]]:
+        """Starting points of the search, the clipped nominal first (see FilterOptions),
+        produced lazily: a step whose first start succeeds builds no other."""
         D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
-        out: list[tuple[str, np.ndarray]] = [("the clipped nominal", z0)]
+        seen: set[bytes] = set()
+        count = 0
+
+        def fresh(s: np.ndarray) -> bool:
+            nonlocal count
+            key = np.ascontiguousarray(s, dtype=float).tobytes()
+            if key in seen or count >= self.options.max_starts:
+                return False
+            seen.add(key)
+            count += 1
+            return True
+
+        if fresh(z0):
+            yield "the clipped nominal", z0
         mm = min_max_violation(A, b, np.ones(A.shape[0], dtype=bool), ctx.lbs, ctx.ubs, z0 / D)
-        if mm is not None:
-            out.append(("the least linearised violation", mm[0] * D))
+        if mm is not None and fresh(mm[0] * D):
+            yield "the least linearised violation", mm[0] * D
         finite = np.isfinite(lower) & np.isfinite(upper)
         with np.errstate(invalid="ignore"):
             centre = np.where(finite, 0.5 * (lower + upper), z0)
-        out.append(("the box centre", centre))
+        if fresh(centre):
+            yield "the box centre", centre
         idx = np.flatnonzero(finite & (upper > lower))
-        rng = np.random.default_rng(self.options.seed + 1)
         if idx.size:
             n = idx.size
             if n <= 6:
                 bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
             else:
-                bits = rng.integers(0, 2, (32, n))
+                bits = np.random.default_rng(self.options.seed + 1).integers(0, 2, (32, n))
             corners = np.repeat(centre[None, :], bits.shape[0], axis=0)
             corners[:, idx] = np.where(bits == 1, upper[idx], lower[idx])
             order = np.argsort(np.linalg.norm((corners - z0[None, :]) / D[None, :], axis=1))
-            out += [("a corner of the box", c) for c in corners[order]]
-        P = probe_points(ctx, self.options.max_starts, self.options.seed + 2)
-        out += [("a random point", p) for p in P[: self.options.max_starts]]
-        seen: list[np.ndarray] = []
-        unique = []
-        for label, s in out:
-            if any(np.array_equal(s, t) for t in seen):
-                continue
-            seen.append(s)
-            unique.append((label, s))
-        return unique[: self.options.max_starts]
+            for c in corners[order]:
+                if fresh(c):
+                    yield "a corner of the box", c
+        for p in probe_points(ctx, self.options.max_starts, self.options.seed + 2):
+            if fresh(p):
+                yield "a random point", p
 
     def _search(self, ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried):
         """SQP from several starts; the first verified feasible end point is returned."""

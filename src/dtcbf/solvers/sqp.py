@@ -185,6 +185,13 @@ def sqp(
                 vt, v0 = max_viol(Gt), max_viol(g[None, :])[0]
                 ok = np.flatnonzero((vt <= v0) & (phit <= phi0))
         if ok.size == 0:
+            if not restoring and np.max(np.abs(d), initial=0.0) <= 1e-6:
+                # a step below the resolution of the finite-difference model: the merit's
+                # change is rounding, and the iterate is a KKT point to that resolution
+                return SQPResult(
+                    zeta * D, True, iterations, "converged (finite-difference resolution)",
+                    tuple(visited),
+                )  # fmt: skip
             reason = "restoration stalled" if restoring else "line search failed"
             return SQPResult(zeta * D, False, iterations, reason, tuple(visited))
         a = alphas[ok[0]]
