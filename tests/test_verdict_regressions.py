@@ -598,3 +598,24 @@ def test_a_row_constant_near_the_nominal_is_not_called_proven_for_unbounded_inpu
     res = _upper_limit_filter(input_scale=[1e300]).solve([1e300], [0.0])
     assert res.feasible, res.message
     assert 1.0 - (1e300 + res.u[0]) >= 0.5 * (1.0 - 1e300) * (1 + 1e-9), "psi_1 >= 0 by hand"
+
+
+def test_the_result_says_what_the_search_used():
+    """Symmetric obstacle point: the clipped nominal is a stationary start, a later start
+    succeeds (starts > 1); with no time budget the search stops after the first start and the
+    result says the bound was used (and never calls the step feasible or proven infeasible)."""
+    system = dtcbf.DiscreteSystem(lambda x, u, k: x + u, nx=2, nu=2)
+    h = dtcbf.Barrier(lambda x: float(x @ x - 0.25), name="obst")
+
+    def make(**kw):
+        cbf = dtcbf.HighOrderCBF(h, gammas=(0.5,))
+        return dtcbf.SafetyFilter(system, [cbf], u_min=[-1, -1], u_max=[1, 1], **kw)
+
+    res = make().solve([-1.0, 0.0], [1.0, 0.0])
+    assert res.feasible and res.starts > 1 and not res.search_budget_hit
+    res = make(options=dtcbf.FilterOptions(search_time=1e-12)).solve([-1.0, 0.0], [1.0, 0.0])
+    assert res.starts == 1 and res.search_budget_hit
+    assert not res.feasible and res.status is dtcbf.Status.NO_FEASIBLE_FOUND, res.message
+    assert "search time" in res.diagnosis
+    exact = make().solve([-1.0, 0.0], [-1.0, 0.0])  # moving away: inactive, first start
+    assert exact.feasible and exact.starts == 1

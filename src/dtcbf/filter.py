@@ -107,6 +107,9 @@ class FilterResult:
         aux: each block's auxiliary state at ``k`` (``None`` for stateless blocks).
         aux_next: the auxiliary states at ``k + 1`` under this solution.
         report: named barrier / ψ / V / gain values at ``x_k`` under ``u``.
+        starts: SQP starts the search for nonlinear rows ran (0: decided by the exact QP).
+        search_budget_hit: the search stopped at ``FilterOptions.search_time`` with starts
+            left (the step's time bound was used).
     """
 
     u: np.ndarray
@@ -126,6 +129,8 @@ class FilterResult:
     aux: tuple[Any, ...] = field(default=())
     aux_next: tuple[Any, ...] = field(default=())
     report: dict[str, float] = field(default_factory=dict)
+    starts: int = 0
+    search_budget_hit: bool = False
 
     @property
     def message(self) -> str:
@@ -147,6 +152,16 @@ class _Outcome:
     J: np.ndarray
     affine: np.ndarray
     diagnosis: str | None
+    starts: int = 0
+    budget_hit: bool = False
+
+
+@dataclass
+class _SearchLog:
+    """What the search for nonlinear rows used in one step (reported on the result)."""
+
+    starts: int = 0
+    budget_hit: bool = False
 
 
 def _step_index(k: Any) -> int:
@@ -526,6 +541,11 @@ class SafetyFilter:
 
     def _solve(self, ctx: StepContext, t0: float) -> _Outcome:
         """Search for a verified feasible input; decide the status; apply the policy."""
+        log = _SearchLog()
+        out = self._solve_inner(ctx, t0, log)
+        return replace(out, starts=log.starts, budget_hit=log.budget_hit)
+
+    def _solve_inner(self, ctx: StepContext, t0: float, log: _SearchLog) -> _Outcome:
         ev, opts = self._evaluator, self.options
         everything = np.ones(self.n_rows, dtype=bool)
         g0, J, affine, _, row_scale = self._probe(ctx)
@@ -570,7 +590,7 @@ class SafetyFilter:
                 proven = sol.status == "infeasible" and self._qp_proof_holds(ctx, g0, J, b[flat])
         if not proven and failure is None:
             found, its = self._search(
-                ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried
+                ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried, log
             )
             iterations += its
             if found is not None:
@@ -668,7 +688,7 @@ class SafetyFilter:
             if fresh(p):
                 yield "a random point", p
 
-    def _search(self, ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried):
+    def _search(self, ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried, log):
         """SQP from several starts; the first verified feasible end point is returned."""
         ev, opts = self._evaluator, self.options
         everything = np.ones(self.n_rows, dtype=bool)
@@ -677,7 +697,9 @@ class SafetyFilter:
         for i, (label, start) in enumerate(self._starts(ctx, A, b, live)):
             if i > 0 and time.perf_counter() - t0 > opts.search_time:
                 tried.append(f"search time {opts.search_time:g} s used up")
+                log.budget_hit = True
                 break
+            log.starts += 1
             r = sqp(ctx, ev, start, opts, row_scale, curved=curved)
             iterations += r.iterations
             v = verify(ctx, ev, r.z, everything, opts)
@@ -839,6 +861,8 @@ class SafetyFilter:
             aux=ctx.aux,
             aux_next=tuple(aux_next),
             report=report,
+            starts=out.starts,
+            search_budget_hit=out.budget_hit,
         )
 
     def __repr__(self) -> str:
