@@ -619,3 +619,30 @@ def test_the_result_says_what_the_search_used():
     assert "search time" in res.diagnosis
     exact = make().solve([-1.0, 0.0], [-1.0, 0.0])  # moving away: inactive, first start
     assert exact.feasible and exact.starts == 1
+
+
+def test_a_row_constant_near_the_nominal_but_not_across_the_box_is_no_proof():
+    """h = -1 + 50 max(0, x - 0.95), x+ = x + u, |u| <= 1, x = 0, u_nom = -1: the row is -1
+    (constant) at every first probe, but u in [0.97, 1] satisfies it. A claim of
+    infeasibility is checked at the box's vertices first; the search then finds the sliver."""
+    system = dtcbf.DiscreteSystem(lambda x, u, k: x + u, nx=1, nu=1)
+    h = dtcbf.Barrier(lambda x: -1.0 + 50.0 * max(0.0, x[0] - 0.95), name="sliver")
+    cbf = dtcbf.HighOrderCBF(h, gammas=(1.0,))
+    flt = dtcbf.SafetyFilter(system, [cbf], u_min=[-1.0], u_max=[1.0], check_relative_degree=False)
+    res = flt.solve([0.0], [-1.0])
+    assert res.status is not dtcbf.Status.INFEASIBLE, res.message
+    assert res.feasible and 0.97 - 1e-9 <= res.u[0] <= 1.0, res.message
+
+
+def test_a_kink_far_along_an_unbounded_input_voids_the_proof():
+    """r1 = u - 2 and r2 = 1 - u + 100 max(0, u - 3) look affine and jointly infeasible near
+    u = 0, but u = 3.1 satisfies both: with an unbounded input the claim is checked along the
+    input at 10^j scaled units, and not made."""
+    system = dtcbf.DiscreteSystem(lambda x, u, k: np.array([x[0] + u[0], x[1] + u[0]]), nx=2, nu=1)
+    h1 = dtcbf.Barrier(lambda x: x[0] - 2.0, name="r1")
+    h2 = dtcbf.Barrier(lambda x: -x[1] + 1.0 + 100.0 * max(0.0, x[1] - 3.0), name="r2")
+    cbfs = [dtcbf.HighOrderCBF(h1, gammas=(1.0,)), dtcbf.HighOrderCBF(h2, gammas=(1.0,))]
+    flt = dtcbf.SafetyFilter(system, cbfs, check_relative_degree=False)
+    res = flt.solve([0.0, 0.0], [0.0])
+    assert res.status is not dtcbf.Status.INFEASIBLE, res.message
+    assert not res.feasible or min(res.constraints.values()) >= -1e-9

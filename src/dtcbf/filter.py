@@ -559,7 +559,7 @@ class SafetyFilter:
         failure: str | None = None
         # a row proven constant (affine with no gradient) and negative: nothing can fix it
         constant_bad = affine & ~live & (g0 < 0)
-        if constant_bad.any() and self._constant_everywhere(ctx, g0, constant_bad):
+        if constant_bad.any() and self._certified(ctx, g0, J, constant_bad):
             proven = True
         elif affine.all() and not constant_bad.any():
             # every row affine: the QP is the exact problem, one solve decides it
@@ -575,7 +575,9 @@ class SafetyFilter:
                         )
                 elif sol.status == "infeasible":
                     if shift < 0:  # even the rows relaxed by tol admit no point: proven
-                        proven = self._qp_proof_holds(ctx, g0, J, b)
+                        proven = self._qp_proof_holds(ctx, g0, J, b) and self._certified(
+                            ctx, g0, J, np.ones(self.n_rows, dtype=bool)
+                        )
                 else:
                     failure = f"{sol.message} while solving the step's QP"
                     break
@@ -587,7 +589,11 @@ class SafetyFilter:
             if flat.any() and not flat.all():
                 sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A[flat], b[flat] - tol, lbs, ubs)
                 iterations += 1
-                proven = sol.status == "infeasible" and self._qp_proof_holds(ctx, g0, J, b[flat])
+                proven = (
+                    sol.status == "infeasible"
+                    and self._qp_proof_holds(ctx, g0, J, b[flat])
+                    and self._certified(ctx, g0, J, affine & live)
+                )
         if not proven and failure is None:
             found, its = self._search(
                 ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried, log
@@ -603,31 +609,43 @@ class SafetyFilter:
         return self._infeasible(ctx, status, failure, iterations, g0, J, A, b, live, affine,
                                 row_scale, evaluated, tried)  # fmt: skip
 
-    def _constant_everywhere(self, ctx: StepContext, g0, rows) -> bool:
-        """Whether ``rows`` (constant at the probes) stay constant along every unbounded
-        variable too: probed at ``z0 +- 10^(3 j) D`` up to the float range (the probes of the
-        affinity test cover a bounded variable's whole range, an unbounded one's only one
-        scaled unit)."""
-        D, z0 = ctx.D, ctx.z0
-        free = np.flatnonzero(~(np.isfinite(ctx.lower) & np.isfinite(ctx.upper)))
-        if free.size == 0:
-            return True
-        pts = []
-        for i in free:
-            for e in range(3, 301, 3):
-                for sign in (1.0, -1.0):
-                    p = z0.copy()
-                    with np.errstate(over="ignore"):
-                        p[i] = z0[i] + sign * 10.0**e * D[i]
-                    if np.isfinite(p[i]) and ctx.lower[i] <= p[i] <= ctx.upper[i]:
-                        pts.append(p)
-        if not pts:
-            return True
-        G = self._evaluator.rows(ctx, np.array(pts))[:, rows]
-        ref = g0[rows][None, :]
+    def _certified(self, ctx: StepContext, g0, J, rows) -> bool:
+        """Before a claim of infeasibility: the ``rows`` equal their linear model at further
+        points — the vertices of the box (all of them up to 10 bounded variables, else 256
+        drawn at random), 16 more random points, and along every unbounded variable
+        ``z0 +- 10^j D`` for ``j = 1..300`` — so that a kink or a curve the first probes
+        missed (near an edge of the box, far along an unbounded input) voids the proof."""
+        D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
+        finite = np.isfinite(lower) & np.isfinite(upper)
+        idx = np.flatnonzero(finite & (upper > lower))
         with np.errstate(invalid="ignore"):
-            same = np.abs(G - ref) <= 64 * np.finfo(float).eps * np.abs(ref)
-        return bool(np.all(np.isfinite(G) & same))
+            base = np.where(finite, 0.5 * (lower + upper), z0)
+        pts = [probe_points(ctx, 16, self.options.seed + 3)]
+        if idx.size:
+            n = idx.size
+            if n <= 10:
+                bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
+            else:
+                bits = np.random.default_rng(self.options.seed + 4).integers(0, 2, (256, n))
+            V = np.repeat(base[None, :], bits.shape[0], axis=0)
+            V[:, idx] = np.where(bits == 1, upper[idx], lower[idx])
+            pts.append(V)
+        for i in np.flatnonzero(~finite):
+            far = []
+            for e in range(1, 301):
+                for sign in (1.0, -1.0):
+                    with np.errstate(over="ignore"):
+                        v = z0[i] + sign * 10.0**e * D[i]
+                    if np.isfinite(v) and lower[i] <= v <= upper[i]:
+                        p = z0.copy()
+                        p[i] = v
+                        far.append(p)
+            if far:
+                pts.append(np.array(far))
+        Z = np.vstack(pts)
+        G = self._evaluator.rows(ctx, Z)
+        ok, _ = affinity(g0[rows], J[rows], z0, D, Z, G[:, rows], self.options.affine_tol)
+        return bool(ok.all())
 
     def _qp_proof_holds(self, ctx: StepContext, g0, J, b) -> bool:
         """Whether DAQP's "infeasible" on the (exact) affine rows is a proof.
