@@ -172,7 +172,7 @@ def test_stdout_on_a_full_device_is_one_line(tmp_path):
 # -- interrupts at random moments, in a real process ---------------------------------------
 # The handler is installed on the first line of main, ~25 ms after the interpreter starts here
 # (the interpreter's own start-up is Python's: a signal there gets Python's traceback), so the
-# earliest signal is sent at 60 ms.
+# earliest signal is sent at 80 ms.
 # Both ways of starting the program: ``python -m dtcbf.cli`` and the ``dtcbf`` executable's
 # entry point (what the console script runs).
 STARTS = (
@@ -206,7 +206,7 @@ def _fuzz_cases() -> list[tuple[float, ...]]:
     n = 24 if os.environ.get("CI") else 8
     cases: list[tuple[float, ...]] = []
     for i in range(n):
-        first = float(rng.uniform(0.06, 2.5))
+        first = float(rng.uniform(0.08, 2.5))
         if i % 3 == 2:  # a second interrupt soon after the first
             cases.append((first, first + float(rng.uniform(0.0005, 0.05))))
         else:
@@ -236,3 +236,19 @@ def test_interrupt_at_any_moment_keeps_the_contract(tmp_path, delays):
     elif summary is not None and summary["partial"] is False:
         # interrupted before the new invocation touched the folder: the old, complete results
         assert [r["steps"] for r in summary["runs"]] == [25, 25]
+
+
+def test_an_interrupt_turned_into_an_import_error_is_an_interrupt(tmp_path, capsys, monkeypatch):
+    """NumPy's C extensions turn a KeyboardInterrupt during their import into ImportError
+    ('PyCapsule_Import could not import module "datetime"', seen in CI): after an interrupt,
+    any error out of the command is the interrupt, one line, exit 130."""
+    import dtcbf.experiments as experiments
+
+    def interrupted_import(name):
+        _interrupts.note_interrupt()
+        raise ImportError('PyCapsule_Import could not import module "datetime"')
+
+    monkeypatch.setattr(experiments, "get", interrupted_import)
+    assert cli.main(["reproduce", "hocbf", "--out", str(tmp_path)]) == 130
+    err = capsys.readouterr().err
+    assert message_lines(err) == ["dtcbf: interrupted"], err

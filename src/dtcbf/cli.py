@@ -351,7 +351,9 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
         except KeyboardInterrupt:
             print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)
             code = EXIT_INTERRUPTED
-        except RuntimeError:
+        except Exception:
+            # an interrupt that arrived inside an import comes back as another error (NumPy's
+            # C extensions turn it into ImportError, Matplotlib's classes into RuntimeError)
             if not _io.interrupts():
                 raise
             print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)

@@ -569,6 +569,27 @@ class SafetyFilter:
                 if sol.status == "optimal":
                     v = verify(ctx, ev, sol.z * D, everything, opts, affine_grad=J)
                     evaluated.append(v)
+                    rhs = b + shift
+                    for _ in range(3):
+                        # far from z0 (an unbounded input moved by 1e3 scaled units) a row
+                        # affine to the probes' resolution can differ from its model by more
+                        # than the margin: move each such row inwards by twice the difference
+                        # seen at the solution, and solve the same model again
+                        if v.feasible:
+                            break
+                        pred = g0 + J @ (v.z - ctx.z0)
+                        with np.errstate(invalid="ignore", over="ignore"):
+                            seen = (pred - v.g)[live] / norms[live]
+                        seen = np.where(np.isfinite(seen), np.maximum(seen, 0.0), 0.0)
+                        if not np.any(seen > 0):
+                            break
+                        rhs = rhs + 2.0 * seen
+                        sol1 = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, lbs, ubs)
+                        iterations += 1
+                        if sol1.status != "optimal":
+                            break
+                        v = verify(ctx, ev, sol1.z * D, everything, opts, affine_grad=J)
+                        evaluated.append(v)
                     if v.feasible:
                         return _Outcome(
                             v, Status.SOLVED, "optimal", iterations, g0, J, affine, None

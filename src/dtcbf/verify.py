@@ -9,7 +9,9 @@ A candidate is *feasible* when every hard row and every bound holds at it:
   returned input always satisfies its bounds exactly, and the rows are checked at it;
 * rows: ``g_j(z) >= -(tol * ||grad_zeta g_j(z)|| + r_j)``, with ``g_j`` predicted by the plant's
   own ``step``, the gradient a local tangent at ``z`` in scaled variables, and ``r_j`` the
-  rounding level of ``g_j`` (see :class:`dtcbf.FilterOptions`). The tolerance is the distance
+  rounding level of ``g_j``: ``64 eps`` times its largest value nearby, plus four times its
+  measured noise (the tangent stencil's second differences), for a row computed from terms
+  much larger than itself. The tolerance is the distance
   ``tol`` (a fraction of the input range) converted into the row's own units at ``z``:
   multiplying a barrier by any positive constant multiplies ``g_j`` and its tolerance alike.
 """
@@ -95,10 +97,13 @@ def verify(
         tol = row_tolerance(g, grad_norm, np.zeros((0, g.shape[0])), options.tol)
         with np.errstate(invalid="ignore"):
             rows_ok = np.isfinite(g) & (g >= -tol)
-        return Verdict(
-            z=zc, feasible=bool(bounds_ok and np.all(rows_ok[hard])), g=g, tol=tol,
-            grad_norm=grad_norm, xs=xs, bound_excess=excess, rows_ok=rows_ok,
-        )  # fmt: skip
+        if bool(bounds_ok and np.all(rows_ok[hard])):
+            return Verdict(
+                z=zc, feasible=True, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
+                bound_excess=excess, rows_ok=rows_ok,
+            )  # fmt: skip
+        # not passed: decide with the tangent stencil below, which also measures the rows'
+        # rounding noise at this point
     h = options.grad_step * D
     E = np.diag(h)
     G = evaluator.rows(ctx, np.vstack([zc + E, zc - E]))
@@ -115,6 +120,14 @@ def verify(
     grad_norm = row_norms(Jz, axis=0)
     finite_stencil = np.where(np.isfinite(G), G, 0.0)
     tol = row_tolerance(g, grad_norm, finite_stencil, options.tol)
+    # the rows' rounding noise here, measured: the central stencil's second differences (for
+    # an affine row nothing but rounding; for a curved one curvature times 1e-12 as well).
+    # A row computed from terms far larger than its value (states of 1e5 in h, differences of
+    # h along the rollout) cannot be decided below this level, whatever its gradient.
+    with np.errstate(invalid="ignore", over="ignore"):
+        second = np.abs(G[:nz] + G[nz:] - 2.0 * g[None, :])
+    noise = np.max(np.where(np.isfinite(second), second, 0.0), axis=0, initial=0.0)
+    tol = tol + 4.0 * noise
     with np.errstate(invalid="ignore"):
         rows_ok = np.isfinite(g) & (g >= -tol)
     feasible = bool(bounds_ok and np.all(rows_ok[hard]))
