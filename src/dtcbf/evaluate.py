@@ -163,6 +163,29 @@ def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
     return np.vstack([P, 0.5 * P + 0.5 * ctx.z0[None, :]])
 
 
+def box_vertices(ctx: StepContext, all_up_to: int, n_random: int, seed: int) -> np.ndarray:
+    """Vertices of the box of the bounded variables ``(V, nz)``; the other variables at ``z0``.
+
+    All ``2^n`` of them for ``n <= all_up_to`` bounded variables, else ``n_random`` drawn at
+    random (seeded). Empty when no variable is bounded on both sides.
+    """
+    lower, upper, z0 = ctx.lower, ctx.upper, ctx.z0
+    finite = np.isfinite(lower) & np.isfinite(upper)
+    idx = np.flatnonzero(finite & (upper > lower))
+    if idx.size == 0:
+        return np.zeros((0, z0.shape[0]))
+    n = idx.size
+    if n <= all_up_to:
+        bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
+    else:
+        bits = np.random.default_rng(seed).integers(0, 2, (n_random, n))
+    with np.errstate(invalid="ignore"):
+        base = np.where(finite, 0.5 * (lower + upper), z0)
+    V = np.repeat(base[None, :], bits.shape[0], axis=0)
+    V[:, idx] = np.where(bits == 1, upper[idx], lower[idx])
+    return V
+
+
 def affinity(
     g0: np.ndarray,
     J: np.ndarray,

@@ -47,7 +47,7 @@ from .errors import (
     as_vector,
     known_kwargs,
 )
-from .evaluate import HostEvaluator, affinity, probe_points
+from .evaluate import HostEvaluator, affinity, box_vertices, probe_points
 from .infeasibility import describe, diagnose, least_violation
 from .options import FilterOptions
 from .problem import StepContext, StepProblem, row_norms, scaled_cost
@@ -638,19 +638,10 @@ class SafetyFilter:
         missed (near an edge of the box, far along an unbounded input) voids the proof."""
         D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
         finite = np.isfinite(lower) & np.isfinite(upper)
-        idx = np.flatnonzero(finite & (upper > lower))
-        with np.errstate(invalid="ignore"):
-            base = np.where(finite, 0.5 * (lower + upper), z0)
-        pts = [probe_points(ctx, 16, self.options.seed + 3)]
-        if idx.size:
-            n = idx.size
-            if n <= 10:
-                bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
-            else:
-                bits = np.random.default_rng(self.options.seed + 4).integers(0, 2, (256, n))
-            V = np.repeat(base[None, :], bits.shape[0], axis=0)
-            V[:, idx] = np.where(bits == 1, upper[idx], lower[idx])
-            pts.append(V)
+        pts = [
+            probe_points(ctx, 16, self.options.seed + 3),
+            box_vertices(ctx, 10, 256, self.options.seed + 4),
+        ]
         for i in np.flatnonzero(~finite):
             far = []
             for e in range(1, 301):
@@ -710,15 +701,8 @@ class SafetyFilter:
             centre = np.where(finite, 0.5 * (lower + upper), z0)
         if fresh(centre):
             yield "the box centre", centre
-        idx = np.flatnonzero(finite & (upper > lower))
-        if idx.size:
-            n = idx.size
-            if n <= 6:
-                bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
-            else:
-                bits = np.random.default_rng(self.options.seed + 1).integers(0, 2, (32, n))
-            corners = np.repeat(centre[None, :], bits.shape[0], axis=0)
-            corners[:, idx] = np.where(bits == 1, upper[idx], lower[idx])
+        corners = box_vertices(ctx, 6, 32, self.options.seed + 1)
+        if corners.shape[0]:
             order = np.argsort(np.linalg.norm((corners - z0[None, :]) / D[None, :], axis=1))
             for c in corners[order]:
                 if fresh(c):
