@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from .errors import (
-    DTCBFError,
     ShapeError,
     ValidationError,
     _is_float_array,
@@ -22,15 +21,11 @@ from .errors import (
     as_name,
     as_real,
     as_vector,
+    call_user,
     known_kwargs,
     real_array,
     returned_array,
 )
-
-# Any Exception raised by a user's h (an index beyond the state, a matmul of the wrong size, a
-# type it does not handle, the user's own exception class) is reported as a ValidationError
-# naming the barrier, with the original exception chained; a DTCBFError passes unchanged.
-_EVAL_ERRORS = (Exception,)
 
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
 
@@ -105,7 +100,8 @@ class Barrier:
                 + ("the state index 0" if nx == 1 else f"a state index from 0 to {nx - 1}")
             )
 
-    def _failed(self, exc: Exception, shape: tuple[int, ...], what: str) -> ValidationError:
+    def _failed(self, exc: Exception, x: Any, what: str) -> ValidationError:
+        shape = np.shape(x)
         hint = ""
         if isinstance(exc, IndexError) and self._needs_nx is not None:
             hint = f" (it reads x[{self._needs_nx - 1}])"
@@ -116,12 +112,7 @@ class Barrier:
         )
 
     def __call__(self, x: np.ndarray) -> float:
-        try:
-            raw = self.fn(x)
-        except DTCBFError:
-            raise
-        except _EVAL_ERRORS as exc:
-            raise self._failed(exc, np.shape(x), "a state") from exc
+        raw = call_user(self.fn, (x,), self._failed, x, "a state")
         if isinstance(raw, float):  # the common case (np.float64 is a float): nothing to check
             return float(raw)
         value = returned_array(raw, f"barrier {self.name!r}", "one real number h(x)")
@@ -143,12 +134,9 @@ class Barrier:
         lead = X.shape[:-1]
         flat = X.reshape(-1, X.shape[-1])
         if self.fn_batch is not None:
-            try:
-                raw = self.fn_batch(flat)
-            except DTCBFError:
-                raise
-            except _EVAL_ERRORS as exc:
-                raise self._failed(exc, flat.shape, "the batch (fn_batch) of states") from exc
+            raw = call_user(
+                self.fn_batch, (flat,), self._failed, flat, "the batch (fn_batch) of states"
+            )
             out = (
                 raw
                 if _is_float_array(raw)

@@ -14,10 +14,10 @@ import numpy as np
 
 from .errors import (
     ClassKError,
-    DTCBFError,
     ValidationError,
     as_name,
     as_real,
+    call_user,
     known_kwargs,
     returned_array,
 )
@@ -68,16 +68,8 @@ class ClassK:
 
     def _check(self) -> None:
         name = self.name
-        try:
-            raw0 = self.fn(np.zeros(1))
-            raw = self.fn(_PROBES.copy())
-        except DTCBFError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - report any failure of the user's function
-            raise ClassKError(
-                f"{name} failed when called on an array of arguments: {exc!r}; "
-                "class-K functions must accept NumPy arrays element-wise"
-            ) from exc
+        raw0 = call_user(self.fn, (np.zeros(1),), self._failed_check)
+        raw = call_user(self.fn, (_PROBES.copy(),), self._failed_check)
         want = "real numbers, one per argument"
         try:
             v0 = returned_array(raw0, name, want).reshape(-1)
@@ -106,20 +98,24 @@ class ClassK:
                 "e.g. alpha(r) = gamma r with 0 < gamma < 1"
             )
 
+    def _failed_check(self, exc: Exception) -> ClassKError:
+        return ClassKError(
+            f"{self.name} failed when called on an array of arguments: {exc!r}; "
+            "class-K functions must accept NumPy arrays element-wise"
+        )
+
+    def _failed(self, exc: Exception, arg: np.ndarray) -> ClassKError:
+        return ClassKError(
+            f"{self.name} failed on an array of shape {arg.shape}: "
+            f"{type(exc).__name__}: {exc}; class-K functions must accept NumPy arrays "
+            "element-wise (including negative arguments outside the safe set)"
+        )
+
     def __call__(self, r: Any) -> np.ndarray:
         if self.linear_gain is not None:
             return self.linear_gain * np.asarray(r, dtype=float)
         arg = np.asarray(r, dtype=float)
-        try:
-            raw = self.fn(arg)
-        except DTCBFError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
-            raise ClassKError(
-                f"{self.name} failed on an array of shape {arg.shape}: "
-                f"{type(exc).__name__}: {exc}; class-K functions must accept NumPy arrays "
-                "element-wise (including negative arguments outside the safe set)"
-            ) from exc
+        raw = call_user(self.fn, (arg,), self._failed, arg)
         try:
             return returned_array(raw, self.name, "real numbers")
         except ValidationError as exc:

@@ -17,19 +17,16 @@ import numpy as np
 
 from .blocks import ConstraintBlock
 from .errors import (
-    DTCBFError,
     ShapeError,
     ValidationError,
     _short,
     as_flag,
     as_name,
     as_real,
+    call_user,
     known_kwargs,
     returned_array,
 )
-
-# any Exception raised by V / V_batch is wrapped (chained); a DTCBFError passes unchanged
-_EVAL_ERRORS = (Exception,)
 
 __all__ = ["CLF", "clf_decrease"]
 
@@ -122,16 +119,15 @@ class CLF(ConstraintBlock):
         return [not self.relaxed]  # the slack always satisfies a relaxed CLF
 
     def _eval(self, fn: Any, arg: np.ndarray, label: str) -> Any:
-        try:
-            return fn(arg)
-        except DTCBFError:
-            raise
-        except _EVAL_ERRORS as exc:
-            raise ValidationError(
-                f"CLF {self.name!r}: {label} failed at {'a batch of states' if label == 'V_batch' else 'a state'} "
-                f"of shape {arg.shape}: {type(exc).__name__}: {exc}; {label} must accept "
-                + ("an array of states (B, nx)" if label == "V_batch" else "a state vector (nx,)")
-            ) from exc
+        return call_user(fn, (arg,), self._failed, arg, label)
+
+    def _failed(self, exc: Exception, arg: np.ndarray, label: str) -> ValidationError:
+        batch = label == "V_batch"
+        return ValidationError(
+            f"CLF {self.name!r}: {label} failed at {'a batch of states' if batch else 'a state'} "
+            f"of shape {arg.shape}: {type(exc).__name__}: {exc}; {label} must accept "
+            + ("an array of states (B, nx)" if batch else "a state vector (nx,)")
+        )
 
     def _values(self, X: np.ndarray) -> np.ndarray:
         """``V`` on the rows of ``X (B, nx)``, checked: one real number per state."""

@@ -30,6 +30,7 @@ __all__ = [
     "known_kwargs",
     "as_flag",
     "as_name",
+    "call_user",
 ]
 
 
@@ -108,6 +109,27 @@ def known_kwargs(fn: F) -> F:
         return fn(*args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
+
+
+def call_user(
+    fn: Callable[..., Any],
+    args: tuple[Any, ...],
+    failed: Callable[..., DTCBFError],
+    *context: Any,
+) -> Any:
+    """``fn(*args)`` for a function the user gave (a step, a barrier, a CLF, a nominal law).
+
+    Any ``Exception`` it raises becomes ``failed(exc, *context)`` — a :class:`DTCBFError`
+    naming the function — raised from it (the user's exception stays as the cause). A
+    :class:`DTCBFError` raised inside passes through unchanged, and ``KeyboardInterrupt`` /
+    ``SystemExit`` are never caught.
+    """
+    try:
+        return fn(*args)
+    except DTCBFError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
+        raise failed(exc, *context) from exc
 
 
 class SolverError(DTCBFError):

@@ -19,6 +19,7 @@ from .errors import (
     ValidationError,
     _short,
     as_vector,
+    call_user,
     known_kwargs,
     returned_array,
 )
@@ -276,28 +277,18 @@ def _recorded_barriers(barriers: Any) -> list[Barrier]:
     return items
 
 
-def _call_nominal(nominal: NominalFn, k: int, x: np.ndarray) -> Any:
-    try:
-        return nominal(k, x)
-    except DTCBFError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
-        raise ValidationError(
-            f"nominal failed at k={k}, x={x}: {type(exc).__name__}: {exc}; nominal must accept "
-            "the time step k and the state x (nx,), in that order, and return u_nom (nu,)"
-        ) from exc
+def _nominal_failed(exc: Exception, k: int, x: np.ndarray) -> ValidationError:
+    return ValidationError(
+        f"nominal failed at k={k}, x={x}: {type(exc).__name__}: {exc}; nominal must accept "
+        "the time step k and the state x (nx,), in that order, and return u_nom (nu,)"
+    )
 
 
-def _call_progress(progress: Callable[[int, int], None], done: int, N: int) -> None:
-    try:
-        progress(done, N)
-    except DTCBFError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
-        raise ValidationError(
-            f"progress failed at k_done={done} of N={N}: {type(exc).__name__}: {exc}; progress "
-            "must accept (k_done, N), two integers"
-        ) from exc
+def _progress_failed(exc: Exception, done: int, N: int) -> ValidationError:
+    return ValidationError(
+        f"progress failed at k_done={done} of N={N}: {type(exc).__name__}: {exc}; progress "
+        "must accept (k_done, N), two integers"
+    )
 
 
 # More steps than any trajectory can hold: refused before any size is computed in floats.
@@ -487,7 +478,7 @@ def simulate(
         for k in range(N):
             x = X[k]
             un = returned_array(
-                _call_nominal(nominal, k, x.copy()),
+                call_user(nominal, (k, x.copy()), _nominal_failed, k, x),
                 "nominal",
                 f"the nominal input as a vector of nu = {nu} numbers",
             )
@@ -512,7 +503,7 @@ def simulate(
             X[k + 1] = system.step(x, u, k)
             done = k + 1
             if progress is not None:
-                _call_progress(progress, done, N)
+                call_user(progress, (done, N), _progress_failed, done, N)
     except KeyboardInterrupt as exc:
         raise SimulationInterrupted(build(partial=True)) from exc
     except DTCBFError as exc:

@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 
 from .errors import (
-    DTCBFError,
     ShapeError,
     ValidationError,
     _is_float_array,
@@ -28,6 +27,7 @@ from .errors import (
     as_name,
     as_real,
     as_vector,
+    call_user,
     known_kwargs,
     real_array,
     returned_array,
@@ -110,19 +110,16 @@ class DiscreteSystem:
         return self._control_affine is not None
 
     def _call(self, fn: Any, label: str, *args: Any) -> Any:
-        """Call the user's ``fn``; any ``Exception`` it raises becomes a :class:`ValidationError`
-        naming it (chained), except a :class:`DTCBFError`, which passes through unchanged."""
-        try:
-            return fn(*args)
-        except DTCBFError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
-            shapes = ", ".join(str(np.shape(a)) for a in args[:-1])
-            raise ValidationError(
-                f"{self.name}.{label} failed on arguments of shapes {shapes} at k={args[-1]}: "
-                f"{type(exc).__name__}: {exc}; the {label} function must accept "
-                f"{_ARGS[label].format(nx=self.nx, nu=self.nu)}"
-            ) from exc
+        """Call the user's ``fn`` (see :func:`dtcbf.errors.call_user`)."""
+        return call_user(fn, args, self._failed, label, args)
+
+    def _failed(self, exc: Exception, label: str, args: tuple[Any, ...]) -> ValidationError:
+        shapes = ", ".join(str(np.shape(a)) for a in args[:-1])
+        return ValidationError(
+            f"{self.name}.{label} failed on arguments of shapes {shapes} at k={args[-1]}: "
+            f"{type(exc).__name__}: {exc}; the {label} function must accept "
+            f"{_ARGS[label].format(nx=self.nx, nu=self.nu)}"
+        )
 
     def _checked_state(self, value: Any, label: str) -> np.ndarray:
         """What ``step`` returned: real numbers of shape ``(nx,)`` (finiteness not checked)."""
