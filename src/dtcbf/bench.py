@@ -37,7 +37,9 @@ from .barriers import Barrier, lower_limit, upper_limit
 from .cbf import HighOrderCBF
 from .filter import SafetyFilter
 from .io import write_json
+from .problem import scaled_cost
 from .solvers.qp import solve_qp
+from .solvers.sqp import normalised_rows
 from .systems import DiscreteSystem
 
 __all__ = ["BenchCase", "CASES", "TARGETS_US", "run_bench", "format_bench"]
@@ -198,14 +200,9 @@ def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, 
         full.append(t)
         P = flt.build(x, un, k, aux=aux)
         D = P.scale
-        Js = P.J * D
-        n = np.linalg.norm(Js, axis=1)
-        live = n > 0
-        A = Js[live] / n[live, None]
-        b = -P.c[live] / n[live]
-        H = np.diag(2 * P.weight * D**2)
-        f = -2 * P.weight * D * P.target
-        qp = functools.partial(solve_qp, H, f, A, b, P.lower / D, P.upper / D)
+        _, _, A, b = normalised_rows(P.g0, P.J, P.z0, D)  # the rows and cost the filter solves
+        Hs, fs = scaled_cost(P.weight, P.target, D)
+        qp = functools.partial(solve_qp, np.diag(Hs), fs, A, b, P.lower / D, P.upper / D)
         t, _ = _best_us(qp, reps)
         daqp_us.append(t)
 

@@ -20,6 +20,8 @@ from .systems import DiscreteSystem
 
 __all__ = ["HostEvaluator"]
 
+_EPS = np.finfo(float).eps
+
 
 class HostEvaluator:
     """Rows ``g(z)`` of every block, for one candidate or a batch (see the module docstring)."""
@@ -71,26 +73,6 @@ class HostEvaluator:
             xs[i + 1, 0] = self.system.step(xs[i, 0], u, ctx.k + i)
         return self._block_rows(xs, z[None, :], ctx.aux)[0], xs
 
-    def stencil(
-        self, ctx: StepContext, z: np.ndarray, h: np.ndarray, extra: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Value, central-difference Jacobian and second differences at ``z`` (widths ``h``).
-
-        ``extra`` (``(P, nz)``) are further points evaluated in the same batch; their rows are
-        returned last, shape ``(P, n_rows)``.
-        """
-        nz = self.nz
-        E = np.diag(h)
-        parts = [z[None, :], z + E, z - E]
-        if extra is not None:
-            parts.append(extra)
-        G = self.rows(ctx, np.vstack(parts))
-        g0, gp, gm = G[0], G[1 : 1 + nz], G[1 + nz : 1 + 2 * nz]
-        with np.errstate(invalid="ignore", over="ignore"):
-            J = ((gp - gm) / (2.0 * h)[:, None]).T
-            second = (gp + gm - 2.0 * g0[None, :]).T
-        return g0, J, second, G[1 + 2 * nz :]
-
     def tangent(
         self, ctx: StepContext, z: np.ndarray, step: float
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -100,13 +82,8 @@ class HostEvaluator:
         h = step * ctx.D
         E = np.diag(h)
         G = self.rows(ctx, np.vstack([z[None, :], z + E, z - E]))
-        g0, gp, gm = G[0], G[1 : 1 + nz], G[1 + nz :]
-        with np.errstate(invalid="ignore", over="ignore"):
-            central = (gp - gm) / (2.0 * h)[:, None]
-            fwd = (gp - g0[None, :]) / h[:, None]
-            bwd = (g0[None, :] - gm) / h[:, None]
-        J = np.where(np.isfinite(central), central, np.where(np.isfinite(fwd), fwd, bwd)).T
-        return g0, J
+        g0 = G[0]
+        return g0, difference_jacobian(g0, G[1 : 1 + nz], G[1 + nz :], h)
 
     def hessians(self, ctx: StepContext, z: np.ndarray, step: float) -> np.ndarray:
         """Row Hessians in scaled variables at ``z``, shape ``(n_rows, nz, nz)``."""
@@ -145,6 +122,19 @@ class HostEvaluator:
                 "compute the same map as step"
             )
         self._batch_checked = True
+
+
+def difference_jacobian(
+    g0: np.ndarray, gp: np.ndarray, gm: np.ndarray, h: np.ndarray
+) -> np.ndarray:
+    """``(n_rows, nz)`` Jacobian from rows ``g0`` at ``z`` and ``gp``/``gm`` (``(nz, n_rows)``)
+    at ``z +- h_i e_i``: central differences, one-sided where a side left the rows' domain
+    (non-finite), in the original variables."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        central = (gp - gm) / (2.0 * h)[:, None]
+        fwd = (gp - g0[None, :]) / h[:, None]
+        bwd = (g0[None, :] - gm) / h[:, None]
+    return np.where(np.isfinite(central), central, np.where(np.isfinite(fwd), fwd, bwd)).T
 
 
 def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
@@ -215,6 +205,3 @@ def affinity(
         rel = np.where(err <= 1e3 * _EPS * mag, 0.0, err / np.where(denom > 0, denom, np.nan))
     curvature = np.where(ok, 0.0, np.nan_to_num(np.nanmax(rel, axis=0, initial=0.0), nan=np.inf))
     return ok, curvature
-
-
-_EPS = np.finfo(float).eps

@@ -48,7 +48,7 @@ from .errors import (
     known_kwargs,
 )
 from .evaluate import HostEvaluator, affinity, box_vertices, probe_points
-from .infeasibility import describe, diagnose, least_violation
+from .infeasibility import best_over_box, describe, diagnose, least_violation
 from .options import FilterOptions
 from .problem import StepContext, StepProblem, row_norms, scaled_cost
 from .solvers.qp import solve_qp
@@ -148,9 +148,6 @@ class _Outcome:
     status: Status
     policy: str
     iterations: int
-    g0: np.ndarray
-    J: np.ndarray
-    affine: np.ndarray
     diagnosis: str | None
     starts: int = 0
     budget_hit: bool = False
@@ -388,13 +385,13 @@ class SafetyFilter:
     def check_relative_degree(self, x: Any, k: int = 0) -> None:
         """Check every CBF's declared relative degree against the system at ``x``."""
         x = as_vector(x, "x", self.system.nx)
-        scale = self._scales(np.zeros(self.system.nu))[: self.system.nu]
+        scale = self._scales()[: self.system.nu]
         for b in self.blocks:
             b.check_relative_degree(self.system, x, k, input_scale=scale)
         self._rd_checked = True
 
     # -- evaluation -------------------------------------------------------------------------
-    def _scales(self, u_nom: np.ndarray) -> np.ndarray:
+    def _scales(self) -> np.ndarray:
         if self._input_scale is not None:
             su = self._input_scale
         else:
@@ -411,7 +408,7 @@ class SafetyFilter:
         lower = np.concatenate([self.u_min, self._x_lower])
         upper = np.concatenate([self.u_max, self._x_upper])
         weight = np.concatenate([np.full(nu, self.input_weight), self._x_weight])
-        D = self._scales(u_nom)
+        D = self._scales()
         target = np.concatenate([u_nom, self._x_target])
         z0 = np.clip(target, lower, upper)
         # a target beyond 1e6 scaled units of the box is moved there (the minimiser over the
@@ -547,7 +544,6 @@ class SafetyFilter:
 
     def _solve_inner(self, ctx: StepContext, t0: float, log: _SearchLog) -> _Outcome:
         ev, opts = self._evaluator, self.options
-        everything = np.ones(self.n_rows, dtype=bool)
         g0, J, affine, _, row_scale = self._probe(ctx)
         D, lbs, ubs = ctx.D, ctx.lbs, ctx.ubs
         norms, live, A, b = normalised_rows(g0, J, ctx.z0, D)
@@ -567,7 +563,7 @@ class SafetyFilter:
                 sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, b + shift, lbs, ubs)
                 iterations += 1
                 if sol.status == "optimal":
-                    v = verify(ctx, ev, sol.z * D, everything, opts, affine_grad=J)
+                    v = verify(ctx, ev, sol.z * D, opts, affine_grad=J)
                     evaluated.append(v)
                     rhs = b + shift
                     for _ in range(3):
@@ -588,12 +584,10 @@ class SafetyFilter:
                         iterations += 1
                         if sol1.status != "optimal":
                             break
-                        v = verify(ctx, ev, sol1.z * D, everything, opts, affine_grad=J)
+                        v = verify(ctx, ev, sol1.z * D, opts, affine_grad=J)
                         evaluated.append(v)
                     if v.feasible:
-                        return _Outcome(
-                            v, Status.SOLVED, "optimal", iterations, g0, J, affine, None
-                        )
+                        return _Outcome(v, Status.SOLVED, "optimal", iterations, None)
                 elif sol.status == "infeasible":
                     if shift < 0:  # even the rows relaxed by tol admit no point: proven
                         proven = self._qp_proof_holds(ctx, g0, J, b) and self._certified(
@@ -621,7 +615,7 @@ class SafetyFilter:
             )
             iterations += its
             if found is not None:
-                return _Outcome(found, Status.SOLVED, "optimal", iterations, g0, J, affine, None)
+                return _Outcome(found, Status.SOLVED, "optimal", iterations, None)
         status = (
             Status.INFEASIBLE if proven
             else Status.SOLVER_FAILURE if failure is not None
@@ -668,11 +662,7 @@ class SafetyFilter:
         """
         if np.max(np.abs(b), initial=0.0) <= 1e12:
             return True
-        with np.errstate(invalid="ignore", over="ignore"):
-            c = g0 - J @ ctx.z0
-            best = c + np.sum(
-                np.where(J > 0, J * ctx.upper, np.where(J < 0, J * ctx.lower, 0.0)), axis=1
-            )
+        best = best_over_box(g0, J, ctx.z0, ctx.lower, ctx.upper)
         return bool(np.any(np.isfinite(best) & (best < 0)))
 
     def _starts(self, ctx: StepContext, A, b, live) -> Iterator[tuple[str, np.ndarray]]:
@@ -714,7 +704,6 @@ class SafetyFilter:
     def _search(self, ctx, g0, J, A, b, live, affine, row_scale, t0, evaluated, tried, log):
         """SQP from several starts; the first verified feasible end point is returned."""
         ev, opts = self._evaluator, self.options
-        everything = np.ones(self.n_rows, dtype=bool)
         iterations = 0
         curved = not bool(affine.all())
         for i, (label, start) in enumerate(self._starts(ctx, A, b, live)):
@@ -725,7 +714,7 @@ class SafetyFilter:
             log.starts += 1
             r = sqp(ctx, ev, start, opts, row_scale, curved=curved)
             iterations += r.iterations
-            v = verify(ctx, ev, r.z, everything, opts)
+            v = verify(ctx, ev, r.z, opts)
             evaluated.append(v)
             for _ in range(2):
                 # a feasible end point that is not a KKT point (a restoration step that
@@ -735,7 +724,7 @@ class SafetyFilter:
                     break
                 r = sqp(ctx, ev, v.z, opts, row_scale, curved=curved)
                 iterations += r.iterations
-                w = verify(ctx, ev, r.z, everything, opts)
+                w = verify(ctx, ev, r.z, opts)
                 if not (w.feasible and ctx.cost(w.z[None, :])[0] <= ctx.cost(v.z[None, :])[0]):
                     break
                 v = w
@@ -748,8 +737,7 @@ class SafetyFilter:
                     row_scale, evaluated, tried) -> _Outcome:  # fmt: skip
         """Apply the infeasibility policy to a step without a verified feasible input."""
         ev, opts = self._evaluator, self.options
-        everything = np.ones(self.n_rows, dtype=bool)
-        nominal = verify(ctx, ev, ctx.z0, everything, opts)
+        nominal = verify(ctx, ev, ctx.z0, opts)
         notes: list[str] = []
         if status is Status.SOLVER_FAILURE:
             text = failure or "the solver failed"
@@ -807,7 +795,7 @@ class SafetyFilter:
             text += ". " + "; ".join(notes)
         if status is Status.SOLVER_FAILURE and self.policy != "nominal-clipped":
             policy = "solver-output-clipped" if chosen is not nominal else policy
-        return _Outcome(chosen, status, policy, iterations, g0, J, affine, text)
+        return _Outcome(chosen, status, policy, iterations, text)
 
     def _least_violation_point(self, ctx, nominal, norms, live, A, b):
         """Minimise the largest (normalised, linearised) violation of the soft rows with the
@@ -831,8 +819,7 @@ class SafetyFilter:
         rhs = np.where(live_soft | conflict, b - t - 1e-12 * (1 + np.abs(b)), hard_rhs)
         sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
         z = np.clip((sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper)
-        everything = np.ones(self.n_rows, dtype=bool)
-        return verify(ctx, self._evaluator, z, everything, opts), conflict, 2
+        return verify(ctx, self._evaluator, z, opts), conflict, 2
 
     def _describe(self, v: Verdict, ctx: StepContext) -> str:
         return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)

@@ -17,7 +17,7 @@ import numpy as np
 from .problem import row_norms
 from .verify import Verdict
 
-__all__ = ["least_violation", "diagnose", "describe"]
+__all__ = ["least_violation", "diagnose", "describe", "best_over_box"]
 
 
 def least_violation(
@@ -42,6 +42,16 @@ def least_violation(
         if best_key is None or key < best_key:
             best, best_key = c, key
     return best
+
+
+def best_over_box(
+    g0: np.ndarray, J: np.ndarray, z0: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
+    """Per row, the largest value of the linear model ``g0 + J (z - z0)`` over the box
+    (interval arithmetic; a variable a row does not read contributes 0, even when unbounded)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = g0 - J @ z0
+        return c + np.sum(np.where(J > 0, J * upper, np.where(J < 0, J * lower, 0.0)), axis=1)
 
 
 def describe(v: Verdict, row_names: Sequence[str], var_names: Sequence[str], lower, upper) -> str:
@@ -81,6 +91,7 @@ def diagnose(
     without gradient was shown constant along every unbounded variable too.
     """
     c = g0 - J @ z0
+    best_rows = best_over_box(g0, J, z0, lower, upper)
     parts = []
     for j, name in enumerate(row_names):
         if not affine[j]:
@@ -109,9 +120,7 @@ def diagnose(
                     "input_scale of the size the inputs need)"
                 )
             continue
-        # best value of c + a z over the box (a variable the row does not read contributes 0)
-        with np.errstate(invalid="ignore"):
-            best = c[j] + np.sum(np.where(a > 0, a * upper, np.where(a < 0, a * lower, 0.0)))
+        best = best_rows[j]
         if not np.isfinite(best) or best >= -tol * row_norms((a * D)[None, :])[0]:
             continue
         nzc = np.flatnonzero(scaled > 1e-9 * np.max(scaled))

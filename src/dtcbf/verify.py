@@ -1,6 +1,6 @@
 """The one place a step is declared feasible: a pure check of a candidate ``z``.
 
-A candidate is *feasible* when every hard row and every bound holds at it:
+A candidate is *feasible* when every row and every bound holds at it:
 
 * bounds: the candidate's excess over ``lower <= z <= upper`` is measured as it came from the
   solver (``bound_excess``, reported as ``FilterResult.input_violation``) and must be at most
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .evaluate import HostEvaluator
+from .evaluate import HostEvaluator, difference_jacobian
 from .options import FilterOptions
 from .problem import StepContext, row_norms
 
@@ -37,7 +37,7 @@ class Verdict:
 
     Attributes:
         z: the point checked and returned: the candidate clipped into the bounds.
-        feasible: every hard row and every bound holds (see the module docstring).
+        feasible: every row and every bound holds (see the module docstring).
         g: the rows at ``z``, predicted with the plant's ``step``.
         tol: each row's tolerance in its own units.
         grad_norm: each row's local gradient norm in scaled variables.
@@ -76,12 +76,11 @@ def verify(
     ctx: StepContext,
     evaluator: HostEvaluator,
     z: np.ndarray,
-    hard: np.ndarray,
     options: FilterOptions,
     *,
     affine_grad: np.ndarray | None = None,
 ) -> Verdict:
-    """Check candidate ``z`` against every row in ``hard`` and every bound (module docstring).
+    """Check candidate ``z`` against every row and every bound (module docstring).
 
     ``affine_grad``: the rows' Jacobian ``(n_rows, nz)`` when every row was proven affine
     (then it is the local gradient everywhere and no tangent stencil is needed).
@@ -97,7 +96,7 @@ def verify(
         tol = row_tolerance(g, grad_norm, np.zeros((0, g.shape[0])), options.tol)
         with np.errstate(invalid="ignore"):
             rows_ok = np.isfinite(g) & (g >= -tol)
-        if bool(bounds_ok and np.all(rows_ok[hard])):
+        if bool(bounds_ok and np.all(rows_ok)):
             return Verdict(
                 z=zc, feasible=True, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
                 bound_excess=excess, rows_ok=rows_ok,
@@ -108,16 +107,8 @@ def verify(
     E = np.diag(h)
     G = evaluator.rows(ctx, np.vstack([zc + E, zc - E]))
     nz = zc.shape[0]
-    with np.errstate(invalid="ignore", over="ignore"):
-        central = (G[:nz] - G[nz:]) / (2.0 * h)[:, None]
-        one_sided = np.where(
-            np.isfinite(G[:nz]),
-            (G[:nz] - g[None, :]) / h[:, None],
-            (g[None, :] - G[nz:]) / h[:, None],
-        )
-        Jz = np.where(np.isfinite(central), central, one_sided) * D[:, None]  # (nz, rows), scaled
-    Jz = np.where(np.isfinite(Jz), Jz, 0.0)
-    grad_norm = row_norms(Jz, axis=0)
+    Jz = difference_jacobian(g, G[:nz], G[nz:], h) * D[None, :]  # (rows, nz), scaled
+    grad_norm = row_norms(np.where(np.isfinite(Jz), Jz, 0.0))
     finite_stencil = np.where(np.isfinite(G), G, 0.0)
     tol = row_tolerance(g, grad_norm, finite_stencil, options.tol)
     # the rows' rounding noise here, measured: the central stencil's second differences (for
@@ -130,7 +121,7 @@ def verify(
     tol = tol + 4.0 * noise
     with np.errstate(invalid="ignore"):
         rows_ok = np.isfinite(g) & (g >= -tol)
-    feasible = bool(bounds_ok and np.all(rows_ok[hard]))
+    feasible = bool(bounds_ok and np.all(rows_ok))
     return Verdict(
         z=zc, feasible=feasible, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
         bound_excess=excess, rows_ok=rows_ok,
