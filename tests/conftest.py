@@ -43,3 +43,52 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
     """A NumPy generator seeded from the test's node id: reproducible, distinct per test."""
     seed = zlib.crc32(request.node.nodeid.encode())
     return np.random.default_rng(seed)
+
+
+# -- the two engines ------------------------------------------------------------------------
+# Every test of a module that builds a filter runs on both engines (ids [compiled] / [host]):
+# the autouse fixture below sets DTCBF_ENGINE, which filters built without engine= read (and
+# the CLI's subprocesses inherit). On the compiled engine, a property test whose every example
+# builds new user functions compiles them per example (~0.4 s each), so it runs at most
+# COMPILED_EXAMPLES examples there; the host copy runs the profile's full count.
+ENGINES = ("compiled", "host")
+COMPILED_EXAMPLES = 60 if os.environ.get("CI") else 8
+_FILTER_WORDS = ("SafetyFilter", "simulate(", "reproduce", "run_bench", "experiments")
+
+
+def _builds_filters(module) -> bool:
+    try:
+        text = open(module.__file__, encoding="utf-8").read()
+    except OSError:
+        return False
+    return any(w in text for w in _FILTER_WORDS)
+
+
+def pytest_generate_tests(metafunc):
+    # a module choosing its engines itself says so with BOTH_ENGINES = False
+    if (
+        "engine" in metafunc.fixturenames
+        and getattr(metafunc.module, "BOTH_ENGINES", True)
+        and _builds_filters(metafunc.module)
+    ):
+        metafunc.parametrize("engine", ENGINES, indirect=True)
+
+
+@pytest.fixture(autouse=True)
+def engine(request, monkeypatch):
+    """The engine this test runs on (``None`` for a test of a module without filters)."""
+    value = getattr(request, "param", None)
+    if value is None:
+        return None
+    # "auto": compiled wherever the test's functions compile (test_engine.py checks that the
+    # shipped systems and a plain-math system do), host with an EngineWarning elsewhere
+    monkeypatch.setenv("DTCBF_ENGINE", "auto" if value == "compiled" else value)
+    fn = getattr(request, "function", None)
+    current = getattr(fn, "_hypothesis_internal_use_settings", None)
+    if value == "compiled" and current is not None and current.max_examples > COMPILED_EXAMPLES:
+        monkeypatch.setattr(
+            fn,
+            "_hypothesis_internal_use_settings",
+            settings(current, max_examples=COMPILED_EXAMPLES),
+        )
+    return value

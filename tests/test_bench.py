@@ -9,24 +9,32 @@ import numpy as np
 import pytest
 
 from dtcbf import cli
-from dtcbf.bench import CASES, run_bench
+from dtcbf.bench import CASES, format_bench, run_bench
 
 
 def test_bench_writes_its_schema(tmp_path):
     doc = run_bench(tmp_path, cases=["example1", "unicycle"], states=3, reps=1, reproduce=False)
     on_disk = json.loads((tmp_path / "bench.json").read_text())
     assert on_disk == json.loads(json.dumps(doc))
-    assert set(doc) >= {"machine", "dtcbf_version", "engines", "cases", "targets_median_us"}
+    assert set(doc) >= {
+        "machine", "dtcbf_version", "engines", "compile_s", "cases", "targets_median_us"
+    }  # fmt: skip
     for name in ("example1", "unicycle"):
         case = doc["cases"][name]
-        host = case["host"]
-        assert host["engine"] == "host" and host["steps"] == CASES[name]().steps
-        assert 0 < host["median_us"] <= host["p99_us"] <= host["max_us"]
-        assert host["infeasible_steps"] == 0, "the bench cases are feasible along their runs"
+        assert doc["compile_s"][name] >= 0
+        for engine in ("compiled", "host"):
+            run = case[engine]
+            assert run["engine"] == engine and run["steps"] == CASES[name]().steps
+            assert 0 < run["median_us"] <= run["p99_us"] <= run["max_us"]
+            assert run["infeasible_steps"] == 0, "the bench cases are feasible along their runs"
+        assert case["host"]["ratio"] > 0
         for method in ("daqp_only", "slsqp"):
             assert np.isfinite(case[method]["median_us"]) and case[method]["ratio"] > 0
         assert case["slsqp"]["max_du_rel"] < 1e-3, "SLSQP and the filter agree on u"
-        assert "missing" in case["cvxpy"] or "median_us" in case["cvxpy"]
+        cv = case["cvxpy"]
+        assert "missing" in cv or (cv["median_us"] > 0 and cv["ratio"] > 0)
+    table = format_bench(doc)
+    assert "compiled" in table and "host" in table and "compilation" in table
 
 
 @pytest.mark.parametrize(

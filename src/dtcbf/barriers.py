@@ -77,6 +77,8 @@ class Barrier:
         # _needs_nx entries (x[_needs_nx - 1] is read), or exactly _exact_nx entries
         self._needs_nx: int | None = None
         self._exact_nx: int | None = None
+        # (name of a function of dtcbf.kernels, its data) for the compiled engine (helpers)
+        self._kernel: tuple[str, np.ndarray] | None = None
 
     def check_state_size(self, nx: int, where: str = "") -> None:
         """Raise :class:`ValidationError` unless the barrier can read a state of ``nx`` entries.
@@ -239,6 +241,7 @@ def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     name = as_name(name)
     out = Barrier(lambda x: b - a @ x, name=name, fn_batch=lambda X: b - X @ a, affine=True)
     out._exact_nx = a.shape[0]
+    out._kernel = ("half_space", np.concatenate([[b], a]))
     return out
 
 
@@ -268,15 +271,9 @@ def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     i = _index(index, "index")
     v = _limit(value, "an upper limit")
     name = as_name(name, default=f"x{i}_max")
-    return _reads(
-        Barrier(
-            lambda x: v - x[i],
-            name=name,
-            fn_batch=lambda X: v - X[:, i],
-            affine=True,
-        ),
-        i,
-    )
+    out = Barrier(lambda x: v - x[i], name=name, fn_batch=lambda X: v - X[:, i], affine=True)
+    out._kernel = ("upper_limit", np.array([i, v], dtype=float))
+    return _reads(out, i)
 
 
 def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier:
@@ -284,15 +281,9 @@ def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     i = _index(index, "index")
     v = _limit(value, "a lower limit")
     name = as_name(name, default=f"x{i}_min")
-    return _reads(
-        Barrier(
-            lambda x: x[i] - v,
-            name=name,
-            fn_batch=lambda X: X[:, i] - v,
-            affine=True,
-        ),
-        i,
-    )
+    out = Barrier(lambda x: x[i] - v, name=name, fn_batch=lambda X: X[:, i] - v, affine=True)
+    out._kernel = ("lower_limit", np.array([i, v], dtype=float))
+    return _reads(out, i)
 
 
 def box(

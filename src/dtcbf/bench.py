@@ -1,8 +1,9 @@
 """``dtcbf bench``: the cost of one filter step, side by side with other ways to solve it.
 
-For each case the closed loop is run once with the filter (every step timed: median, p99 and
-max, iterations, infeasible steps); then, on states sampled along that run, the same step is
-solved by
+For each case and each engine (``compiled`` and ``host``, :mod:`dtcbf.engine`) the closed loop
+is run once with the filter (every step timed: median, p99 and max, iterations, infeasible
+steps; the one-time compilation is timed apart, as ``compile_s``); then, on states sampled
+along the compiled run, the same step is solved by
 
 * DAQP alone on the step's already-built QP (``SafetyFilter.build``: the floor of this
   formulation; for nonlinear rows it is only the first linearisation),
@@ -10,7 +11,7 @@ solved by
 * CVXPY with a parametrised QP of the built problem, when CVXPY is installed (otherwise the
   case records it as missing, with the reason).
 
-``ratio`` is a method's median over the filter's median; ``max_du_rel`` the largest difference
+``ratio`` is a method's median over the compiled engine's median on the same states; ``max_du_rel`` the largest difference
 of its ``u`` from the filter's, relative to each input's scale (half its bound range, or 1).
 Cases: ``hocbf`` (Sec. V-D), ``adaptive`` (problem (31), adaptive-400), ``example1`` and
 ``unicycle`` (a user-style system written with plain ``math``: circular obstacle with an
@@ -19,6 +20,7 @@ m = 2 HOCBF, speed limits, bounded inputs). Timings depend on the machine: this 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -134,6 +136,30 @@ CASES: dict[str, Callable[[], BenchCase]] = {
 }
 
 
+@contextlib.contextmanager
+def _engine(engine: str):
+    """Filters built inside default to ``engine`` (the ``DTCBF_ENGINE`` variable)."""
+    old = os.environ.get("DTCBF_ENGINE")
+    os.environ["DTCBF_ENGINE"] = engine
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("DTCBF_ENGINE", None)
+        else:
+            os.environ["DTCBF_ENGINE"] = old
+
+
+def build_case(name: str, engine: str) -> tuple[BenchCase, float]:
+    """Case ``name`` with its filter on ``engine``, and the seconds its engine took to set up
+    (the compilation, for the compiled engine)."""
+    with _engine(engine):
+        case = CASES[name]()
+    t0 = time.perf_counter()
+    case.filter.engine  # noqa: B018 - resolves the engine: compiles the kernel
+    return case, time.perf_counter() - t0
+
+
 def _stats(us: np.ndarray) -> dict[str, float]:
     return {
         "median_us": float(np.median(us)),
@@ -158,6 +184,7 @@ def _closed_loop(
     flt, system = case.filter, case.system
     flt.reset()
     x = np.asarray(case.x0, dtype=float)
+    flt.check_relative_degree(x)  # once before the loop, as the experiments do
     times, iters, visited = [], [], []
     infeasible = 0
     for k in range(case.steps):
@@ -182,6 +209,15 @@ def _closed_loop(
     return stats, visited
 
 
+def _scaled_qp(P: Any) -> tuple[np.ndarray, ...]:
+    """The QP the filter solves for the built problem ``P``, in scaled variables: the cost's
+    curvature and gradient, the normalised rows ``A zeta >= b`` and the bounds."""
+    D = P.scale
+    _, _, A, b = normalised_rows(P.g0, P.J, P.z0, D)
+    Hs, r = scaled_cost(P.weight, D)
+    return Hs, -r * (P.target / D), A, b, P.lower / D, P.upper / D
+
+
 def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, Any]:
     flt = case.filter
     nu = flt.system.nu
@@ -200,9 +236,8 @@ def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, 
         full.append(t)
         P = flt.build(x, un, k, aux=aux)
         D = P.scale
-        _, _, A, b = normalised_rows(P.g0, P.J, P.z0, D)  # the rows and cost the filter solves
-        Hs, fs = scaled_cost(P.weight, P.target, D)
-        qp = functools.partial(solve_qp, np.diag(Hs), fs, A, b, P.lower / D, P.upper / D)
+        Hs, fs, A, b, lbs, ubs = _scaled_qp(P)
+        qp = functools.partial(solve_qp, np.diag(Hs), fs, A, b, lbs, ubs)
         t, _ = _best_us(qp, reps)
         daqp_us.append(t)
 
@@ -241,8 +276,53 @@ def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, 
         "slsqp": _stats(np.array(slsqp_us))
         | {"ratio": float(np.median(slsqp_us)) / f_med, "max_du_rel": float(np.max(du))},
     }
-    out["cvxpy"] = cvxpy_note if cvxpy_note is not None else {"missing": "not measured yet"}
+    out["cvxpy"] = cvxpy_note if cvxpy_note is not None else _cvxpy(case, visited, idx, f_med, reps)
     return out
+
+
+def _cvxpy(case: BenchCase, visited, idx, f_med: float, reps: int) -> dict[str, Any]:
+    """CVXPY with one parametrised QP of the built problem (the rows, bounds and cost as
+    parameters, so the problem is canonicalised once), solved by its default solver."""
+    import cvxpy as cp
+
+    flt = case.filter
+    nu = flt.system.nu
+    times, du = [], []
+    problem = None
+    for i in idx:
+        k, x, un, aux, z_ref = visited[i]
+        P = flt.build(x, un, k, aux=aux)
+        D = P.scale
+        Hs, fs, A, b, lbs, ubs = _scaled_qp(P)
+        if problem is None:
+            n, m = D.shape[0], A.shape[0]
+            zeta = cp.Variable(n)
+            pA, pb, pf = cp.Parameter((m, n)), cp.Parameter(m), cp.Parameter(n)
+            plo, phi = cp.Parameter(n), cp.Parameter(n)
+            lo_idx = np.flatnonzero(np.isfinite(lbs))
+            hi_idx = np.flatnonzero(np.isfinite(ubs))
+            cons = [pA @ zeta >= pb]
+            if lo_idx.size:
+                cons.append(zeta[lo_idx] >= plo[lo_idx])
+            if hi_idx.size:
+                cons.append(zeta[hi_idx] <= phi[hi_idx])
+            pH = cp.Parameter(n, nonneg=True)
+            problem = cp.Problem(
+                cp.Minimize(0.5 * cp.sum(cp.multiply(pH, cp.square(zeta))) + pf @ zeta), cons
+            )
+        pA.value, pb.value, pf.value, pH.value = A, b, fs, Hs
+        plo.value = np.where(np.isfinite(lbs), lbs, 0.0)
+        phi.value = np.where(np.isfinite(ubs), ubs, 0.0)
+        t, _ = _best_us(problem.solve, reps)
+        times.append(t)
+        if zeta.value is not None:
+            du.append(float(np.max(np.abs(zeta.value[:nu] * D[:nu] - z_ref[:nu]) / D[:nu])))
+    return _stats(np.array(times)) | {
+        "ratio": float(np.median(times)) / f_med,
+        "max_du_rel": float(np.max(du)) if du else float("nan"),
+        "solver": str(problem.solver_stats.solver_name) if problem is not None else None,
+        "note": "the first linearisation's QP (exact for affine rows)",
+    }
 
 
 def _machine() -> dict[str, Any]:
@@ -269,16 +349,29 @@ def run_bench(
     doc: dict[str, Any] = {
         "machine": _machine(),
         "dtcbf_version": __version__,
-        "engines": {"host": "NumPy (interpreted); the compiled engine is not built yet"},
+        "engines": {
+            "compiled": "the rows of each filter in one Numba kernel (dtcbf.compiled)",
+            "host": "the system's own Python / NumPy code (dtcbf.evaluate)",
+        },
+        "compile_s": {},
         "targets_median_us": {n: TARGETS_US[n] for n in names if n in TARGETS_US},
         "cases": {},
     }
     for name in names:
         if progress is not None:
             progress(name)
-        case = CASES[name]()
-        loop, visited = _closed_loop(case)
-        doc["cases"][name] = {"host": loop} | _baselines(case, visited, states, reps)
+        entry: dict[str, Any] = {}
+        compiled = None
+        for engine in ("compiled", "host"):
+            case, setup_s = build_case(name, engine)
+            loop, visited = _closed_loop(case)
+            entry[engine] = loop
+            if engine == "compiled":
+                doc["compile_s"][name] = setup_s
+                compiled = (case, visited)
+        assert compiled is not None
+        entry["host"]["ratio"] = entry["host"]["median_us"] / entry["compiled"]["median_us"]
+        doc["cases"][name] = entry | _baselines(compiled[0], compiled[1], states, reps)
     if reproduce:
         if progress is not None:
             progress("reproduce all")
@@ -296,18 +389,34 @@ def run_bench(
 def format_bench(doc: dict[str, Any]) -> str:
     """The table ``dtcbf bench`` prints."""
     head = (
-        f"{'case':<10} {'median us':>10} {'p99 us':>9} {'max us':>10} {'max/med':>8} "
-        f"{'target':>7} {'DAQP only':>10} {'SLSQP':>9} {'SLSQP/x':>8} {'infeas':>7}"
+        f"{'case':<10} {'engine':<9} {'median us':>10} {'p99 us':>9} {'max us':>10} "
+        f"{'max/med':>8} {'target':>7} {'DAQP only':>10} {'SLSQP':>9} {'SLSQP/x':>8} "
+        f"{'CVXPY/x':>8} {'infeas':>7}"
     )
     lines = [head, "-" * len(head)]
     for name, c in doc["cases"].items():
-        h = c["host"]
         target = doc["targets_median_us"].get(name)
+        cv = f"{c['cvxpy']['ratio']:.2f}" if "ratio" in c["cvxpy"] else "missing"
+        for engine in ("compiled", "host"):
+            h = c[engine]
+            first = engine == "compiled"
+            lines.append(
+                f"{name if first else '':<10} {h['engine']:<9} {h['median_us']:>10.0f} "
+                f"{h['p99_us']:>9.0f} {h['max_us']:>10.0f} {h['max_over_median']:>8.1f} "
+                f"{('-' if target is None else f'{target:.0f}') if first else '':>7} "
+                + (
+                    f"{c['daqp_only']['median_us']:>10.1f} {c['slsqp']['median_us']:>9.0f} "
+                    f"{c['slsqp']['ratio']:>8.2f} "
+                    f"{cv:>8} "
+                    if first
+                    else f"{'':>10} {'':>9} {'':>8} {'':>8} "
+                )
+                + f"{h['infeasible_steps']:>7}"
+            )
+    if doc.get("compile_s"):
         lines.append(
-            f"{name:<10} {h['median_us']:>10.0f} {h['p99_us']:>9.0f} {h['max_us']:>10.0f} "
-            f"{h['max_over_median']:>8.1f} {'-' if target is None else f'{target:.0f}':>7} "
-            f"{c['daqp_only']['median_us']:>10.1f} {c['slsqp']['median_us']:>9.0f} "
-            f"{c['slsqp']['ratio']:>8.2f} {h['infeasible_steps']:>7}"
+            "compilation (once per structure): "
+            + ", ".join(f"{n} {t:.2f} s" for n, t in doc["compile_s"].items())
         )
     if "reproduce_all_s" in doc:
         lines.append(f"dtcbf reproduce all: {doc['reproduce_all_s']:.1f} s (target 10 s)")

@@ -31,6 +31,7 @@ __all__ = [
     "as_flag",
     "as_name",
     "call_user",
+    "EngineWarning",
 ]
 
 
@@ -85,6 +86,11 @@ class InfeasibleError(DTCBFError):
 
 class ArgumentError(DTCBFError, TypeError):
     """A call passed an unknown keyword argument."""
+
+
+class EngineWarning(UserWarning):
+    """A filter runs on the host engine because part of it does not compile (the message
+    names the part); ``engine="host"`` chooses the host engine without the warning."""
 
 
 def known_kwargs(fn: F) -> F:

@@ -15,18 +15,21 @@ import numpy as np
 
 from .blocks import ConstraintBlock
 from .errors import ValidationError
-from .problem import StepContext, row_norms
+from .problem import StepContext
 from .systems import DiscreteSystem
 
 __all__ = ["HostEvaluator"]
-
-_EPS = np.finfo(float).eps
 
 
 class HostEvaluator:
     """Rows ``g(z)`` of every block, for one candidate or a batch (see the module docstring)."""
 
     name = "host"
+
+    @property
+    def engine(self) -> str:
+        """The engine that evaluates the rows: ``"host"`` here."""
+        return "host"
 
     def __init__(self, system: DiscreteSystem, blocks: Sequence[ConstraintBlock]) -> None:
         self.system = system
@@ -108,7 +111,7 @@ class HostEvaluator:
 
     def _check_batch_agrees(self, ctx: StepContext, z: np.ndarray, g_batch: np.ndarray) -> None:
         """Once per filter: the batched prediction must equal the plant's ``step``."""
-        g_exact, _ = self.rows_exact(ctx, z)
+        g_exact, _ = HostEvaluator.rows_exact(self, ctx, z)
         scale = np.maximum(np.abs(g_exact), np.abs(g_batch))
         with np.errstate(invalid="ignore"):
             bad = np.abs(g_exact - g_batch) > 1e-8 * np.maximum(scale, 1e-300)
@@ -137,13 +140,19 @@ def difference_jacobian(
     return np.where(np.isfinite(central), central, np.where(np.isfinite(fwd), fwd, bwd)).T
 
 
-def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
+def probe_uniforms(n: int, nz: int, seed: int) -> np.ndarray:
+    """The uniforms ``(n, nz)`` :func:`probe_points` places its points by (seeded)."""
+    return np.random.default_rng(seed).uniform(0.0, 1.0, (n, nz))
+
+
+def probe_points(ctx: StepContext, n: int, seed: int, *, R: np.ndarray | None = None) -> np.ndarray:
     """``n`` random points of the variable box and their midpoints with ``z0``, ``(2 n, nz)``.
 
-    Along an unbounded variable the points lie within one scaled unit of ``z0``.
+    Along an unbounded variable the points lie within one scaled unit of ``z0``. ``R``: the
+    uniforms of :func:`probe_uniforms` for ``(n, seed)``, when already drawn.
     """
-    rng = np.random.default_rng(seed)
-    R = rng.uniform(0.0, 1.0, (n, ctx.z0.shape[0]))
+    if R is None:
+        R = probe_uniforms(n, ctx.z0.shape[0], seed)
     finite = np.isfinite(ctx.lower) & np.isfinite(ctx.upper)
     with np.errstate(over="ignore"):  # z0 +- D beyond the float range: clipped to it
         big = np.finfo(float).max
@@ -193,15 +202,12 @@ def affinity(
     the mask and, per row, the largest departure relative to ``||J D|| * distance`` (inf for a
     row whose gradient vanishes but whose value changes).
     """
-    dist = np.max(np.abs((Z - z0[None, :]) / D[None, :]), axis=1)  # (P,)
-    with np.errstate(invalid="ignore", over="ignore"):
-        pred = g0[None, :] + (Z - z0[None, :]) @ J.T
-        err = np.abs(G - pred)
-        norms = row_norms(J * D[None, :])
-        mag = np.maximum(np.abs(G), np.abs(g0)[None, :]) + np.abs(pred)
-        thr = affine_tol * norms[None, :] * dist[:, None] + 1e3 * _EPS * mag
-        ok = np.isfinite(G).all(axis=0) & np.isfinite(J).all(axis=1) & np.all(err <= thr, axis=0)
-        denom = norms[None, :] * dist[:, None]
-        rel = np.where(err <= 1e3 * _EPS * mag, 0.0, err / np.where(denom > 0, denom, np.nan))
-    curvature = np.where(ok, 0.0, np.nan_to_num(np.nanmax(rel, axis=0, initial=0.0), nan=np.inf))
+    from .numerics import affinity_kernel
+
+    ok = np.empty(g0.shape[0], dtype=np.bool_)
+    curvature = np.empty(g0.shape[0])
+    affinity_kernel(
+        g0, np.ascontiguousarray(J), z0, D, np.ascontiguousarray(Z), np.ascontiguousarray(G),
+        float(affine_tol), ok, curvature,
+    )  # fmt: skip
     return ok, curvature

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from .blocks import ConstraintBlock
+from .engine import check_engine, default_engine, make_evaluator
 from .errors import (
     InfeasibleError,
     SolverError,
@@ -47,10 +48,11 @@ from .errors import (
     as_vector,
     known_kwargs,
 )
-from .evaluate import HostEvaluator, affinity, box_vertices, probe_points
+from .evaluate import HostEvaluator, affinity, box_vertices, probe_points, probe_uniforms
 from .infeasibility import best_over_box, describe, diagnose, least_violation
+from .numerics import probe_design, row_scale, stencil_jacobian
 from .options import FilterOptions
-from .problem import StepContext, StepProblem, row_norms, scaled_cost
+from .problem import StepContext, StepProblem, scaled_cost
 from .solvers.qp import solve_qp
 from .solvers.sqp import min_max_violation, normalised_rows, sqp
 from .systems import DiscreteSystem
@@ -101,12 +103,14 @@ class FilterResult:
         violation: ``max_j max(0, -g_j)`` over the rows, in each row's own units.
         input_violation: largest violation of an input bound at ``u``.
         tol: the per-row tolerance the feasibility check used.
-        solve_time: wall time of the whole step (prediction, constraints, solve, check) [s].
+        solve_time: wall time of the whole step (prediction, constraints, solve, check) [s];
+            the engine's one-time compilation (first solve) is not part of it.
         iterations: QP solves used.
         diagnosis: readable account of an infeasible or failed step (``None`` when solved).
         aux: each block's auxiliary state at ``k`` (``None`` for stateless blocks).
         aux_next: the auxiliary states at ``k + 1`` under this solution.
-        report: named barrier / ψ / V / gain values at ``x_k`` under ``u``.
+        report: named barrier / ψ / V / gain values at ``x_k`` under ``u`` (a property,
+            computed when first read).
         starts: SQP starts the search for nonlinear rows ran (0: decided by the exact QP).
         search_budget_hit: the search stopped at ``FilterOptions.search_time`` with starts
             left (the step's time bound was used).
@@ -128,9 +132,19 @@ class FilterResult:
     diagnosis: str | None
     aux: tuple[Any, ...] = field(default=())
     aux_next: tuple[Any, ...] = field(default=())
-    report: dict[str, float] = field(default_factory=dict)
+    _report: Any = field(default=None, repr=False, compare=False)
     starts: int = 0
     search_budget_hit: bool = False
+
+    @property
+    def report(self) -> dict[str, float]:
+        """Named barrier / ψ / V / gain values at ``x_k`` under ``u`` (computed when first
+        read: a control loop that does not read them does not pay for them)."""
+        value = self._report
+        if callable(value):
+            value = value()
+            object.__setattr__(self, "_report", value)
+        return value if value is not None else {}
 
     @property
     def message(self) -> str:
@@ -233,6 +247,12 @@ class SafetyFilter:
         check_relative_degree: verify each CBF's relative degree on the first solve.
         options: further numbers of the solve (:class:`FilterOptions`: stencils, the affinity
             test, the search's starts and time budget); ``tol`` and ``max_iter`` override it.
+        engine: how the rows are evaluated (:mod:`dtcbf.engine`): ``"auto"`` (the compiled
+            engine when every part compiles with Numba, else the host engine with one
+            :class:`EngineWarning` naming the part), ``"compiled"`` (an error if a part does
+            not compile) or ``"host"``. Default: ``DTCBF_ENGINE``, else ``"auto"``. The kernel
+            compiles on the first solve (once per structure: filters differing only in
+            numbers share it); :attr:`engine` says which engine is in use.
     """
 
     @known_kwargs
@@ -251,6 +271,7 @@ class SafetyFilter:
         max_iter: int = 50,
         check_relative_degree: bool = True,
         options: FilterOptions | None = None,
+        engine: str | None = None,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise ValidationError(
@@ -350,8 +371,33 @@ class SafetyFilter:
             )
         base = options if options is not None else FilterOptions()
         self.options = replace(base, tol=self.tol, max_iter=self.max_iter)
-        self._evaluator = HostEvaluator(system, self.blocks)
+        # what every step's context shares: bounds, weights, scaling, the scaled cost's
+        # curvature, the random probes' uniforms (seeded), the box widened by 1e6 units
+        self._lower = np.concatenate([self.u_min, self._x_lower])
+        self._upper = np.concatenate([self.u_max, self._x_upper])
+        self._weight = np.concatenate([np.full(nu, self.input_weight), self._x_weight])
+        self._D = self._scales()
+        self._Hs, self._cost_r = scaled_cost(self._weight, self._D)
+        self._H = np.diag(self._Hs)
+        with np.errstate(invalid="ignore", over="ignore"):
+            self._far_lower = self._lower - 1e6 * self._D
+            self._far_upper = self._upper + 1e6 * self._D
+        self._probe_R = probe_uniforms(self.options.probes, self.nz, self.options.seed)
+        self._engine = default_engine() if engine is None else check_engine(engine)
+        self._ev: HostEvaluator | None = None
         self.reset()
+
+    @property
+    def engine(self) -> str:
+        """The engine evaluating the rows, ``"compiled"`` or ``"host"`` (compiles the kernel
+        if the filter has not solved yet)."""
+        return self._evaluator.engine
+
+    @property
+    def _evaluator(self) -> HostEvaluator:
+        if self._ev is None:
+            self._ev = make_evaluator(self.system, self.blocks, self._engine)
+        return self._ev
 
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -404,22 +450,15 @@ class SafetyFilter:
     def _context(
         self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray
     ) -> StepContext:
-        nu = self.system.nu
-        lower = np.concatenate([self.u_min, self._x_lower])
-        upper = np.concatenate([self.u_max, self._x_upper])
-        weight = np.concatenate([np.full(nu, self.input_weight), self._x_weight])
-        D = self._scales()
+        lower, upper, D = self._lower, self._upper, self._D
         target = np.concatenate([u_nom, self._x_target])
-        z0 = np.clip(target, lower, upper)
+        z0 = np.minimum(np.maximum(target, lower), upper)
         # a target beyond 1e6 scaled units of the box is moved there (the minimiser over the
         # box is the same to ~1e-6 relative, and the scaled cost stays finite for u_nom = 1e308)
-        with np.errstate(invalid="ignore", over="ignore"):
-            far = 1e6 * D
-            target = np.clip(target, lower - far, upper + far)
-        Hs, fs = scaled_cost(weight, target, D)
+        target = np.minimum(np.maximum(target, self._far_lower), self._far_upper)
         return StepContext(
-            x=x, k=k, aux=aux, lower=lower, upper=upper, weight=weight, target=target, D=D,
-            z0=z0, Hs=Hs, fs=fs,
+            x=x, k=k, aux=aux, lower=lower, upper=upper, weight=self._weight, target=target,
+            D=D, z0=z0, Hs=self._Hs, fs=-self._cost_r * (target / D),
         )  # fmt: skip
 
     def _probe(self, ctx: StepContext):
@@ -427,9 +466,8 @@ class SafetyFilter:
         model, which rows are affine, and each row's scale for comparing violations."""
         ev, opts = self._evaluator, self.options
         D, z0, nz = ctx.D, ctx.z0, self.nz
-        E = np.diag(D)
-        P = probe_points(ctx, opts.probes, opts.seed)
-        Z = np.vstack([z0[None, :], z0 + E, z0 - E, P])
+        Z = np.empty((1 + 2 * nz + 2 * self._probe_R.shape[0], nz))
+        probe_design(z0, D, ctx.lower, ctx.upper, self._probe_R, Z)
         G = ev.rows(ctx, Z)
         g0 = G[0]
         if not np.isfinite(g0).all():
@@ -438,23 +476,15 @@ class SafetyFilter:
                 f"constraint rows {bad} are not finite at x = {ctx.x}, u = {z0[: self.system.nu]} "
                 f"(k = {ctx.k}); check the barrier / Lyapunov functions and the system step"
             )
-        gp, gm = G[1 : 1 + nz], G[1 + nz : 1 + 2 * nz]
-        with np.errstate(invalid="ignore", over="ignore"):
-            J = ((gp - gm) / (2.0 * D)[:, None]).T
+        J = np.empty((self.n_rows, nz))
+        finite = stencil_jacobian(G, D, J)
         affine, curvature = affinity(g0, J, z0, D, Z[1:], G[1:], opts.affine_tol)
-        if not np.isfinite(J).all():
+        if not finite:
             _, Jt = ev.tangent(ctx, z0, opts.grad_step)  # the wide stencil left the domain
             J = np.where(np.isfinite(J), J, np.where(np.isfinite(Jt), Jt, 0.0))
-        norms = row_norms(J * D[None, :])
-        with np.errstate(invalid="ignore"):
-            spread = np.nanmax(np.abs(np.where(np.isfinite(G), G - g0[None, :], np.nan)), axis=0)
-        spread = np.where(np.isfinite(spread), spread, 0.0)
-        row_scale = np.where(
-            norms > 0,
-            norms,
-            np.where(spread > 0, spread, np.where(np.abs(g0) > 0, np.abs(g0), 1.0)),
-        )
-        return g0, J, affine, curvature, row_scale
+        scales = np.empty(self.n_rows)
+        row_scale(G, np.ascontiguousarray(J), D, scales)
+        return g0, J, affine, curvature, scales
 
     def build(
         self, x: Any, u_nom: Any, k: int = 0, *, aux: tuple[Any, ...] | None = None
@@ -518,6 +548,7 @@ class SafetyFilter:
             input raises :class:`InfeasibleError` carrying that result instead, and a solver
             failure raises :class:`SolverError`.
         """
+        self._evaluator  # noqa: B018 - the one-time compilation is not the step's time
         t0 = time.perf_counter()
         x, u_nom = self._inputs(x, u_nom)
         k = _step_index(k)
@@ -560,10 +591,10 @@ class SafetyFilter:
         elif affine.all() and not constant_bad.any():
             # every row affine: the QP is the exact problem, one solve decides it
             for shift in (margin, -tol):
-                sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, b + shift, lbs, ubs)
+                sol = solve_qp(self._H, ctx.fs, A, b + shift, lbs, ubs)
                 iterations += 1
                 if sol.status == "optimal":
-                    v = verify(ctx, ev, sol.z * D, opts, affine_grad=J)
+                    v = verify(ctx, ev, sol.z * D, opts, affine_grad=J, grad_norms=norms)
                     evaluated.append(v)
                     rhs = b + shift
                     for _ in range(3):
@@ -580,11 +611,11 @@ class SafetyFilter:
                         if not np.any(seen > 0):
                             break
                         rhs = rhs + 2.0 * seen
-                        sol1 = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, lbs, ubs)
+                        sol1 = solve_qp(self._H, ctx.fs, A, rhs, lbs, ubs)
                         iterations += 1
                         if sol1.status != "optimal":
                             break
-                        v = verify(ctx, ev, sol1.z * D, opts, affine_grad=J)
+                        v = verify(ctx, ev, sol1.z * D, opts, affine_grad=J, grad_norms=norms)
                         evaluated.append(v)
                     if v.feasible:
                         return _Outcome(v, Status.SOLVED, "optimal", iterations, None)
@@ -602,7 +633,7 @@ class SafetyFilter:
             # the affine rows alone are exact: if they (relaxed by tol) admit no point, proven
             flat = affine[live]
             if flat.any() and not flat.all():
-                sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A[flat], b[flat] - tol, lbs, ubs)
+                sol = solve_qp(self._H, ctx.fs, A[flat], b[flat] - tol, lbs, ubs)
                 iterations += 1
                 proven = (
                     sol.status == "infeasible"
@@ -817,7 +848,7 @@ class SafetyFilter:
         zeta, t = mm
         hard_rhs = b + opts.margin * opts.tol
         rhs = np.where(live_soft | conflict, b - t - 1e-12 * (1 + np.abs(b)), hard_rhs)
-        sol = solve_qp(np.diag(ctx.Hs), ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
+        sol = solve_qp(self._H, ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
         z = np.clip((sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper)
         return verify(ctx, self._evaluator, z, opts), conflict, 2
 
@@ -836,10 +867,14 @@ class SafetyFilter:
         elif status is Status.SOLVED:  # cannot happen: a SOLVED outcome carries a feasible verdict
             status = Status.SOLVER_FAILURE
             diagnosis = "the returned input failed the final check: " + self._describe(v, ctx)
-        xs_u = v.xs[:, :1]
-        report: dict[str, float] = {}
-        for b, a in zip(self.blocks, ctx.aux):
-            report.update(b.report(xs_u, a))
+        xs_u, blocks = v.xs[:, :1], self.blocks
+
+        def report() -> dict[str, float]:
+            out: dict[str, float] = {}
+            for b, a in zip(blocks, ctx.aux):
+                out.update(b.report(xs_u, a))
+            return out
+
         aux_next = []
         projected = []
         for b, sl, a in zip(self.blocks, self._slices, ctx.aux):
@@ -859,9 +894,9 @@ class SafetyFilter:
             status=status,
             policy=out.policy,
             z=z.copy(),
-            extras={n: float(val) for n, val in zip(self.var_names[nu:], z[nu:])},
+            extras=dict(zip(self.var_names[nu:], z[nu:].tolist())),
             delta=z[self._delta_idx].copy(),
-            constraints={n: float(val) for n, val in zip(self.row_names, v.g)},
+            constraints=dict(zip(self.row_names, v.g.tolist())),
             violation=v.violation(),
             input_violation=float(np.max(v.bound_excess[:nu], initial=0.0)),
             tol=v.tol,
@@ -870,7 +905,7 @@ class SafetyFilter:
             diagnosis=diagnosis,
             aux=ctx.aux,
             aux_next=tuple(aux_next),
-            report=report,
+            _report=report,
             starts=out.starts,
             search_budget_hit=out.budget_hit,
         )

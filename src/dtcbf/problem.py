@@ -12,37 +12,30 @@ __all__ = ["StepContext", "StepProblem", "scaled_cost", "row_norms"]
 
 def row_norms(M: np.ndarray, axis: int = 1) -> np.ndarray:
     """Euclidean norms along ``axis`` without overflow or underflow of the squares (a row of
-    size 1e160 or 1e-200 has the norm it has, not inf or 0)."""
+    size 1e160 or 1e-200 has the norm it has, not inf or 0; a row holding inf or nan: inf)."""
+    from .numerics import row_norms_kernel
+
     M = np.asarray(M, dtype=float)
-    with np.errstate(over="ignore", under="ignore"):
-        out = np.sqrt(np.einsum("ij,ij->i", M, M) if axis == 1 else np.einsum("ij,ij->j", M, M))
-    # squares out of the normal range: redo those entries with a scaled norm
-    redo = ~((out > 1e-150) & (out < 1e150))
-    if redo.any():
-        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            top = np.max(np.abs(M), axis=axis, keepdims=True, initial=0.0)
-            safe = np.where((top > 0) & np.isfinite(top), top, 1.0)
-            scaled = np.linalg.norm(M / safe, axis=axis) * np.squeeze(safe, axis=axis)
-            scaled = np.where(np.isfinite(np.squeeze(top, axis=axis)), scaled, np.inf)
-        out = np.where(redo, scaled, out)
+    M = np.ascontiguousarray(M if axis == 1 else M.T)
+    out = np.empty(M.shape[0])
+    row_norms_kernel(M, out)
     return out
 
 
-def scaled_cost(
-    weight: np.ndarray, target: np.ndarray, D: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Diagonal Hessian and gradient of ``sum w (z - t)^2`` in ``zeta = z / D``.
+def scaled_cost(weight: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal Hessian ``Hs`` of ``sum w (z - t)^2`` in ``zeta = z / D``, and the ratios ``r``
+    giving its gradient ``-r t / D`` for a target ``t``.
 
     Divided by its largest curvature (the minimiser is unchanged): ``2 w D^2`` reaches 1e11 for
     ``|u| ~ 3e5``, where DAQP declares feasible QPs infeasible. The ratios
     ``r_i = w_i D_i^2 / max_j w_j D_j^2`` are formed from logarithms, so no square overflows
-    (bounds of 1e200 are bounds like any other); the gradient is ``-r_i t_i / D_i``.
+    (bounds of 1e200 are bounds like any other).
     """
     with np.errstate(divide="ignore"):
         log_c = np.log(weight) + 2.0 * np.log(D)
     top = np.max(log_c, initial=-np.inf)
     r = np.exp(log_c - top) if np.isfinite(top) else np.ones_like(weight)
-    return np.maximum(r, 1e-12), -r * (target / D)
+    return np.maximum(r, 1e-12), r
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .evaluate import HostEvaluator, difference_jacobian
+from .numerics import clip_to_box, rows_hold
 from .options import FilterOptions
 from .problem import StepContext, row_norms
 
@@ -79,24 +80,26 @@ def verify(
     options: FilterOptions,
     *,
     affine_grad: np.ndarray | None = None,
+    grad_norms: np.ndarray | None = None,
 ) -> Verdict:
     """Check candidate ``z`` against every row and every bound (module docstring).
 
     ``affine_grad``: the rows' Jacobian ``(n_rows, nz)`` when every row was proven affine
-    (then it is the local gradient everywhere and no tangent stencil is needed).
+    (then it is the local gradient everywhere and no tangent stencil is needed);
+    ``grad_norms``: its rows' norms in scaled variables, when already computed.
     """
     D = ctx.D
-    with np.errstate(invalid="ignore", over="ignore"):
-        excess = np.maximum(np.maximum(ctx.lower - z, z - ctx.upper), 0.0)
-        bounds_ok = bool(np.all(excess <= options.tol * D) and np.isfinite(z).all())
-    zc = np.clip(np.nan_to_num(z), ctx.lower, ctx.upper)
+    n = z.shape[0]
+    excess, zc = np.empty(n), np.empty(n)
+    bounds_ok = clip_to_box(
+        np.ascontiguousarray(z, dtype=float), ctx.lower, ctx.upper, options.tol, D, excess, zc
+    )
     g, xs = evaluator.rows_exact(ctx, zc)
     if affine_grad is not None:
-        grad_norm = row_norms(affine_grad * D[None, :])
-        tol = row_tolerance(g, grad_norm, np.zeros((0, g.shape[0])), options.tol)
-        with np.errstate(invalid="ignore"):
-            rows_ok = np.isfinite(g) & (g >= -tol)
-        if bool(bounds_ok and np.all(rows_ok)):
+        grad_norm = row_norms(affine_grad * D[None, :]) if grad_norms is None else grad_norms
+        tol = np.empty(g.shape[0])
+        rows_ok = np.empty(g.shape[0], dtype=np.bool_)
+        if rows_hold(g, grad_norm, options.tol, tol, rows_ok) and bounds_ok:
             return Verdict(
                 z=zc, feasible=True, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
                 bound_excess=excess, rows_ok=rows_ok,

@@ -314,6 +314,8 @@ def execute(
             stage = f"in run {spec.name!r}"
             meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
             try:
+                if spec.filter is not None:
+                    spec.filter.engine  # noqa: B018 - compiles before the run (and its bar)
                 tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
             except SimulationInterrupted as exc:
                 keep_partial(exc.trajectory, spec.name, f"run {spec.name!r} interrupted")

@@ -72,6 +72,7 @@ class ElbowArm3:
     lengths: tuple[float, float, float] = (1.0, 1.0, 1.0)
     gravity: float = 9.81
     _k: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _k_arr: np.ndarray = field(init=False, repr=False, compare=False)
     _B_ang: np.ndarray = field(init=False, repr=False, compare=False)
     _B_lin: np.ndarray = field(init=False, repr=False, compare=False)
     _B_off: np.ndarray = field(init=False, repr=False, compare=False)
@@ -102,6 +103,7 @@ class ElbowArm3:
         # constant potential: link 1's centre at l1/2, the shoulder of links 2 and 3 at l1
         p0 = g * (m1 * l1 / 2.0 + (m2 + m3) * l1)
         object.__setattr__(self, "_k", (i1z, a, b, c, g2, g23, p0))
+        object.__setattr__(self, "_k_arr", np.array(self._k))
         # Constant matrices of the batch forms (read-only, fixed by the parameters).
         # inertia: B.flat = cos(q @ ang) @ lin + off, with c2^2 = (1 + cos 2q2)/2,
         # c2 c23 = (cos q3 + cos(2q2+q3))/2 and c23^2 = (1 + cos(2q2+2q3))/2
@@ -143,32 +145,21 @@ class ElbowArm3:
         return arr.tolist()  # type: ignore[no-any-return]
 
     def inertia(self, q: Any) -> np.ndarray:
-        """Inertia matrix ``B(q)``, shape ``(3, 3)`` [kg m^2], for ``q`` of shape ``(3,)``."""
-        _, q2, q3 = self._unpack(q, "q")
-        i1z, a, b, c = self._k[:4]
-        c2 = math.cos(q2)
-        c3 = math.cos(q3)
-        c23 = math.cos(q2 + q3)
-        b11 = i1z + a * c2 * c2 + b * c2 * c23 + c * c23 * c23
-        b22 = a + b * c3 + c
-        b23 = 0.5 * b * c3 + c
-        return np.array((b11, 0.0, 0.0, 0.0, b22, b23, 0.0, b23, c)).reshape(3, 3)
+        """Inertia matrix ``B(q)``, shape ``(3, 3)`` [kg m^2], for ``q`` of shape ``(3,)``.
+
+        The closed form is :func:`dtcbf.kernels.arm3_inertia` (one implementation for both
+        engines)."""
+        from ..kernels import arm3_inertia
+
+        return arm3_inertia(np.array(self._unpack(q, "q")), self._k_arr)  # type: ignore[no-any-return]
 
     def generalized_force(self, q: Any, qd: Any) -> np.ndarray:
-        """Generalised force ``f = dL/dq``, shape ``(3,)`` [N m]."""
-        _, q2, q3 = self._unpack(q, "q")
-        w1, w2, w3 = self._unpack(qd, "qd")
-        _, a, b, c, g2, g23, _ = self._k
-        s3 = math.sin(q3)
-        c23 = math.cos(q2 + q3)
-        s_a = math.sin(2.0 * q2)
-        s_b = math.sin(2.0 * q2 + q3)
-        s_c = math.sin(2.0 * (q2 + q3))
-        w1s = w1 * w1
-        f2 = -g2 * math.cos(q2) - g23 * c23 - 0.5 * w1s * (a * s_a + b * s_b + c * s_c)
-        f3 = -g23 * c23 - 0.25 * b * w1s * (s3 + s_b) - 0.5 * b * s3 * w2 * (w2 + w3)
-        f3 -= 0.5 * c * w1s * s_c
-        return np.array((0.0, f2, f3))
+        """Generalised force ``f = dL/dq``, shape ``(3,)`` [N m] (closed form:
+        :func:`dtcbf.kernels.arm3_force`)."""
+        from ..kernels import arm3_force
+
+        q_, qd_ = np.array(self._unpack(q, "q")), np.array(self._unpack(qd, "qd"))
+        return arm3_force(q_, qd_, self._k_arr)  # type: ignore[no-any-return]
 
     def kinetic_energy(self, q: Any, qd: Any) -> float:
         """Kinetic energy ``1/2 qd^T B(q) qd`` [J]."""
@@ -229,6 +220,8 @@ class ElbowArm3:
 
     def model(self) -> ManipulatorModel:
         """This arm as a :class:`ManipulatorModel` (n = 3, with the batch functions)."""
+        from .. import kernels
+
         m = ", ".join(f"{v:g}" for v in self.masses)
         ln = ", ".join(f"{v:g}" for v in self.lengths)
         return ManipulatorModel(
@@ -237,6 +230,7 @@ class ElbowArm3:
             self.generalized_force,
             inertia_batch=self.inertia_batch,
             force_batch=self.force_batch,
+            kernels=(kernels.arm3_inertia, kernels.arm3_force, self._k_arr),
             name=f"ElbowArm3(m=({m}) kg, l=({ln}) m)",
         )
 

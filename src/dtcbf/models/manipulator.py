@@ -49,6 +49,10 @@ class ManipulatorModel:
         inertia_batch: optional vectorised inertia, ``Q (B, n) -> (B, n, n)``.
         force_batch: optional vectorised force, ``(Q (B, n), QD (B, n)) -> (B, n)``.
         name: a label used in messages.
+        kernels: optional ``(inertia(q, p), force(q, qd, p), p)``: Numba kernels of the same
+            two functions with their data ``p``, for the compiled engine (without them it
+            compiles ``inertia`` and ``generalized_force`` themselves when they are plain
+            functions).
 
     The functions are called once at construction (at ``q = qd = 0`` and at one other
     configuration) to check their shapes, symmetry of ``B`` and the agreement of the batch
@@ -62,6 +66,7 @@ class ManipulatorModel:
     inertia_batch: Callable[[np.ndarray], np.ndarray] | None = None
     force_batch: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
     name: str = "manipulator"
+    kernels: tuple[Any, Any, Any] | None = None
 
     def __post_init__(self) -> None:
         n = self.n

@@ -55,16 +55,19 @@ def solve_qp(
     """Solve the QP with DAQP; see the module docstring for the form."""
     n = f.shape[0]
     m = A.shape[0]
-    bupper = np.concatenate([np.minimum(ub, _BIG), np.full(m, _BIG)])
-    blower = np.concatenate([np.maximum(lb, -_BIG), np.maximum(b, -_BIG)])
-    sense = np.zeros(n + m, dtype=np.int32)
+    bupper = np.empty(n + m)
+    np.minimum(ub, _BIG, out=bupper[:n])
+    bupper[n:] = _BIG
+    blower = np.empty(n + m)
+    np.maximum(lb, -_BIG, out=blower[:n])
+    np.maximum(b, -_BIG, out=blower[n:])
     z, _fval, flag, info = daqp.solve(
         np.ascontiguousarray(H, dtype=float),
         np.ascontiguousarray(f, dtype=float),
         np.ascontiguousarray(A.reshape(m, n), dtype=float),
         bupper,
         blower,
-        sense,
+        np.zeros(n + m, dtype=np.int32),
         primal_tol=primal_tol,
     )
     flag = int(flag)

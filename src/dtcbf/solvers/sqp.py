@@ -11,13 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from ..numerics import normalise_rows
 from ..options import FilterOptions
-from ..problem import StepContext, row_norms
+from ..problem import StepContext
 from .qp import solve_qp
 
 __all__ = ["SQPResult", "sqp", "normalised_rows", "min_max_violation"]
-
-_EPS = np.finfo(float).eps
 
 
 def normalised_rows(
@@ -28,12 +27,12 @@ def normalised_rows(
     Returns the gradient norms (scaled variables), the mask of rows whose gradient is above
     the rounding level of their value (``live``), and ``A``, ``b`` of the live rows.
     """
-    Js = J * D[None, :]
-    norms = row_norms(Js)
-    live = norms > 64 * _EPS * np.abs(g)
-    live &= norms > 0
-    A = Js[live] / norms[live, None]
-    b = (Js[live] @ (z / D) - g[live]) / norms[live]
+    R = g.shape[0]
+    norms, live = np.empty(R), np.empty(R, dtype=np.bool_)
+    A, b = normalise_rows(
+        np.ascontiguousarray(g, dtype=float), np.ascontiguousarray(J, dtype=float),
+        np.ascontiguousarray(z, dtype=float), D, norms, live,
+    )  # fmt: skip
     return norms, live, A, b
 
 

@@ -1,0 +1,600 @@
+"""The compiled engine: every row of the per-step problem in one Numba kernel per filter.
+
+The kernel is generated from the filter's structure -- the system's step, each block's
+barrier, class-K functions, CLF and adaptive gain chains -- and evaluates, for a batch of
+candidates ``Z (B, nz)``, the rollout by the system's own ``step`` and every row, in one call.
+All numbers (matrices, limits, gains, betas, rates) are runtime data of the kernel (the array
+``P``), so filters that differ only in numbers share one compiled kernel: a sweep over gains or
+bounds compiles once per structure.
+
+What compiles:
+
+* a :class:`~dtcbf.systems.DiscreteSystem` whose ``step`` is a plain function Numba accepts
+  (``math`` and NumPy code usually is); :class:`~dtcbf.systems.LinearSystem`; a
+  :class:`~dtcbf.models.manipulator.DiscreteManipulator` with ``a = "unit"`` whose model gives
+  kernels (``ElbowArm3``) or plain functions;
+* barriers built from plain functions and the helpers (``half_space``, ``upper_limit``,
+  ``lower_limit``, ``box``, ``joint_limits``); class-K functions (linear gains as data);
+  :class:`~dtcbf.cbf.HighOrderCBF`, :class:`~dtcbf.adaptive.AdaptiveCBF`, :class:`~dtcbf.clf.CLF`.
+
+When a part does not compile, :func:`compile_rows` raises :class:`NotCompilable` naming it, and
+the filter falls back to the host engine with one :class:`~dtcbf.errors.EngineWarning`.
+
+Numba freezes the globals and closure variables a user's function reads when it compiles it:
+a function that reads a global which later changes must run on the host (``engine="host"``).
+"""
+
+from __future__ import annotations
+
+import threading
+import types as pytypes
+import warnings
+import weakref
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .blocks import ConstraintBlock
+from .errors import DTCBFError, EngineWarning
+from .evaluate import HostEvaluator
+from .problem import StepContext
+
+__all__ = [
+    "NotCompilable",
+    "RowsKernel",
+    "CompiledEvaluator",
+    "compile_rows",
+    "cache_info",
+    "cache_clear",
+]
+
+
+class NotCompilable(DTCBFError):
+    """A part of the filter cannot run in the compiled engine; ``part`` names it."""
+
+    def __init__(self, part: str, reason: str) -> None:
+        super().__init__(f"{part} did not compile with Numba: {reason}")
+        self.part = part
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class _Part:
+    """A compiled function whose last argument is its runtime data ``params``."""
+
+    fn: Any
+    params: np.ndarray
+
+
+_LOCK = threading.Lock()
+_USER: weakref.WeakKeyDictionary[Any, dict[str, Any]] = weakref.WeakKeyDictionary()
+_KERNELS: dict[tuple[Any, ...], Any] = {}
+_EMPTY = np.zeros(0)
+
+
+def cache_info() -> dict[str, int]:
+    """How many user functions and row kernels the compiled engine holds compiled."""
+    return {"user_functions": len(_USER), "kernels": len(_KERNELS)}
+
+
+def cache_clear() -> None:
+    """Drop every compiled kernel (the next solve of each filter compiles again)."""
+    with _LOCK:
+        _USER.clear()
+        _KERNELS.clear()
+
+
+def _numba() -> Any:
+    import numba
+
+    return numba
+
+
+def _describe(fn: Any) -> str:
+    name = getattr(fn, "__qualname__", None) or type(fn).__name__
+    code = getattr(fn, "__code__", None)
+    where = f" ({code.co_filename}:{code.co_firstlineno})" if code is not None else ""
+    return f"{name}{where}"
+
+
+# signatures a user's function is compiled for, and what it must return
+_SIGS = {
+    "step": ("array", 3),
+    "state": ("scalar", 1),
+    "scalar": ("scalar", 1),
+    "pair": ("array", 2),
+}
+
+
+def _arg_types(kind: str, nx: int) -> tuple[Any, ...]:
+    t = _numba().types
+    vec = t.float64[::1]
+    return {
+        "step": (vec, vec, t.int64),
+        "state": (vec,),
+        "scalar": (t.float64,),
+        "pair": (vec, vec),
+        "matrix": (vec,),
+    }[kind]
+
+
+def _user(fn: Any, kind: str, label: str) -> Any:
+    """``fn`` compiled by Numba for arguments of ``kind``, checked to return what the engine
+    reads (a float vector for a step, a real number for a barrier); raises NotCompilable."""
+    numba = _numba()
+    if isinstance(fn, numba.core.registry.CPUDispatcher):
+        jf = fn
+    else:
+        if not isinstance(fn, pytypes.FunctionType):
+            raise NotCompilable(
+                label,
+                f"{_describe(fn)} is a {type(fn).__name__}, not a plain function (Numba "
+                "compiles functions, not bound methods or callable objects)",
+            )
+        with _LOCK:
+            entry = _USER.get(fn)
+        if entry is not None and kind in entry:
+            return entry[kind]
+        # bounds checked: a user's index past the state raises (and the host names it)
+        jf = numba.njit(error_model="numpy", boundscheck=True)(fn)
+    sig = _arg_types(kind, 0)
+    try:
+        jf.compile(sig)
+        ret = jf.overloads[sig].signature.return_type
+    except Exception as exc:  # noqa: BLE001 - any failure of Numba's typing or lowering
+        first = str(exc).strip().splitlines()
+        raise NotCompilable(
+            label, f"{_describe(fn)}: {type(exc).__name__}: {first[0] if first else ''}"
+        ) from None
+    types = numba.types
+    want = "matrix" if kind == "matrix" else _SIGS[kind][0]
+    if want == "scalar":
+        ok = isinstance(ret, (types.Float, types.Integer)) and not isinstance(ret, types.Boolean)
+    else:
+        ok = (
+            isinstance(ret, types.Array)
+            and isinstance(ret.dtype, types.Float)
+            and ret.ndim == (2 if want == "matrix" else 1)
+        )
+    if not ok:
+        raise NotCompilable(
+            label,
+            f"{_describe(fn)} returns {ret} under Numba; the compiled engine needs "
+            + (
+                "a real number"
+                if want == "scalar"
+                else f"a {2 if want == 'matrix' else 1}-d float array"
+            ),
+        )
+    if isinstance(fn, pytypes.FunctionType):
+        with _LOCK:
+            _USER.setdefault(fn, {})[kind] = jf
+    return jf
+
+
+def _adapter(jf: Any, nargs: int) -> Any:
+    """A kernel ``(*args, p)`` calling ``jf(*args)`` (user functions take no data array)."""
+    numba = _numba()
+    if nargs == 1:
+
+        def a1(x, p):  # type: ignore[no-untyped-def]
+            return jf(x)
+
+        return numba.njit(error_model="numpy")(a1)
+    if nargs == 2:
+
+        def a2(x, y, p):  # type: ignore[no-untyped-def]
+            return jf(x, y)
+
+        return numba.njit(error_model="numpy")(a2)
+
+    def a3(x, u, k, p):  # type: ignore[no-untyped-def]
+        return jf(x, u, k)
+
+    return numba.njit(error_model="numpy")(a3)
+
+
+def _adapted(fn: Any, kind: str, nargs: int, label: str) -> Any:
+    jf = _user(fn, kind, label)
+    key = f"adapter-{kind}"
+    with _LOCK:
+        entry = _USER.get(fn) if isinstance(fn, pytypes.FunctionType) else None
+        if entry is not None and key in entry:
+            return entry[key]
+    out = _adapter(jf, nargs)
+    if isinstance(fn, pytypes.FunctionType):
+        with _LOCK:
+            _USER.setdefault(fn, {})[key] = out
+    return out
+
+
+# -- parts of the shipped types ---------------------------------------------------------------
+
+
+def system_part(system: Any) -> _Part:
+    """The system's step as a kernel ``(x, u, k, p)``."""
+    from . import kernels
+    from .models.manipulator import DiscreteManipulator
+    from .systems import DiscreteSystem, LinearSystem
+
+    label = f"the step of system {system.name!r}"
+    if type(system) is LinearSystem:
+        return _Part(kernels.linear_step, np.concatenate([system.A.ravel(), system.B.ravel()]))
+    if type(system) is DiscreteManipulator:
+        if system.policy != "unit":
+            raise NotCompilable(
+                label, f"the slope policy a = {system.policy!r} is evaluated on the host"
+            )
+        return _manipulator_part(system, label)
+    if (
+        type(system).step is not DiscreteSystem.step
+        or type(system)._batch is not DiscreteSystem._batch
+    ):
+        raise NotCompilable(label, f"{type(system).__name__} overrides DiscreteSystem.step")
+    return _Part(_adapted(system._step, "step", 3, label), _EMPTY)
+
+
+def _manipulator_part(system: Any, label: str) -> _Part:
+    from . import kernels
+
+    model = system.model
+    given = getattr(model, "kernels", None)
+    if given is not None:
+        inertia, force, pm = given
+    else:
+        inertia = _adapted(model.inertia, "matrix", 1, f"the inertia of {model.name!r}")
+        force = _adapted(model.generalized_force, "pair", 2, f"the force of {model.name!r}")
+        pm = _EMPTY
+    with _LOCK:
+        key = ("manipulator", inertia, force)
+        step = _KERNELS.get(key)
+        if step is None:
+            step = _KERNELS[key] = kernels.make_manipulator_step(inertia, force)
+    return _Part(step, np.concatenate([[system.T], np.asarray(pm, dtype=float)]))
+
+
+def barrier_part(barrier: Any) -> _Part:
+    """The barrier as a kernel ``(x, p)``."""
+    from . import kernels
+    from .barriers import Barrier
+
+    label = f"barrier {barrier.name!r}"
+    if type(barrier).__call__ is not Barrier.__call__ or type(barrier).batch is not Barrier.batch:
+        raise NotCompilable(label, f"{type(barrier).__name__} overrides Barrier's evaluation")
+    spec = getattr(barrier, "_kernel", None)
+    if spec is not None:
+        name, params = spec
+        return _Part(getattr(kernels, name), np.asarray(params, dtype=float))
+    return _Part(_adapted(barrier.fn, "state", 1, label), _EMPTY)
+
+
+def alpha_part(alpha: Any, label: str) -> _Part:
+    """The class-K function as a kernel ``(r, p)`` (a linear gain is data)."""
+    from . import kernels
+
+    if alpha.linear_gain is not None:
+        return _Part(kernels.linear_alpha, np.array([alpha.linear_gain]))
+    return _Part(_adapted(alpha.fn, "scalar", 1, label), _EMPTY)
+
+
+def function_part(fn: Any, label: str) -> _Part:
+    """A user's scalar function of the state (a CLF's ``V``) as a kernel ``(x, p)``."""
+    return _Part(_adapted(fn, "state", 1, label), _EMPTY)
+
+
+# -- code generation --------------------------------------------------------------------------
+
+
+class _Code:
+    """The kernel's source, its bound names and its runtime data."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.names: dict[str, Any] = {"np": np}
+        self.params: list[np.ndarray] = []
+        self.size = 0
+
+    def bind(self, part: _Part) -> tuple[str, str]:
+        """A name for the part's function and the slice of ``P`` holding its data."""
+        name = f"f{len(self.names)}"
+        self.names[name] = part.fn
+        lo = self.data(part.params)
+        return name, f"P[{lo}:{self.size}]"
+
+    def data(self, values: Any) -> int:
+        """Append ``values`` to ``P``; returns where they start."""
+        arr = np.asarray(values, dtype=float).reshape(-1)
+        lo = self.size
+        self.params.append(arr)
+        self.size += arr.size
+        return lo
+
+    def emit(self, indent: int, text: str) -> None:
+        self.lines.append("    " * indent + text)
+
+
+def _chain(code: _Code, var: str, m: int, alphas: Sequence[tuple[str, str]], gain: Any) -> None:
+    """In-place ψ chain of eq. (16) on ``var[0..m]`` (``gain(j)``: the gain expression of
+    order ``j`` at index ``t``, or ``None``)."""
+    for j in range(1, m + 1):
+        fn, data = alphas[j - 1]
+        code.emit(2, f"for t in range({m - j + 1}):")
+        a = f"{fn}({var}[t], {data})"
+        g = gain(j)
+        if g is not None:
+            a = f"{g} * {a}"
+        code.emit(3, f"{var}[t] = {var}[t + 1] - {var}[t] + {a}")
+
+
+def _hocbf(code: _Code, block: Any, row: int) -> None:
+    m = block.relative_degree
+    h = code.bind(barrier_part(block.barrier))
+    alphas = [
+        code.bind(alpha_part(a, f"alpha_{j + 1} of {block.name!r}"))
+        for j, a in enumerate(block.alphas)
+    ]
+    code.emit(2, f"for t in range({m + 1}):")
+    code.emit(3, f"hv[t] = {h[0]}(xs[t], {h[1]})")
+    _chain(code, "hv", m, alphas, lambda j: None)
+    code.emit(2, f"out[b, {row}] = hv[0]")
+
+
+def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
+    m = block.m
+    h = code.bind(barrier_part(block.barrier))
+    alphas = [
+        code.bind(alpha_part(a, f"alpha_{j + 1} of {block.name!r}"))
+        for j, a in enumerate(block.alphas)
+    ]
+    lo = code.data([block.gamma_min, block.gamma_max, block.betas[0], block.betas[1]])
+    off = aux
+    for i in range(1, m):  # gamma_i(k + t), t = 0..m-i, along chain (22)
+        n = m - i
+        code.emit(2, f"for q in range({n}):")
+        code.emit(3, f"S[q] = aux[{off} + q]")
+        code.emit(2, f"pth[{i - 1}, 0] = S[0]")
+        code.emit(2, f"for t in range(1, {n + 1}):")
+        code.emit(3, f"for q in range({n - 1}):")
+        code.emit(4, "S[q] = S[q] + S[q + 1]")
+        code.emit(3, f"S[{n - 1}] = S[{n - 1}] + Z[b, {extra + i - 1}]")
+        code.emit(3, f"pth[{i - 1}, t] = S[0]")
+        off += n
+    code.emit(2, f"for t in range({m + 1}):")
+    code.emit(3, f"hv[t] = {h[0]}(xs[t], {h[1]})")
+    gm = f"Z[b, {extra + m - 1}]"
+    _chain(code, "hv", m, alphas, lambda j: f"pth[{j - 1}, t]" if j < m else gm)
+    code.emit(2, f"out[b, {row}] = hv[0]")
+    r = row + 1
+    for i in range(1, m):
+        n = m - i
+        for side, expr, beta in (
+            ("lo", f"pth[{i - 1}, t] - P[{lo}]", lo + 2),
+            ("hi", f"P[{lo + 1}] - pth[{i - 1}, t]", lo + 3),
+        ):
+            code.emit(2, f"for t in range({n + 1}):")
+            code.emit(3, f"w[t] = {expr}")
+            code.emit(2, f"for j in range({n}):")
+            code.emit(3, "for t in range(" + f"{n} - j):")
+            code.emit(4, f"w[t] = w[t + 1] - w[t] + P[{beta}] * w[t]")
+            code.emit(2, f"out[b, {r}] = w[0]  # gamma{i}_{side}")
+            r += 1
+    if block.clf is not None:
+        t0 = code.data(block.clf_targets)
+        c3i = code.data([block.clf.c3])
+        for i in range(1, m):
+            code.emit(2, f"g_now = pth[{i - 1}, 0]")
+            code.emit(2, f"g_next = pth[{i - 1}, 1]")
+            code.emit(2, f"tgt = P[{t0 + i - 1}]")
+            code.emit(2, "v_now = (g_now - tgt) ** 2")
+            rho = "g_now ** 2" if block.clf.rate == "literal" else "v_now"
+            code.emit(
+                2,
+                f"out[b, {r}] = Z[b, {extra + m + i - 1}] - "
+                f"((g_next - tgt) ** 2 - v_now + P[{c3i}] * {rho})",
+            )
+            r += 1
+
+
+def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
+    V = code.bind(function_part(block.V, f"the Lyapunov function of CLF {block.name!r}"))
+    c3i = code.data([block.c3])
+    code.emit(2, f"v_now = {V[0]}(xs[0], {V[1]})")
+    code.emit(2, f"v_next = {V[0]}(xs[1], {V[1]})")
+    if block.rate == "norm":
+        code.emit(2, "rate = 0.0")
+        code.emit(2, "for q in range(xs.shape[1]):")
+        code.emit(3, "rate += xs[0, q] * xs[0, q]")
+    else:
+        code.emit(2, "rate = v_now")
+    delta = f"Z[b, {extra}]" if block.relaxed else "0.0"
+    code.emit(2, f"out[b, {row}] = {delta} - (v_next - v_now + P[{c3i}] * rate)")
+
+
+@dataclass(frozen=True)
+class RowsKernel:
+    """The compiled rows of one filter: ``fn(x, k, Z, aux, P, out, xs_last)``.
+
+    ``P`` is the runtime data; ``aux_layout`` how the blocks' auxiliary states flatten into
+    ``aux``; ``source`` the generated code (for inspection).
+    """
+
+    fn: Any
+    P: np.ndarray
+    horizon: int
+    nx: int
+    n_rows: int
+    source: str
+
+    def flat_aux(self, aux: tuple[Any, ...]) -> np.ndarray:
+        parts = [np.asarray(s, dtype=float).reshape(-1) for a in aux if a for s in a]
+        return np.concatenate(parts) if parts else _EMPTY
+
+    def __call__(
+        self, ctx: StepContext, Z: np.ndarray, aux: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        out = np.empty((Z.shape[0], self.n_rows))
+        xs = np.empty((self.horizon + 1, self.nx))
+        self.fn(ctx.x, ctx.k, Z, aux, self.P, out, xs)
+        return out, xs
+
+
+def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
+    """The filter's rows as one kernel (module docstring); raises :class:`NotCompilable`."""
+    from .adaptive import AdaptiveCBF
+    from .cbf import HighOrderCBF
+    from .clf import CLF
+
+    code = _Code()
+    sys_fn, sys_data = code.bind(system_part(system))
+    nu, nx = system.nu, system.nx
+    horizon = max([b.horizon for b in blocks], default=0)
+    row, extra, aux = 0, nu, 0
+    for b in blocks:
+        if type(b) is HighOrderCBF:
+            _hocbf(code, b, row)
+        elif type(b) is AdaptiveCBF:
+            _adaptive(code, b, row, extra, aux)
+            aux += sum(b.m - i for i in range(1, b.m))
+        elif type(b) is CLF:
+            _clf(code, b, row, extra)
+        else:
+            raise NotCompilable(
+                f"block {getattr(b, 'name', '?')!r}",
+                f"{type(b).__name__} is not a block type the compiled engine generates code for",
+            )
+        row += len(b.row_names)
+        extra += b.n_extra
+    width = max([b.horizon for b in blocks] + [1]) + 1
+    src = [
+        "def kernel(x, k, Z, aux, P, out, xs_last):",
+        f"    xs = np.empty(({horizon + 1}, {nx}))",
+        f"    hv = np.empty({width})",
+        f"    w = np.empty({width})",
+        f"    S = np.empty({width})",
+        f"    pth = np.empty(({width}, {width}))",
+        "    for b in range(Z.shape[0]):",
+        f"        u = Z[b, :{nu}].copy()",
+        "        xs[0, :] = x",
+        f"        for i in range({horizon}):",
+        f"            xs[i + 1, :] = {sys_fn}(xs[i], u, k + i, {sys_data})",
+        *code.lines,
+        "    xs_last[:, :] = xs",
+    ]
+    source = "\n".join(src) + "\n"
+    key = (
+        source,
+        *sorted(((n, f) for n, f in code.names.items() if n != "np"), key=lambda t: t[0]),
+    )
+    numba = _numba()
+    with _LOCK:
+        fn = _KERNELS.get(key)
+    if fn is None:
+        ns = dict(code.names)
+        exec(compile(source, "<dtcbf rows kernel>", "exec"), ns)  # noqa: S102 - generated code
+        fn = numba.njit(error_model="numpy")(ns["kernel"])
+        t = numba.types
+        sig = (t.float64[::1], t.int64, t.float64[:, ::1], t.float64[::1], t.float64[::1],
+               t.float64[:, ::1], t.float64[:, ::1])  # fmt: skip
+        try:
+            fn.compile(sig)
+        except Exception as exc:  # noqa: BLE001 - Numba's typing of the parts together
+            first = str(exc).strip().splitlines()
+            raise NotCompilable(
+                "the filter's rows kernel", f"{type(exc).__name__}: {first[0] if first else ''}"
+            ) from None
+        with _LOCK:
+            _KERNELS[key] = fn
+    P = np.concatenate(code.params) if code.params else _EMPTY
+    return RowsKernel(fn, P, horizon, nx, row, source)
+
+
+class CompiledEvaluator(HostEvaluator):
+    """:class:`~dtcbf.evaluate.HostEvaluator`'s interface with the rows from a
+    :class:`RowsKernel`.
+
+    A call the kernel cannot complete (a user's function raising, a wrong output shape) is
+    repeated on the host, which raises the library's error for it; a prediction leaving the
+    finite range in :meth:`rows_exact` is repeated there too (the host's ``step`` names it).
+    The first rows computed are compared with the host's (``step`` through Python); if they
+    differ beyond rounding the evaluator hands every call to the host from then on and warns
+    once (a function reading a global that changed since it was compiled, say).
+    """
+
+    name = "compiled"
+
+    def __init__(self, system: Any, blocks: Sequence[ConstraintBlock], kernel: RowsKernel) -> None:
+        super().__init__(system, blocks)
+        self.kernel = kernel
+        self.fallback: str | None = None
+        self._agreed = False
+        self._aux_key: Any = None
+        self._aux_flat = _EMPTY
+
+    @property
+    def engine(self) -> str:
+        return "host" if self.fallback is not None else "compiled"
+
+    def _flat(self, aux: tuple[Any, ...]) -> np.ndarray:
+        if aux is not self._aux_key:
+            self._aux_flat = self.kernel.flat_aux(aux)
+            self._aux_key = aux
+        return self._aux_flat
+
+    def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:
+        if self.fallback is not None:
+            return super().rows(ctx, Z)
+        Zc = np.ascontiguousarray(Z, dtype=float)
+        try:
+            g, _ = self.kernel(ctx, Zc, self._flat(ctx.aux))
+        except Exception:  # noqa: BLE001 - the host call raises the library's error for it
+            return super().rows(ctx, Z)
+        if not self._agreed:
+            self._agree(ctx, Zc, g)
+            if self.fallback is not None:
+                return super().rows(ctx, Z)
+        return g
+
+    def rows_exact(self, ctx: StepContext, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.fallback is not None:
+            return super().rows_exact(ctx, z)
+        zc = np.ascontiguousarray(z, dtype=float)
+        try:
+            g, xs = self.kernel(ctx, zc[None, :], self._flat(ctx.aux))
+        except Exception:  # noqa: BLE001 - the host call raises the library's error for it
+            return super().rows_exact(ctx, z)
+        if not np.isfinite(xs).all():  # the host's step names a non-finite prediction
+            return super().rows_exact(ctx, z)
+        if not self._agreed:
+            self._agree(ctx, zc[None, :], g)
+            if self.fallback is not None:
+                return super().rows_exact(ctx, z)
+        return g[0], xs[:, None, :]
+
+    def _agree(self, ctx: StepContext, Z: np.ndarray, g: np.ndarray) -> None:
+        """Once, at the first batch whose rows are finite: the kernel's rows against the
+        host's, by its batch path (which also checks the user's batch forms -- ``step_batch``,
+        ``fn_batch``, ``V_batch`` -- against the single ones, raising as on the host) and by
+        the plant's ``step`` at the first candidate."""
+        if not np.isfinite(g).all():
+            return
+        self._agreed = True
+        ref = np.vstack([super().rows_exact(ctx, Z[0])[0][None, :], super().rows(ctx, Z)])
+        g = np.vstack([g[:1], g])
+        scale = np.maximum(np.abs(ref), np.abs(g))
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(ref - g) > 1e-8 * np.maximum(scale, 1e-300)
+        bad &= np.isfinite(ref) | np.isfinite(g)
+        if bad.any():
+            i, j = (int(v[0]) for v in np.nonzero(bad))
+            z = Z[max(i - 1, 0)]
+            self.fallback = (
+                f"the compiled rows differ from the host's: {self.row_names[j]} = {g[i, j]!r} "
+                f"compiled, {ref[i, j]!r} on the host at x = {ctx.x}, z = {z} (a function "
+                "reading a global that changed after it was compiled?)"
+            )
+            warnings.warn(
+                EngineWarning(f"{self.fallback}; this filter runs on the host engine from now on"),
+                stacklevel=4,
+            )

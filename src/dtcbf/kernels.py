@@ -1,0 +1,176 @@
+"""Numba kernels of the shipped models, for the compiled engine (:mod:`dtcbf.compiled`).
+
+Every function takes its numbers as a runtime array ``p`` (never as compile-time constants), so
+a sweep over limits, gains or masses compiles once. Each mirrors a host implementation exactly:
+
+* :func:`linear_step` -- :class:`~dtcbf.systems.LinearSystem`, ``p = (A.flat, B.flat)``;
+* :func:`half_space`, :func:`upper_limit`, :func:`lower_limit` -- the barrier helpers;
+* :func:`linear_alpha` -- ``alpha(r) = p[0] r``;
+* :func:`arm3_inertia`, :func:`arm3_force` -- :class:`~dtcbf.models.arm3.ElbowArm3`, ``p`` its
+  seven constants;
+* :func:`manipulator_step` -- eqs. (27)/(28) with ``a_k = 1`` for an inertia and a force given
+  as kernels (:func:`make_manipulator_step`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numba
+import numpy as np
+
+__all__ = [
+    "JIT",
+    "linear_step",
+    "half_space",
+    "upper_limit",
+    "lower_limit",
+    "linear_alpha",
+    "arm3_inertia",
+    "arm3_force",
+    "make_manipulator_step",
+    "spd_solve",
+]
+
+# numpy's error model: a division by zero gives inf / nan as on the host, not an exception
+JIT: dict[str, Any] = {"error_model": "numpy", "cache": False}
+
+
+@numba.njit(error_model="numpy", cache=True)
+def linear_step(x, u, k, p):  # type: ignore[no-untyped-def]
+    nx, nu = x.shape[0], u.shape[0]
+    out = np.empty(nx)
+    for i in range(nx):
+        s = 0.0
+        for j in range(nx):
+            s += p[i * nx + j] * x[j]
+        t = 0.0
+        base = nx * nx + i * nu
+        for j in range(nu):
+            t += p[base + j] * u[j]
+        out[i] = s + t
+    return out
+
+
+@numba.njit(error_model="numpy", cache=True)
+def half_space(x, p):  # type: ignore[no-untyped-def]
+    s = 0.0
+    for j in range(x.shape[0]):
+        s += p[1 + j] * x[j]
+    return p[0] - s
+
+
+@numba.njit(error_model="numpy", cache=True)
+def upper_limit(x, p):  # type: ignore[no-untyped-def]
+    return p[1] - x[int(p[0])]
+
+
+@numba.njit(error_model="numpy", cache=True)
+def lower_limit(x, p):  # type: ignore[no-untyped-def]
+    return x[int(p[0])] - p[1]
+
+
+@numba.njit(error_model="numpy", cache=True)
+def linear_alpha(r, p):  # type: ignore[no-untyped-def]
+    return p[0] * r
+
+
+@numba.njit(error_model="numpy", cache=True)
+def arm3_inertia(q, p):  # type: ignore[no-untyped-def]
+    i1z, a, b, c = p[0], p[1], p[2], p[3]
+    c2 = math.cos(q[1])
+    c3 = math.cos(q[2])
+    c23 = math.cos(q[1] + q[2])
+    out = np.zeros((3, 3))
+    out[0, 0] = i1z + a * c2 * c2 + b * c2 * c23 + c * c23 * c23
+    out[1, 1] = a + b * c3 + c
+    out[1, 2] = out[2, 1] = 0.5 * b * c3 + c
+    out[2, 2] = c
+    return out
+
+
+@numba.njit(error_model="numpy", cache=True)
+def arm3_force(q, qd, p):  # type: ignore[no-untyped-def]
+    a, b, c, g2, g23 = p[1], p[2], p[3], p[4], p[5]
+    q2, q3 = q[1], q[2]
+    w1, w2, w3 = qd[0], qd[1], qd[2]
+    s3 = math.sin(q3)
+    c23 = math.cos(q2 + q3)
+    s_a = math.sin(2.0 * q2)
+    s_b = math.sin(2.0 * q2 + q3)
+    s_c = math.sin(2.0 * (q2 + q3))
+    w1s = w1 * w1
+    f2 = -g2 * math.cos(q2) - g23 * c23 - 0.5 * w1s * (a * s_a + b * s_b + c * s_c)
+    f3 = -g23 * c23 - 0.25 * b * w1s * (s3 + s_b) - 0.5 * b * s3 * w2 * (w2 + w3)
+    f3 -= 0.5 * c * w1s * s_c
+    out = np.zeros(3)
+    out[1] = f2
+    out[2] = f3
+    return out
+
+
+@numba.njit(error_model="numpy", cache=True)
+def spd_solve(B, r):  # type: ignore[no-untyped-def]
+    """``B^-1 r`` for a symmetric positive-definite ``B`` (Cholesky; LU when it is not)."""
+    n = B.shape[0]
+    L = np.zeros((n, n))
+    ok = True
+    for j in range(n):
+        s = B[j, j]
+        for t in range(j):
+            s -= L[j, t] * L[j, t]
+        if not s > 0.0:
+            ok = False
+            break
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = B[i, j]
+            for t in range(j):
+                s -= L[i, t] * L[j, t]
+            L[i, j] = s / L[j, j]
+    if not ok:
+        return np.linalg.solve(B, r)
+    y = np.empty(n)
+    for i in range(n):
+        s = r[i]
+        for t in range(i):
+            s -= L[i, t] * y[t]
+        y[i] = s / L[i, i]
+    out = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for t in range(i + 1, n):
+            s -= L[t, i] * out[t]
+        out[i] = s / L[i, i]
+    return out
+
+
+def make_manipulator_step(inertia: Any, force: Any) -> Any:
+    """The kernel of eqs. (27)/(28) with ``a_k = 1`` for ``inertia(q, pm)``,
+    ``force(q, qd, pm)``; its ``p`` is ``(T, pm...)``."""
+
+    @numba.njit(error_model="numpy")
+    def manipulator_step(x, u, k, p):  # type: ignore[no-untyped-def]
+        n = u.shape[0]
+        T = p[0]
+        pm = p[1:]
+        q = x[:n].copy()
+        qd = x[n:].copy()
+        q1 = np.empty(n)
+        for i in range(n):
+            q1[i] = q[i] + T * qd[i]
+        B0 = inertia(q, pm)
+        f = force(q, qd, pm)
+        rhs = np.empty(n)
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += B0[i, j] * qd[j]
+            rhs[i] = s + T * (f[i] + u[i])
+        out = np.empty(2 * n)
+        out[:n] = q1
+        out[n:] = spd_solve(inertia(q1, pm), rhs)
+        return out
+
+    return manipulator_step

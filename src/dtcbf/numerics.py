@@ -1,0 +1,248 @@
+"""Compiled array routines of the step's decision path, shared by both engines.
+
+The filter's own numerics (not the user's functions): the overflow-free row norms and the
+affinity test of the probes. They take and return float arrays only, so they compile once per
+machine (Numba's cache) whatever the system, and the host and compiled engines run the same
+code: one implementation of every number a verdict reads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["row_norms_kernel", "affinity_kernel"]
+
+_EPS = float(np.finfo(float).eps)
+
+
+@numba.njit(error_model="numpy", cache=True)
+def row_norms_kernel(M, out):  # type: ignore[no-untyped-def]
+    """Euclidean norm of each row of ``M (R, C)`` into ``out (R,)``: the plain sum of squares
+    where it stays in the normal range, else scaled by the row's largest entry (a row of 1e160
+    or 1e-200 has its norm, not inf or 0); a row holding inf or nan has norm inf."""
+    R, C = M.shape
+    for i in range(R):
+        s = 0.0
+        for j in range(C):
+            s += M[i, j] * M[i, j]
+        n = math.sqrt(s)
+        if n > 1e-150 and n < 1e150:
+            out[i] = n
+            continue
+        top = 0.0
+        bad = False
+        for j in range(C):
+            a = abs(M[i, j])
+            if not a < math.inf:  # inf or nan
+                bad = True
+                break
+            if a > top:
+                top = a
+        if bad:
+            out[i] = math.inf
+        elif top == 0.0:
+            out[i] = 0.0
+        else:
+            s = 0.0
+            for j in range(C):
+                v = M[i, j] / top
+                s += v * v
+            out[i] = math.sqrt(s) * top
+
+
+@numba.njit(error_model="numpy", cache=True)
+def scaled_norms(J, D):  # type: ignore[no-untyped-def]
+    """The norms of the rows of ``J`` in scaled variables, ``||J_r * D||``."""
+    R, nz = J.shape
+    JD = np.empty((R, nz))
+    for r in range(R):
+        for c in range(nz):
+            JD[r, c] = J[r, c] * D[c]
+    norms = np.empty(R)
+    row_norms_kernel(JD, norms)
+    return norms
+
+
+@numba.njit(error_model="numpy", cache=True)
+def affinity_kernel(g0, J, z0, D, Z, G, affine_tol, ok, curvature):  # type: ignore[no-untyped-def]
+    """See :func:`dtcbf.evaluate.affinity`; writes the mask and the curvatures."""
+    P, nz = Z.shape
+    R = g0.shape[0]
+    norms = scaled_norms(J, D)
+    dist = np.empty(P)
+    for p in range(P):
+        m = 0.0
+        for c in range(nz):
+            v = abs((Z[p, c] - z0[c]) / D[c])
+            if v != v:
+                m = v
+                break
+            if v > m:
+                m = v
+        dist[p] = m
+    tiny = 1e3 * _EPS
+    for r in range(R):
+        good = True
+        for c in range(nz):
+            if not abs(J[r, c]) < math.inf:
+                good = False
+        worst = 0.0
+        for p in range(P):
+            s = 0.0
+            for c in range(nz):
+                s += (Z[p, c] - z0[c]) * J[r, c]
+            pred = g0[r] + s
+            err = abs(G[p, r] - pred)
+            mag = max(abs(G[p, r]), abs(g0[r])) + abs(pred)
+            if not abs(G[p, r]) < math.inf:
+                good = False
+            if not err <= affine_tol * norms[r] * dist[p] + tiny * mag:
+                good = False
+            if err <= tiny * mag:
+                rel = 0.0
+            else:
+                denom = norms[r] * dist[p]
+                rel = err / denom if denom > 0 else math.nan
+            if rel > worst:
+                worst = rel
+        ok[r] = good
+        if good:
+            curvature[r] = 0.0
+        else:
+            curvature[r] = worst if worst == worst else math.inf
+
+
+@numba.njit(error_model="numpy", cache=True)
+def probe_design(z0, D, lower, upper, R, Z):  # type: ignore[no-untyped-def]
+    """The probe points of one step into ``Z (1 + 2 nz + 2 n, nz)``: ``z0``, the wide stencil
+    ``z0 +- D_i e_i``, and :func:`dtcbf.evaluate.probe_points` for the uniforms ``R (n, nz)``."""
+    nz = z0.shape[0]
+    n = R.shape[0]
+    big = 1.7976931348623157e308
+    for i in range(1 + 2 * nz):
+        for c in range(nz):
+            Z[i, c] = z0[c]
+    for i in range(nz):
+        Z[1 + i, i] = z0[i] + D[i]
+        Z[1 + nz + i, i] = z0[i] - D[i]
+    base = 1 + 2 * nz
+    for c in range(nz):
+        finite = abs(lower[c]) < math.inf and abs(upper[c]) < math.inf
+        if finite:
+            lo, hi = lower[c], upper[c]
+        else:
+            lo = min(max(z0[c] - D[c], -big), big)
+            hi = min(max(z0[c] + D[c], -big), big)
+        for p in range(n):
+            v = lo * (1.0 - R[p, c]) + hi * R[p, c]
+            Z[base + p, c] = v
+            Z[base + n + p, c] = 0.5 * v + 0.5 * z0[c]
+
+
+@numba.njit(error_model="numpy", cache=True)
+def stencil_jacobian(G, D, J):  # type: ignore[no-untyped-def]
+    """``J (R, nz)`` from the wide stencil's rows ``G[1 : 1 + 2 nz]`` (central differences one
+    scaled unit wide); returns whether every entry is finite."""
+    R, nz = J.shape
+    finite = True
+    for r in range(R):
+        for i in range(nz):
+            v = (G[1 + i, r] - G[1 + nz + i, r]) / (2.0 * D[i])
+            J[r, i] = v
+            if not abs(v) < math.inf:
+                finite = False
+    return finite
+
+
+@numba.njit(error_model="numpy", cache=True)
+def row_scale(G, J, D, out):  # type: ignore[no-untyped-def]
+    """Each row's scale for comparing violations: its gradient norm in scaled variables, else
+    its largest finite change over the probes ``G``, else ``|g0|``, else 1."""
+    R, nz = J.shape
+    norms = scaled_norms(J, D)
+    for r in range(R):
+        g0 = G[0, r]
+        spread = 0.0
+        for p in range(G.shape[0]):
+            d = abs(G[p, r] - g0)
+            if d > spread:  # nan compares false: skipped
+                spread = d
+        if not spread < math.inf:
+            spread = 0.0
+        if norms[r] > 0:
+            out[r] = norms[r]
+        elif spread > 0:
+            out[r] = spread
+        elif abs(g0) > 0:
+            out[r] = abs(g0)
+        else:
+            out[r] = 1.0
+
+
+@numba.njit(error_model="numpy", cache=True)
+def clip_to_box(z, lower, upper, tol, D, excess, zc):  # type: ignore[no-untyped-def]
+    """How far ``z`` left the box (``excess``), and ``z`` clipped into it (``zc``; nan read
+    as 0); returns whether ``z`` is finite and within ``tol`` scaled units of the box."""
+    ok = True
+    for i in range(z.shape[0]):
+        v = z[i]
+        e = max(max(lower[i] - v, v - upper[i]), 0.0)
+        excess[i] = e
+        if not (e <= tol * D[i] and abs(v) < math.inf):
+            ok = False
+        if v != v:
+            v = 0.0
+        elif v == math.inf:
+            v = 1.7976931348623157e308
+        elif v == -math.inf:
+            v = -1.7976931348623157e308
+        zc[i] = min(max(v, lower[i]), upper[i])
+    return ok
+
+
+@numba.njit(error_model="numpy", cache=True)
+def rows_hold(g, grad_norm, tol, tols, ok):  # type: ignore[no-untyped-def]
+    """Row ``j`` holds when ``g_j >= -(tol ||grad_j|| + 64 eps |g_j|)`` (the tolerance 0 where
+    it is not finite); writes the tolerances and the mask, returns whether every row holds."""
+    every = True
+    for j in range(g.shape[0]):
+        t = tol * grad_norm[j] + 64.0 * _EPS * abs(g[j])
+        if not abs(t) < math.inf:
+            t = 0.0
+        tols[j] = t
+        holds = abs(g[j]) < math.inf and g[j] >= -t
+        ok[j] = holds
+        every = every and holds
+    return every
+
+
+@numba.njit(error_model="numpy", cache=True)
+def normalise_rows(g, J, z, D, norms, live):  # type: ignore[no-untyped-def]
+    """See :func:`dtcbf.solvers.sqp.normalised_rows`: writes the norms and the live mask and
+    returns ``(A, b)`` of the live rows."""
+    R, nz = J.shape
+    Js = np.empty((R, nz))
+    for r in range(R):
+        for c in range(nz):
+            Js[r, c] = J[r, c] * D[c]
+    row_norms_kernel(Js, norms)
+    n = 0
+    for r in range(R):
+        live[r] = norms[r] > 64.0 * _EPS * abs(g[r]) and norms[r] > 0
+        if live[r]:
+            n += 1
+    A = np.empty((n, nz))
+    b = np.empty(n)
+    i = 0
+    for r in range(R):
+        if live[r]:
+            s = 0.0
+            for c in range(nz):
+                A[i, c] = Js[r, c] / norms[r]
+                s += Js[r, c] * (z[c] / D[c])
+            b[i] = (s - g[r]) / norms[r]
+            i += 1
+    return A, b
