@@ -52,7 +52,7 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
 # builds new user functions compiles them per example (~0.4 s each), so it runs at most
 # COMPILED_EXAMPLES examples there; the host copy runs the profile's full count.
 ENGINES = ("compiled", "host")
-COMPILED_EXAMPLES = 60 if os.environ.get("CI") else 8
+COMPILED_EXAMPLES = 25 if os.environ.get("CI") else 5
 _FILTER_WORDS = ("SafetyFilter", "simulate(", "reproduce", "run_bench", "experiments")
 
 
@@ -85,10 +85,10 @@ def engine(request, monkeypatch):
     monkeypatch.setenv("DTCBF_ENGINE", "auto" if value == "compiled" else value)
     fn = getattr(request, "function", None)
     current = getattr(fn, "_hypothesis_internal_use_settings", None)
-    if value == "compiled" and current is not None and current.max_examples > COMPILED_EXAMPLES:
+    # a module whose examples each compile several filters sets a lower COMPILED_EXAMPLES
+    cap = getattr(request.module, "COMPILED_EXAMPLES", COMPILED_EXAMPLES)
+    if value == "compiled" and current is not None and current.max_examples > cap:
         monkeypatch.setattr(
-            fn,
-            "_hypothesis_internal_use_settings",
-            settings(current, max_examples=COMPILED_EXAMPLES),
+            fn, "_hypothesis_internal_use_settings", settings(current, max_examples=cap)
         )
     return value

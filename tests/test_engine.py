@@ -215,3 +215,15 @@ def test_reproduced_adaptive_counts_are_the_same_on_both_engines(monkeypatch):
             tr = _simulate(flt, cfg.arm, 1400)
             out[engine] = tr.infeasible_steps.tolist()
         assert out["compiled"] == out["host"], make.__name__
+
+
+def test_prepare_does_the_one_time_work(no_default):
+    """After prepare(x0) the first real step costs what the others cost (no compilation, no
+    first-rows check), and prepare changed no state."""
+    case = CASES["example1"]()
+    flt = case.filter
+    flt.prepare(case.x0)
+    assert flt._ev is not None and flt._ev._agreed and flt._rd_checked
+    assert flt.aux == (None,)
+    res = flt.solve(case.x0, case.nominal(0, case.x0), 0)
+    assert res.feasible and res.solve_time < 0.05

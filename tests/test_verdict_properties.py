@@ -20,6 +20,11 @@ and barrier from one of the families below, with ``nu`` in {1, 2} and a finite i
 Every case is then expressed in random units: ``x``, ``u`` and ``h`` are multiplied by scales
 from 1e-14 to 1e14 (the same problem, rescaled).
 
+The filter receives the same step and barrier written out per sample in plain math, which Numba
+compiles: the ``[compiled]`` copy of each test runs on the compiled engine and fails if the
+filter falls back to the host (``test_step_and_barrier_agree_with_the_vectorised_forms``
+checks the two forms against each other).
+
 The exact decision is independent of the library: the true row ``psi_m(x, u)`` (dynamics,
 barrier and psi chain written out here) on a fine grid of the input box (301 points for
 ``nu = 1``, 121 x 121 for ``nu = 2``), with ``R = max |row|`` over the grid. Properties:
@@ -37,13 +42,17 @@ through ``getattr`` so that this module imports on older versions).
 
 from __future__ import annotations
 
+import functools
+import math
+import os
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import assume, event, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 import dtcbf
@@ -63,12 +72,22 @@ H_FACTORS = (2.0**-47, 2.0**47)
 
 FEASIBLE_TOL = 1e-7  # reported feasible: true row >= -FEASIBLE_TOL * R
 PROOF_TOL = 1e-7  # proven infeasible: no grid row >= PROOF_TOL * R
+# each example of a [compiled] copy compiles its own functions (0.7 s per filter, up to three
+# filters an example): examples per parametrisation there (conftest.py; the host copies run
+# the profile's count)
+COMPILED_EXAMPLES = 4 if os.environ.get("CI") else 2
 COMFORT = 1e-2  # a grid row >= COMFORT * R must be found
 
 
 def _examples(cap: int) -> settings:
-    """The profile's example count, capped (CI's profile runs 1000 per property)."""
-    return settings(max_examples=min(settings().max_examples, cap))
+    """The profile's example count, capped (CI's profile runs 1000 per property). The tests
+    read the ``engine`` fixture (conftest.py), whose value and environment hold for all of a
+    test's examples: Hypothesis's check of function-scoped fixtures does not apply."""
+    current = settings()
+    return settings(
+        max_examples=min(current.max_examples, cap),
+        suppress_health_check=[*current.suppress_health_check, HealthCheck.function_scoped_fixture],
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -92,6 +111,14 @@ class Case:
     su: float = 1.0
     sh: float = 1.0
     params: dict = field(default_factory=dict)
+    # the same maps per sample, for the filter: (sx, su) -> step(x (nx,), u (nu,), k) and
+    # (sx, sh) -> h(x (nx,)), plain math that Numba compiles (physical units, scales frozen in);
+    # fns_for: the (f_unit, h_unit) they write out (a case whose f_unit or h_unit is replaced
+    # afterwards has no filter functions until they are replaced too). step_of is cached: the
+    # cases rescaled in h share one step function, which the compiled engine compiles once
+    step_of: Any = None
+    h_of: Any = None
+    fns_for: tuple = ()
 
     def __repr__(self) -> str:
         return f"Case({self.params!r})"
@@ -150,9 +177,21 @@ class Case:
         A, B = np.meshgrid(a, b, indexing="ij")
         return np.column_stack([A.ravel(), B.ravel()])
 
+    def sample_fns(self) -> tuple[Any, Any]:
+        """The filter's ``step(x, u, k)`` and ``h(x)``: per sample, in physical units, the
+        same maps as :meth:`f` and :meth:`h` (which the grid's oracle uses)."""
+        if self.step_of is None or self.fns_for != (self.f_unit, self.h_unit):
+            raise ValueError(
+                f"{self!r}: f_unit / h_unit were replaced without their per-sample forms "
+                "(step_of, h_of, fns_for)"
+            )
+        sx, su, sh = float(self.sx), float(self.su), float(self.sh)
+        return self.step_of(sx, su), self.h_of(sx, sh)
+
     def make_filter(self) -> dtcbf.SafetyFilter:
-        system = dtcbf.DiscreteSystem(lambda x, u, k: self.f(x, u), nx=self.nx, nu=self.nu)
-        barrier = dtcbf.Barrier(lambda x: float(self.h(x)), name="h")
+        step, h = self.sample_fns()
+        system = dtcbf.DiscreteSystem(step, nx=self.nx, nu=self.nu)
+        barrier = dtcbf.Barrier(h, name="h")
         cbf = dtcbf.HighOrderCBF(barrier, gammas=self.gammas)
         return dtcbf.SafetyFilter(system, [cbf], u_min=self.lo, u_max=self.hi)
 
@@ -172,6 +211,52 @@ def _sign(rng):
 def _circle_h(c, r, sigma):
     c0, c1 = float(c[0]), float(c[1])
     return lambda X: sigma * ((X[..., 0] - c0) ** 2 + (X[..., 1] - c1) ** 2 - r**2)
+
+
+# -- the per-sample forms: each function one self-contained body of plain math (no calls but
+# math's, closure variables plain floats), so that Numba compiles it; x = X / sx, u = U / su
+# and H = sh h written out as the vectorised Case.f and Case.h compute them
+
+
+def _circle_h_of(c, r, sigma):
+    """:func:`_circle_h` per sample (reads ``x[0]``, ``x[1]``)."""
+    c0, c1, r2, sg = float(c[0]), float(c[1]), float(r**2), float(sigma)
+
+    def h_of(sx, sh):
+        def h(x):
+            d0 = x[0] / sx - c0
+            d1 = x[1] / sx - c1
+            return sh * (sg * (d0 * d0 + d1 * d1 - r2))
+
+        return h
+
+    return h_of
+
+
+def _half_plane_h_of(n0, n1, d):
+    """``h = d - (n0 x0 + n1 x1)`` per sample."""
+    n0, n1, d = float(n0), float(n1), float(d)
+
+    def h_of(sx, sh):
+        def h(x):
+            return sh * (d - (n0 * (x[0] / sx) + n1 * (x[1] / sx)))
+
+        return h
+
+    return h_of
+
+
+def _level_h_of(s_, L):
+    """``h = s (L - x0)`` per sample."""
+    s_, L = float(s_), float(L)
+
+    def h_of(sx, sh):
+        def h(x):
+            return sh * (s_ * (L - x[0] / sx))
+
+        return h
+
+    return h_of
 
 
 def make_case(
@@ -206,6 +291,29 @@ def make_case(
             s = X[..., 0]
             return c0 + c1 * s + c2 * s**2 + c3 * s**3
 
+        b0, b1 = float(b[0]), float(b[-1])
+        k0, k1, k2, k3 = float(c0), float(c1), float(c2), float(c3)
+
+        def step_of(sx, su):
+            if nu == 1:
+
+                def step(x, u, k):
+                    return np.array([sx * (x[0] / sx + b0 * (u[0] / su))])
+
+            else:
+
+                def step(x, u, k):
+                    return np.array([sx * (x[0] / sx + (b0 * (u[0] / su) + b1 * (u[1] / su)))])
+
+            return step
+
+        def h_of(sx, sh):
+            def hs(x):
+                s = x[0] / sx
+                return sh * (k0 + k1 * s + k2 * (s * s) + k3 * (s * s * s))
+
+            return hs
+
         x0 = np.array([rng.uniform(-1.2, 1.2)])
 
     elif family == "exp":
@@ -221,6 +329,25 @@ def make_case(
         def h(X):
             return s_ * (L - X[..., 0])
 
+        a0, a1, e0, e1 = float(a[0]), float(a[-1]), float(bb[0]), float(bb[-1])
+
+        def step_of(sx, su):
+            if nu == 1:
+
+                def step(x, u, k):
+                    return np.array([sx * (x[0] / sx + a0 * math.exp(e0 * (u[0] / su)))])
+
+            else:
+
+                def step(x, u, k):
+                    return np.array(
+                        [sx * (x[0] / sx + (a0 * math.exp(e0 * (u[0] / su))
+                                            + a1 * math.exp(e1 * (u[1] / su))))]
+                    )  # fmt: skip
+
+            return step
+
+        h_of = _level_h_of(s_, L)
         x0 = np.array([L - s_ * rng.uniform(-0.3, 1.0)])
 
     elif family == "bilinear" and nu == 2:
@@ -235,6 +362,15 @@ def make_case(
         def h(X):
             return s_ * (L - X[..., 0])
 
+        kb = float(k)
+
+        def step_of(sx, su):
+            def step(x, u, k):
+                return np.array([sx * (x[0] / sx + kb * (u[0] / su) * (u[1] / su))])
+
+            return step
+
+        h_of = _level_h_of(s_, L)
         x0 = np.array([L - s_ * rng.uniform(-1.0, 1.0)])
 
     elif family == "bilinear":  # nu == 1: bilinear in state and input
@@ -249,6 +385,22 @@ def make_case(
         def h(X):
             return L**2 - X[..., 0] ** 2
 
+        kb, L2 = float(k), float(L**2)
+
+        def step_of(sx, su):
+            def step(x, u, k):
+                s = x[0] / sx
+                return np.array([sx * (s + kb * s * (u[0] / su))])
+
+            return step
+
+        def h_of(sx, sh):
+            def hs(x):
+                s = x[0] / sx
+                return sh * (L2 - s * s)
+
+            return hs
+
         x0 = np.array([rng.uniform(0.1, 2.0) * L * _sign(rng)])
 
     elif family == "trig":
@@ -261,8 +413,10 @@ def make_case(
             def h(X):
                 return d - (n0 * X[..., 0] + n1 * X[..., 1])
 
+            h_of = _half_plane_h_of(n0, n1, d)
         else:
-            h = _circle_h(rng.uniform(-1, 1, 2), rng.uniform(0.2, 1.0), 1.0)
+            cc_, rr_ = rng.uniform(-1, 1, 2), rng.uniform(0.2, 1.0)
+            h, h_of = _circle_h(cc_, rr_, 1.0), _circle_h_of(cc_, rr_, 1.0)
         x0 = rng.uniform(-1.0, 1.0, 2)
         if nu == 1:
             r = rng.uniform(0.1, 1.0)
@@ -272,6 +426,17 @@ def make_case(
             def f(X, U):
                 return _stack(X[..., 0] + r * np.cos(U[..., 0]), X[..., 1] + r * np.sin(U[..., 0]))
 
+            rf = float(r)
+
+            def step_of(sx, su):
+                def step(x, u, k):
+                    w = u[0] / su
+                    return np.array(
+                        [sx * (x[0] / sx + rf * math.cos(w)), sx * (x[1] / sx + rf * math.sin(w))]
+                    )
+
+                return step
+
         else:
             lo = np.array([-rng.uniform(0.0, 1.0), -rng.uniform(0.3, np.pi)])
             hi = np.array([rng.uniform(0.2, 1.5), rng.uniform(0.3, np.pi)])
@@ -280,6 +445,15 @@ def make_case(
             def f(X, U):
                 v, th = U[..., 0], U[..., 1]
                 return _stack(X[..., 0] + v * np.cos(th), X[..., 1] + v * np.sin(th))
+
+            def step_of(sx, su):
+                def step(x, u, k):
+                    v, th = u[0] / su, u[1] / su
+                    return np.array(
+                        [sx * (x[0] / sx + v * math.cos(th)), sx * (x[1] / sx + v * math.sin(th))]
+                    )
+
+                return step
 
     elif family == "circle":
         nx = 2
@@ -313,17 +487,30 @@ def make_case(
                 a = th + np.pi + 0.5 * rng.standard_normal()
                 dvec = np.array([np.cos(a), np.sin(a)])
                 u_nom = np.array([rng.uniform(-1.0, 3.0) * rho])
-        h = _circle_h(c, r, sigma)
+        h, h_of = _circle_h(c, r, sigma), _circle_h_of(c, r, sigma)
         if dvec is None:
 
             def f(X, U):
                 return _stack(X[..., 0] + U[..., 0], X[..., 1] + U[..., 1])
+
+            def step_of(sx, su):
+                def step(x, u, k):
+                    return np.array([sx * (x[0] / sx + u[0] / su), sx * (x[1] / sx + u[1] / su)])
+
+                return step
 
         else:
             d0, d1 = float(dvec[0]), float(dvec[1])
 
             def f(X, U):
                 return _stack(X[..., 0] + d0 * U[..., 0], X[..., 1] + d1 * U[..., 0])
+
+            def step_of(sx, su):
+                def step(x, u, k):
+                    w = u[0] / su
+                    return np.array([sx * (x[0] / sx + d0 * w), sx * (x[1] / sx + d1 * w)])
+
+                return step
 
     elif family == "dblint":
         g = (float(rng.uniform(0.05, 1.0)), float(rng.uniform(0.05, 1.0)))
@@ -341,6 +528,22 @@ def make_case(
             def h(X):
                 p = X[..., 0]
                 return L - p - kap * p**3
+
+            dtf, ccf, Lf, kf = float(dt), float(cc), float(L), float(kap)
+
+            def step_of(sx, su):
+                def step(x, u, k):
+                    p, v, w = x[0] / sx, x[1] / sx, u[0] / su
+                    return np.array([sx * (p + dtf * v), sx * (v + dtf * (w + ccf * (w * w * w)))])
+
+                return step
+
+            def h_of(sx, sh):
+                def hs(x):
+                    p = x[0] / sx
+                    return sh * (Lf - p - kf * (p * p * p))
+
+                return hs
 
             x0 = np.array([rng.uniform(-1.0, L), rng.uniform(-1.0, 1.5)])
         else:
@@ -371,6 +574,19 @@ def make_case(
             def h(X):
                 return cb(X[..., :2])
 
+            h_of = _circle_h_of(c, r, 1.0)
+            dtf = float(dt)
+
+            def step_of(sx, su):
+                def step(x, u, k):
+                    p0_, p1_, v0_, v1_ = x[0] / sx, x[1] / sx, x[2] / sx, x[3] / sx
+                    return np.array(
+                        [sx * (p0_ + dtf * v0_), sx * (p1_ + dtf * v1_),
+                         sx * (v0_ + dtf * (u[0] / su)), sx * (v1_ + dtf * (u[1] / su))]
+                    )  # fmt: skip
+
+                return step
+
     elif family == "ctrlaff":
         nx = 2
         dt = rng.uniform(0.05, 0.5)
@@ -393,6 +609,32 @@ def make_case(
         def h(X):
             return d - (n0 * X[..., 0] + n1 * X[..., 1])
 
+        h_of = _half_plane_h_of(n0, n1, d)
+        dtf = float(dt)
+        a0, a1, a2, a3 = (float(v) for v in a)
+
+        def step_of(sx, su):
+            if nu == 1:
+
+                def step(x, u, k):
+                    x1, x2, w0 = x[0] / sx, x[1] / sx, u[0] / su
+                    return np.array(
+                        [sx * (x1 + dtf * x2 + a0 * math.cos(x1) * w0),
+                         sx * (x2 - dtf * math.sin(x1) + (a1 * x1 * x2 + 0.1) * w0)]
+                    )  # fmt: skip
+
+            else:
+
+                def step(x, u, k):
+                    x1, x2, w0, w1 = x[0] / sx, x[1] / sx, u[0] / su, u[1] / su
+                    return np.array(
+                        [sx * (x1 + dtf * x2 + (a0 * math.cos(x1) * w0 + a2 * math.sin(x2) * w1)),
+                         sx * (x2 - dtf * math.sin(x1)
+                               + ((a1 * x1 * x2 + 0.1) * w0 + a3 * math.cos(x1 * x2) * w1))]
+                    )  # fmt: skip
+
+            return step
+
         x0 = rng.uniform(-1.0, 1.0, 2)
 
     else:  # pragma: no cover
@@ -402,6 +644,7 @@ def make_case(
         family=family, nu=nu, nx=nx, gammas=g, f_unit=f, h_unit=h, x0_unit=np.asarray(x0, float),
         u_nom_unit=np.asarray(u_nom, float), lo_unit=np.asarray(lo, float),
         hi_unit=np.asarray(hi, float), sx=sx, su=su, sh=sh, params=params,
+        step_of=functools.cache(step_of), h_of=h_of, fns_for=(f, h),
     )  # fmt: skip
 
 
@@ -478,15 +721,78 @@ def test_hand_rows_match_closed_forms():
     assert d.true_row(np.array([[u]]))[0] == pytest.approx(closed, rel=1e-13)
 
 
+#: units (sx, su, sh) under which the per-sample forms are compared with the vectorised ones
+CHECK_SCALES = [(1.0, 1.0, 1.0), (1e-7, 1e7, 1e-14), (1e14, 1e-14, 1e7), (1e-14, 1e14, 1e14)]
+
+
+def _close(a, b, what: str) -> None:
+    """Equal to rounding: ``rtol = 1e-13``, and ``1e-13`` of the batch's magnitude where a
+    value is a cancellation (a barrier near its zero)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert np.isfinite(a).all() and np.isfinite(b).all(), what
+    np.testing.assert_allclose(
+        a, b, rtol=1e-13, atol=1e-13 * float(np.max(np.abs(b))), err_msg=what
+    )
+
+
 def test_step_and_barrier_agree_with_the_vectorised_forms():
-    """The filter's (per-sample) step and barrier are the same functions as the grid's."""
+    """The filter's (per-sample) step and barrier are the same maps as the grid's vectorised
+    ones, for every family and units, along two steps of the rollout from ``x0`` and at random
+    states; the step returns a float vector of shape ``(nx,)``, the barrier a float."""
+    rng = np.random.default_rng(2024)
+    kinds: Counter[str] = Counter()
     for family, nu in FAMILIES:
-        case = make_case(family, nu, 11, sx=1e-7, su=1e7, sh=1e-14)
-        U = case.grid()[:: max(1, case.grid().shape[0] // 7)]
-        X1 = case.f(np.broadcast_to(case.x0, (U.shape[0], case.nx)), U)
-        for i in range(U.shape[0]):
-            np.testing.assert_allclose(case.f(case.x0, U[i]), X1[i], rtol=1e-15, atol=0)
-            assert float(case.h(X1[i])) == pytest.approx(case.h(X1)[i], rel=1e-15, abs=0)
+        for seed in range(6):
+            for sx, su, sh in CHECK_SCALES:
+                case = make_case(family, nu, seed, symmetric=seed % 2 == 0, sx=sx, su=su, sh=sh)
+                step, h = case.sample_fns()
+                kinds[f"{family}-{case.h_of.__qualname__.split('.')[0]}"] += 1
+                grid = case.grid()
+                U = np.vstack(
+                    [grid[:: max(1, grid.shape[0] // 7)], rng.uniform(case.lo, case.hi, (4, nu))]
+                )
+                # x0 itself, then states within one unit of it
+                offsets = case.sx * rng.uniform(-1.0, 1.0, (U.shape[0], case.nx))
+                offsets[:4] = 0.0
+                X0 = case.x0 + offsets
+                X1 = case.f(X0, U)
+                X2 = case.f(X1, U)
+                where = f"{case!r}"
+                for X, Xn in ((X0, X1), (X1, X2)):
+                    outs = [step(X[i], U[i], i) for i in range(U.shape[0])]
+                    for o in outs:
+                        assert isinstance(o, np.ndarray) and o.dtype == np.float64, where
+                        assert o.shape == (case.nx,), where
+                    _close(np.array(outs), Xn, f"step: {where}")
+                for X in (X0, X1, X2):
+                    hs = [h(X[i]) for i in range(X.shape[0])]
+                    assert all(isinstance(v, float) for v in hs), where
+                    _close(hs, case.h(X), f"h: {where}")
+    # both barriers of the trig family were compared
+    assert kinds["trig-_circle_h_of"] and kinds["trig-_half_plane_h_of"], dict(kinds)
+
+
+def test_filters_of_every_family_run_on_the_compiled_engine(monkeypatch, engine):
+    """With ``DTCBF_ENGINE`` unset (a user's default) or ``"auto"``, a filter built by
+    :meth:`Case.make_filter` compiles: every family's step and barrier is plain math Numba
+    accepts, and the compiled rows agree with the host's at the first solve (the evaluator
+    keeps the compiled engine)."""
+    if engine == "host":
+        pytest.skip("checks the default engine (DTCBF_ENGINE unset): the [compiled] copy")
+    monkeypatch.delenv("DTCBF_ENGINE", raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", dtcbf.EngineWarning)
+        for i, (family, nu) in enumerate(FAMILIES):  # one compilation (~1 s) per family
+            if i % 2:
+                monkeypatch.setenv("DTCBF_ENGINE", "auto")
+            else:
+                monkeypatch.delenv("DTCBF_ENGINE", raising=False)
+            sx, su, sh = CHECK_SCALES[i % len(CHECK_SCALES)]
+            case = make_case(family, nu, 11 + i, symmetric=True, sx=sx, su=su, sh=sh)
+            flt = case.make_filter()
+            assert flt.engine == "compiled", case
+            flt.solve(case.x0, case.u_nom)
+            assert flt.engine == "compiled", case
 
 
 def test_generator_is_not_vacuous():
@@ -523,6 +829,19 @@ def test_generator_is_not_vacuous():
 # ---------------------------------------------------------------------------------------------
 # the properties
 # ---------------------------------------------------------------------------------------------
+
+
+def _solve(case: Case, engine: str | None) -> dtcbf.FilterResult:
+    """One step of ``case``'s filter, on the engine of the test's copy: the ``[compiled]``
+    copy fails where the filter runs on the host (its functions did not compile, or its
+    compiled rows disagreed with the host's at the first solve)."""
+    flt = case.make_filter()
+    if engine is not None:
+        assert flt.engine == engine, f"{case!r}: built on the {flt.engine} engine"
+    res = flt.solve(case.x0, case.u_nom)
+    if engine is not None:
+        assert flt.engine == engine, f"{case!r}: on the {flt.engine} engine after a solve"
+    return res
 
 
 def _check_two_sided(case: Case, res: dtcbf.FilterResult) -> None:
@@ -562,25 +881,25 @@ def _check_two_sided(case: Case, res: dtcbf.FilterResult) -> None:
 @pytest.mark.parametrize(("family", "nu"), FAMILIES, ids=[f"{f}-nu{n}" for f, n in FAMILIES])
 @_examples(300)
 @given(data=st.data())
-def test_verdict_is_true_both_ways(family, nu, data):
+def test_verdict_is_true_both_ways(family, nu, data, engine):
     args = data.draw(case_args((family, nu) in SYMMETRIC), label="case")
     case = make_case(family, nu, **args)
-    res = case.make_filter().solve(case.x0, case.u_nom)
+    res = _solve(case, engine)
     _check_two_sided(case, res)
 
 
 @pytest.mark.parametrize(("family", "nu"), FAMILIES, ids=[f"{f}-nu{n}" for f, n in FAMILIES])
 @_examples(100)
 @given(data=st.data())
-def test_verdict_and_u_do_not_depend_on_the_units_of_h(family, nu, data):
+def test_verdict_and_u_do_not_depend_on_the_units_of_h(family, nu, data, engine):
     args = data.draw(case_args((family, nu) in SYMMETRIC), label="case")
     case = make_case(family, nu, **args)
-    base = case.make_filter().solve(case.x0, case.u_nom)
+    base = _solve(case, engine)
     width = case.hi - case.lo
     event(f"{family}-nu{nu}: {_outcome(base)}")
     for factor in H_FACTORS:
         other = case.rescaled_h(factor)
-        res = other.make_filter().solve(other.x0, other.u_nom)
+        res = _solve(other, engine)
         assert (res.feasible, res.status) == (base.feasible, base.status), (
             f"h x {factor:.3g}: {res.status} (feasible={res.feasible}) vs {base.status} "
             f"(feasible={base.feasible}); {res.diagnosis} / {base.diagnosis}"

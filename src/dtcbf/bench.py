@@ -184,7 +184,7 @@ def _closed_loop(
     flt, system = case.filter, case.system
     flt.reset()
     x = np.asarray(case.x0, dtype=float)
-    flt.check_relative_degree(x)  # once before the loop, as the experiments do
+    flt.prepare(x)  # the one-time work (compilation, checks) before the loop
     times, iters, visited = [], [], []
     infeasible = 0
     for k in range(case.steps):
@@ -289,6 +289,10 @@ def _cvxpy(case: BenchCase, visited, idx, f_med: float, reps: int) -> dict[str, 
     nu = flt.system.nu
     times, du = [], []
     problem = None
+    # Clarabel (interior point, CVXPY's default for QPs) when installed, quietly
+    solver: dict[str, Any] = {"verbose": False}
+    if "CLARABEL" in cp.installed_solvers():
+        solver["solver"] = cp.CLARABEL
     for i in idx:
         k, x, un, aux, z_ref = visited[i]
         P = flt.build(x, un, k, aux=aux)
@@ -313,7 +317,7 @@ def _cvxpy(case: BenchCase, visited, idx, f_med: float, reps: int) -> dict[str, 
         pA.value, pb.value, pf.value, pH.value = A, b, fs, Hs
         plo.value = np.where(np.isfinite(lbs), lbs, 0.0)
         phi.value = np.where(np.isfinite(ubs), ubs, 0.0)
-        t, _ = _best_us(problem.solve, reps)
+        t, _ = _best_us(functools.partial(problem.solve, **solver), reps)
         times.append(t)
         if zeta.value is not None:
             du.append(float(np.max(np.abs(zeta.value[:nu] * D[:nu] - z_ref[:nu]) / D[:nu])))

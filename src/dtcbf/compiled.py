@@ -30,6 +30,7 @@ import threading
 import types as pytypes
 import warnings
 import weakref
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -62,15 +63,20 @@ class NotCompilable(DTCBFError):
 
 @dataclass(frozen=True)
 class _Part:
-    """A compiled function whose last argument is its runtime data ``params``."""
+    """A compiled function whose last argument is its runtime data ``params`` (``data``), or
+    a user's compiled function taking no data (``data=False``: called as the user wrote it)."""
 
     fn: Any
     params: np.ndarray
+    data: bool = True
 
 
 _LOCK = threading.Lock()
 _USER: weakref.WeakKeyDictionary[Any, dict[str, Any]] = weakref.WeakKeyDictionary()
-_KERNELS: dict[tuple[Any, ...], Any] = {}
+# compiled kernels by structure, most recent last; bounded, so that a long sweep building new
+# user functions for every filter does not keep every kernel alive
+_KERNELS: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+KERNEL_CACHE_SIZE = 256
 _EMPTY = np.zeros(0)
 
 
@@ -233,7 +239,7 @@ def system_part(system: Any) -> _Part:
         or type(system)._batch is not DiscreteSystem._batch
     ):
         raise NotCompilable(label, f"{type(system).__name__} overrides DiscreteSystem.step")
-    return _Part(_adapted(system._step, "step", 3, label), _EMPTY)
+    return _Part(_user(system._step, "step", label), _EMPTY, data=False)
 
 
 def _manipulator_part(system: Any, label: str) -> _Part:
@@ -267,7 +273,7 @@ def barrier_part(barrier: Any) -> _Part:
     if spec is not None:
         name, params = spec
         return _Part(getattr(kernels, name), np.asarray(params, dtype=float))
-    return _Part(_adapted(barrier.fn, "state", 1, label), _EMPTY)
+    return _Part(_user(barrier.fn, "state", label), _EMPTY, data=False)
 
 
 def alpha_part(alpha: Any, label: str) -> _Part:
@@ -276,12 +282,12 @@ def alpha_part(alpha: Any, label: str) -> _Part:
 
     if alpha.linear_gain is not None:
         return _Part(kernels.linear_alpha, np.array([alpha.linear_gain]))
-    return _Part(_adapted(alpha.fn, "scalar", 1, label), _EMPTY)
+    return _Part(_user(alpha.fn, "scalar", label), _EMPTY, data=False)
 
 
 def function_part(fn: Any, label: str) -> _Part:
     """A user's scalar function of the state (a CLF's ``V``) as a kernel ``(x, p)``."""
-    return _Part(_adapted(fn, "state", 1, label), _EMPTY)
+    return _Part(_user(fn, "state", label), _EMPTY, data=False)
 
 
 # -- code generation --------------------------------------------------------------------------
@@ -297,11 +303,14 @@ class _Code:
         self.size = 0
 
     def bind(self, part: _Part) -> tuple[str, str]:
-        """A name for the part's function and the slice of ``P`` holding its data."""
+        """A name for the part's function and the argument list after its own (``", P[a:b]"``
+        for its data, empty for a user's function)."""
         name = f"f{len(self.names)}"
         self.names[name] = part.fn
+        if not part.data:
+            return name, ""
         lo = self.data(part.params)
-        return name, f"P[{lo}:{self.size}]"
+        return name, f", P[{lo}:{self.size}]"
 
     def data(self, values: Any) -> int:
         """Append ``values`` to ``P``; returns where they start."""
@@ -321,7 +330,7 @@ def _chain(code: _Code, var: str, m: int, alphas: Sequence[tuple[str, str]], gai
     for j in range(1, m + 1):
         fn, data = alphas[j - 1]
         code.emit(2, f"for t in range({m - j + 1}):")
-        a = f"{fn}({var}[t], {data})"
+        a = f"{fn}({var}[t]{data})"
         g = gain(j)
         if g is not None:
             a = f"{g} * {a}"
@@ -336,7 +345,7 @@ def _hocbf(code: _Code, block: Any, row: int) -> None:
         for j, a in enumerate(block.alphas)
     ]
     code.emit(2, f"for t in range({m + 1}):")
-    code.emit(3, f"hv[t] = {h[0]}(xs[t], {h[1]})")
+    code.emit(3, f"hv[t] = {h[0]}(xs[t]{h[1]})")
     _chain(code, "hv", m, alphas, lambda j: None)
     code.emit(2, f"out[b, {row}] = hv[0]")
 
@@ -362,7 +371,7 @@ def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
         code.emit(3, f"pth[{i - 1}, t] = S[0]")
         off += n
     code.emit(2, f"for t in range({m + 1}):")
-    code.emit(3, f"hv[t] = {h[0]}(xs[t], {h[1]})")
+    code.emit(3, f"hv[t] = {h[0]}(xs[t]{h[1]})")
     gm = f"Z[b, {extra + m - 1}]"
     _chain(code, "hv", m, alphas, lambda j: f"pth[{j - 1}, t]" if j < m else gm)
     code.emit(2, f"out[b, {row}] = hv[0]")
@@ -400,8 +409,8 @@ def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
 def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
     V = code.bind(function_part(block.V, f"the Lyapunov function of CLF {block.name!r}"))
     c3i = code.data([block.c3])
-    code.emit(2, f"v_now = {V[0]}(xs[0], {V[1]})")
-    code.emit(2, f"v_next = {V[0]}(xs[1], {V[1]})")
+    code.emit(2, f"v_now = {V[0]}(xs[0]{V[1]})")
+    code.emit(2, f"v_next = {V[0]}(xs[1]{V[1]})")
     if block.rate == "norm":
         code.emit(2, "rate = 0.0")
         code.emit(2, "for q in range(xs.shape[1]):")
@@ -478,7 +487,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         f"        u = Z[b, :{nu}].copy()",
         "        xs[0, :] = x",
         f"        for i in range({horizon}):",
-        f"            xs[i + 1, :] = {sys_fn}(xs[i], u, k + i, {sys_data})",
+        f"            xs[i + 1, :] = {sys_fn}(xs[i], u, k + i{sys_data})",
         *code.lines,
         "    xs_last[:, :] = xs",
     ]
@@ -490,6 +499,8 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     numba = _numba()
     with _LOCK:
         fn = _KERNELS.get(key)
+        if fn is not None:
+            _KERNELS.move_to_end(key)
     if fn is None:
         ns = dict(code.names)
         exec(compile(source, "<dtcbf rows kernel>", "exec"), ns)  # noqa: S102 - generated code
@@ -506,6 +517,8 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
             ) from None
         with _LOCK:
             _KERNELS[key] = fn
+            while len(_KERNELS) > KERNEL_CACHE_SIZE:
+                _KERNELS.popitem(last=False)
     P = np.concatenate(code.params) if code.params else _EMPTY
     return RowsKernel(fn, P, horizon, nx, row, source)
 

@@ -48,6 +48,7 @@ class HostEvaluator:
         self.row_names = [n for b in self.blocks for n in b.row_names]
         self.horizon = max([b.horizon for b in self.blocks], default=0)
         self._batch_checked = False
+        self._stencils: dict[float, tuple[np.ndarray, list[tuple[int, int]]]] = {}
 
     def _block_rows(self, xs: np.ndarray, Z: np.ndarray, aux: tuple[Any, ...]) -> np.ndarray:
         out = np.empty((Z.shape[0], self.n_rows))
@@ -91,14 +92,8 @@ class HostEvaluator:
     def hessians(self, ctx: StepContext, z: np.ndarray, step: float) -> np.ndarray:
         """Row Hessians in scaled variables at ``z``, shape ``(n_rows, nz, nz)``."""
         nz = self.nz
-        e = np.eye(nz) * step
-        pts = [np.zeros(nz)]
-        for i in range(nz):
-            pts += [e[i], -e[i]]
-        pairs = [(i, j) for i in range(nz) for j in range(i + 1, nz)]
-        for i, j in pairs:
-            pts += [e[i] + e[j], e[i] - e[j], -e[i] + e[j], -e[i] - e[j]]
-        G = self.rows(ctx, z + np.array(pts) * ctx.D)
+        offsets, pairs = self._hessian_stencil(step)
+        G = self.rows(ctx, z + offsets * ctx.D)
         g0 = G[0]
         H = np.zeros((self.n_rows, nz, nz))
         for i in range(nz):
@@ -108,6 +103,23 @@ class HostEvaluator:
             a, b, c, d = G[base + 4 * p : base + 4 * p + 4]
             H[:, i, j] = H[:, j, i] = (a - b - c + d) / (4.0 * step**2)
         return np.where(np.isfinite(H), H, 0.0)
+
+    def _hessian_stencil(self, step: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """The offsets (scaled) of the Hessian stencil and its variable pairs (built once)."""
+        cached = self._stencils.get(step)
+        if cached is not None:
+            return cached
+        nz = self.nz
+        e = np.eye(nz) * step
+        pts = [np.zeros(nz)]
+        for i in range(nz):
+            pts += [e[i], -e[i]]
+        pairs = [(i, j) for i in range(nz) for j in range(i + 1, nz)]
+        for i, j in pairs:
+            pts += [e[i] + e[j], e[i] - e[j], -e[i] + e[j], -e[i] - e[j]]
+        out = (np.array(pts), pairs)
+        self._stencils[step] = out
+        return out
 
     def _check_batch_agrees(self, ctx: StepContext, z: np.ndarray, g_batch: np.ndarray) -> None:
         """Once per filter: the batched prediction must equal the plant's ``step``."""

@@ -30,6 +30,7 @@ and the result is flagged infeasible.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import time
 from collections.abc import Iterator, Sequence
@@ -50,7 +51,7 @@ from .errors import (
 )
 from .evaluate import HostEvaluator, affinity, box_vertices, probe_points, probe_uniforms
 from .infeasibility import best_over_box, describe, diagnose, least_violation
-from .numerics import probe_design, row_scale, stencil_jacobian
+from .numerics import probe_design, row_scale, stencil_jacobian, warm_up
 from .options import FilterOptions
 from .problem import StepContext, StepProblem, scaled_cost
 from .solvers.qp import solve_qp
@@ -396,6 +397,7 @@ class SafetyFilter:
     @property
     def _evaluator(self) -> HostEvaluator:
         if self._ev is None:
+            warm_up()  # the shared decision kernels, loaded once per process
             self._ev = make_evaluator(self.system, self.blocks, self._engine)
         return self._ev
 
@@ -521,6 +523,19 @@ class SafetyFilter:
         k = _step_index(k)
         ctx = self._context(x, k, self._aux(aux), z[: self.system.nu])
         return self._evaluator.tangent(ctx, z, self.options.grad_step)
+
+    def prepare(self, x: Any, k: int = 0) -> None:
+        """Do now what the first solve would do once: compile the engine's kernel, check the
+        relative degrees at ``x`` (when enabled), and solve one step at ``x`` without
+        committing it (which checks the compiled rows against the host's and loads every
+        kernel). A control loop that calls this first has no slow first step."""
+        x = as_vector(x, "x", self.system.nx)
+        self._evaluator  # noqa: B018 - compiles
+        if self._check_rd and not self._rd_checked:
+            self.check_relative_degree(x, k)
+        u0 = np.clip(np.zeros(self.system.nu), self.u_min, self.u_max)
+        with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
+            self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)
 
     # -- the step ---------------------------------------------------------------------------
     @known_kwargs

@@ -13,7 +13,17 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["row_norms_kernel", "affinity_kernel"]
+__all__ = [
+    "row_norms_kernel",
+    "affinity_kernel",
+    "probe_design",
+    "stencil_jacobian",
+    "row_scale",
+    "clip_to_box",
+    "rows_hold",
+    "normalise_rows",
+    "warm_up",
+]
 
 _EPS = float(np.finfo(float).eps)
 
@@ -246,3 +256,24 @@ def normalise_rows(g, J, z, D, norms, live):  # type: ignore[no-untyped-def]
             b[i] = (s - g[r]) / norms[r]
             i += 1
     return A, b
+
+
+_WARM = [False]
+
+
+def warm_up() -> None:
+    """Load every kernel here once (from Numba's cache, or compiling it on a new machine), so
+    that no step of a control loop pays for it. Called when a filter resolves its engine."""
+    if _WARM[0]:
+        return
+    one, two = np.ones(1), np.ones((1, 1))
+    flag = np.empty(1, dtype=np.bool_)
+    row_norms_kernel(two, np.empty(1))
+    affinity_kernel(one, two, one, one, two, two, 1e-9, flag, np.empty(1))
+    probe_design(one, one, -one, one, two, np.empty((5, 1)))
+    stencil_jacobian(np.ones((3, 1)), one, np.empty((1, 1)))
+    row_scale(two, two, one, np.empty(1))
+    clip_to_box(one, -one, one, 1e-9, one, np.empty(1), np.empty(1))
+    rows_hold(one, one, 1e-9, np.empty(1), flag)
+    normalise_rows(one, two, one, one, np.empty(1), flag)
+    _WARM[0] = True

@@ -474,7 +474,7 @@ def simulate(
 
     if filter is not None:
         filter.reset()
-        filter.engine  # noqa: B018 - compiles the kernel now, not inside the first step's time
+        filter.engine  # noqa: B018 - compiles the kernel now, not inside the first step
     try:
         for k in range(N):
             x = X[k]
