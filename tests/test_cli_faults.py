@@ -252,3 +252,33 @@ def test_an_interrupt_turned_into_an_import_error_is_an_interrupt(tmp_path, caps
     assert cli.main(["reproduce", "hocbf", "--out", str(tmp_path)]) == 130
     err = capsys.readouterr().err
     assert message_lines(err) == ["dtcbf: interrupted"], err
+
+
+def test_an_interrupt_swallowed_by_a_callback_is_delivered_again(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C that lands inside a weakref callback or a finalizer (garbage collection)
+    cannot propagate: Python would print "Exception ignored in ..." and carry on. The command
+    prints nothing of it and stops on the interrupt: one line, exit 130."""
+    import weakref
+
+    import dtcbf.experiments as experiments
+
+    class Thing:
+        pass
+
+    def interrupted_in_a_finalizer(name):
+        def callback():
+            _interrupts.note_interrupt()
+            raise KeyboardInterrupt
+
+        thing = Thing()
+        weakref.finalize(thing, callback)
+        del thing  # the finalizer runs here; its KeyboardInterrupt is unraisable
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:  # the interrupt is delivered again within ms
+            pass
+        raise AssertionError("the swallowed interrupt was not delivered again")
+
+    monkeypatch.setattr(experiments, "get", interrupted_in_a_finalizer)
+    assert cli.main(["reproduce", "hocbf", "--out", str(tmp_path)]) == 130
+    err = capsys.readouterr().err
+    assert message_lines(err) == ["dtcbf: interrupted"], err

@@ -9,11 +9,20 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 
-__all__ = ["saving", "is_saving", "defer_interrupt", "interrupts", "note_interrupt"]
+__all__ = [
+    "saving",
+    "is_saving",
+    "defer_interrupt",
+    "interrupts",
+    "note_interrupt",
+    "swallowed",
+    "take_swallowed",
+]
 
 _SAVING = [0]  # depth of nested saving() sections
 _PENDING = [False]  # an interrupt arrived inside a saving() section and was deferred
 _INTERRUPTS = [0]
+_SWALLOWED = [False]  # an interrupt raised inside a callback Python could not propagate
 
 
 @contextlib.contextmanager
@@ -62,3 +71,17 @@ def interrupts() -> int:
     an interrupt treats it as the interrupt.
     """
     return _INTERRUPTS[0]
+
+
+def swallowed() -> None:
+    """An interrupt was raised where Python cannot propagate it (a weakref callback, a
+    finalizer during garbage collection: "Exception ignored in ..."): the command line
+    delivers it again (see :func:`take_swallowed`)."""
+    _SWALLOWED[0] = True
+
+
+def take_swallowed() -> bool:
+    """Whether a swallowed interrupt waits to be delivered again (cleared)."""
+    out = _SWALLOWED[0]
+    _SWALLOWED[0] = False
+    return out

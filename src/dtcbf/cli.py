@@ -16,6 +16,7 @@ import os
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from . import _interrupts as _io
 
@@ -317,6 +318,32 @@ def _on_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def _unraisable(previous: Any) -> Any:
+    """A ``sys.unraisablehook`` for the command: an interrupt raised inside a callback Python
+    cannot propagate it from (garbage collection's weakref callbacks, finalizers) is not printed
+    ("Exception ignored in ...") but delivered again; anything else goes to ``previous``."""
+
+    def hook(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            _io.swallowed()
+            # delivered again by SIGALRM shortly after, outside the callback
+            signal.setitimer(signal.ITIMER_REAL, 0.002)
+            return
+        previous(unraisable)
+
+    return hook
+
+
+def _on_redeliver(signum: int, frame: object) -> None:
+    """SIGALRM after a swallowed interrupt: raise it (deferred while results are written)."""
+    if not _io.take_swallowed():
+        return
+    if _io.is_saving():
+        _io.defer_interrupt()
+        return
+    raise KeyboardInterrupt
+
+
 def _acknowledged() -> str:
     n = _io.interrupts()
     return f" ({n - 1} further interrupt(s) acknowledged; the save completed)" if n > 1 else ""
@@ -345,6 +372,11 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
         previous_term = signal.signal(signal.SIGTERM, _on_interrupt)
     except ValueError:  # not the main thread (an embedding application): keep its handler
         previous = previous_term = None
+    previous_hook = sys.unraisablehook
+    previous_alarm = None
+    if previous is not None and hasattr(signal, "SIGALRM"):
+        previous_alarm = signal.signal(signal.SIGALRM, _on_redeliver)
+        sys.unraisablehook = _unraisable(previous_hook)
     try:
         try:
             code = _main(argv)
@@ -380,6 +412,10 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
               file=sys.stderr)  # fmt: skip
         return EXIT_FAILED
     finally:
+        sys.unraisablehook = previous_hook
+        if previous_alarm is not None:
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
+            signal.signal(signal.SIGALRM, previous_alarm)
         if previous is not None:
             signal.signal(signal.SIGINT, previous if _restore_handler else signal.SIG_IGN)
             signal.signal(signal.SIGTERM, previous_term if _restore_handler else signal.SIG_IGN)
