@@ -25,6 +25,8 @@ import functools
 import math
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -381,11 +383,23 @@ def run_bench(
             progress("reproduce all")
         from .experiments import REGISTRY, get
 
+        # in this process, where the experiments' structures are already compiled (the
+        # bench cases built them): the runs without compilation
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
             for exp in REGISTRY:
                 get(exp).run(Path(tmp), config=get(exp).Config())
+        doc["reproduce_all_warm_s"] = time.perf_counter() - t0
+        # the command itself, in a fresh process: Numba's start-up and every compilation
+        # included, as a user running it sees it
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            proc = subprocess.run(
+                [sys.executable, "-m", "dtcbf.cli", "reproduce", "all", "--out", tmp],
+                capture_output=True, text=True, check=False,
+            )  # fmt: skip
         doc["reproduce_all_s"] = time.perf_counter() - t0
+        doc["reproduce_all_exit"] = proc.returncode
     write_json(Path(out) / "bench.json", doc)
     return doc
 
@@ -423,5 +437,8 @@ def format_bench(doc: dict[str, Any]) -> str:
             + ", ".join(f"{n} {t:.2f} s" for n, t in doc["compile_s"].items())
         )
     if "reproduce_all_s" in doc:
-        lines.append(f"dtcbf reproduce all: {doc['reproduce_all_s']:.1f} s (target 10 s)")
+        lines.append(
+            f"dtcbf reproduce all: {doc['reproduce_all_s']:.1f} s wall in a fresh process "
+            f"(target 10 s); {doc['reproduce_all_warm_s']:.1f} s with its kernels compiled"
+        )
     return "\n".join(lines)
