@@ -201,7 +201,7 @@ def _closed_loop(
         x = system.step(x, res.u, k)
     us = np.array(times) * 1e6
     stats = _stats(us) | {
-        "engine": getattr(flt, "engine", "host"),
+        "engine": flt.engine,
         "steps": case.steps,
         "infeasible_steps": infeasible,
         "iterations_median": float(np.median(iters)),

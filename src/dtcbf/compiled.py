@@ -105,25 +105,20 @@ def _describe(fn: Any) -> str:
     return f"{name}{where}"
 
 
-# signatures a user's function is compiled for, and what it must return
-_SIGS = {
-    "step": ("array", 3),
-    "state": ("scalar", 1),
-    "scalar": ("scalar", 1),
-    "pair": ("array", 2),
+# what a user's function of each kind is compiled for: its argument types, and the number of
+# dimensions of the float it must return (0: a real number)
+_KINDS = {
+    "step": (("vec", "vec", "int"), 1),  # (x, u, k) -> x_next
+    "state": (("vec",), 0),  # h(x), V(x)
+    "scalar": (("float",), 0),  # alpha(r)
+    "matrix": (("vec",), 2),  # B(q)
+    "pair": (("vec", "vec"), 1),  # f(q, qd)
 }
 
 
-def _arg_types(kind: str, nx: int) -> tuple[Any, ...]:
-    t = _numba().types
-    vec = t.float64[::1]
-    return {
-        "step": (vec, vec, t.int64),
-        "state": (vec,),
-        "scalar": (t.float64,),
-        "pair": (vec, vec),
-        "matrix": (vec,),
-    }[kind]
+def _first_line(exc: Exception) -> str:
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0] if lines else ''}"
 
 
 def _user(fn: Any, kind: str, label: str) -> Any:
@@ -145,34 +140,22 @@ def _user(fn: Any, kind: str, label: str) -> Any:
             return entry[kind]
         # bounds checked: a user's index past the state raises (and the host names it)
         jf = numba.njit(error_model="numpy", boundscheck=True)(fn)
-    sig = _arg_types(kind, 0)
+    t = numba.types
+    names, ndim = _KINDS[kind]
+    sig = tuple({"vec": t.float64[::1], "int": t.int64, "float": t.float64}[a] for a in names)
     try:
         jf.compile(sig)
         ret = jf.overloads[sig].signature.return_type
     except Exception as exc:  # noqa: BLE001 - any failure of Numba's typing or lowering
-        first = str(exc).strip().splitlines()
-        raise NotCompilable(
-            label, f"{_describe(fn)}: {type(exc).__name__}: {first[0] if first else ''}"
-        ) from None
-    types = numba.types
-    want = "matrix" if kind == "matrix" else _SIGS[kind][0]
-    if want == "scalar":
-        ok = isinstance(ret, (types.Float, types.Integer)) and not isinstance(ret, types.Boolean)
+        raise NotCompilable(label, f"{_describe(fn)}: {_first_line(exc)}") from None
+    if ndim == 0:
+        ok = isinstance(ret, (t.Float, t.Integer)) and not isinstance(ret, t.Boolean)
     else:
-        ok = (
-            isinstance(ret, types.Array)
-            and isinstance(ret.dtype, types.Float)
-            and ret.ndim == (2 if want == "matrix" else 1)
-        )
+        ok = isinstance(ret, t.Array) and isinstance(ret.dtype, t.Float) and ret.ndim == ndim
     if not ok:
+        want = "a real number" if ndim == 0 else f"a {ndim}-d float array"
         raise NotCompilable(
-            label,
-            f"{_describe(fn)} returns {ret} under Numba; the compiled engine needs "
-            + (
-                "a real number"
-                if want == "scalar"
-                else f"a {2 if want == 'matrix' else 1}-d float array"
-            ),
+            label, f"{_describe(fn)} returns {ret} under Numba; the compiled engine needs {want}"
         )
     if isinstance(fn, pytypes.FunctionType):
         with _LOCK:
@@ -181,7 +164,8 @@ def _user(fn: Any, kind: str, label: str) -> Any:
 
 
 def _adapter(jf: Any, nargs: int) -> Any:
-    """A kernel ``(*args, p)`` calling ``jf(*args)`` (user functions take no data array)."""
+    """A kernel ``(*args, p)`` calling ``jf(*args)``, for the manipulator step, which calls
+    its inertia and force with their data ``p`` (a user's functions take none)."""
     numba = _numba()
     if nargs == 1:
 
@@ -189,17 +173,11 @@ def _adapter(jf: Any, nargs: int) -> Any:
             return jf(x)
 
         return numba.njit(error_model="numpy")(a1)
-    if nargs == 2:
 
-        def a2(x, y, p):  # type: ignore[no-untyped-def]
-            return jf(x, y)
+    def a2(x, y, p):  # type: ignore[no-untyped-def]
+        return jf(x, y)
 
-        return numba.njit(error_model="numpy")(a2)
-
-    def a3(x, u, k, p):  # type: ignore[no-untyped-def]
-        return jf(x, u, k)
-
-    return numba.njit(error_model="numpy")(a3)
+    return numba.njit(error_model="numpy")(a2)
 
 
 def _adapted(fn: Any, kind: str, nargs: int, label: str) -> Any:
@@ -220,7 +198,7 @@ def _adapted(fn: Any, kind: str, nargs: int, label: str) -> Any:
 
 
 def system_part(system: Any) -> _Part:
-    """The system's step as a kernel ``(x, u, k, p)``."""
+    """The system's step: a kernel ``(x, u, k, p)``, or the user's ``step(x, u, k)``."""
     from . import kernels
     from .models.manipulator import DiscreteManipulator
     from .systems import DiscreteSystem, LinearSystem
@@ -262,7 +240,7 @@ def _manipulator_part(system: Any, label: str) -> _Part:
 
 
 def barrier_part(barrier: Any) -> _Part:
-    """The barrier as a kernel ``(x, p)``."""
+    """The barrier: a helper's kernel ``(x, p)``, or the user's ``h(x)``."""
     from . import kernels
     from .barriers import Barrier
 
@@ -277,7 +255,7 @@ def barrier_part(barrier: Any) -> _Part:
 
 
 def alpha_part(alpha: Any, label: str) -> _Part:
-    """The class-K function as a kernel ``(r, p)`` (a linear gain is data)."""
+    """The class-K function: ``(r, p)`` with a linear gain as data, or the user's ``alpha(r)``."""
     from . import kernels
 
     if alpha.linear_gain is not None:
@@ -286,7 +264,7 @@ def alpha_part(alpha: Any, label: str) -> _Part:
 
 
 def function_part(fn: Any, label: str) -> _Part:
-    """A user's scalar function of the state (a CLF's ``V``) as a kernel ``(x, p)``."""
+    """A user's scalar function of the state (a CLF's ``V``), compiled."""
     return _Part(_user(fn, "state", label), _EMPTY, data=False)
 
 
@@ -337,13 +315,17 @@ def _chain(code: _Code, var: str, m: int, alphas: Sequence[tuple[str, str]], gai
         code.emit(3, f"{var}[t] = {var}[t + 1] - {var}[t] + {a}")
 
 
-def _hocbf(code: _Code, block: Any, row: int) -> None:
-    m = block.relative_degree
-    h = code.bind(barrier_part(block.barrier))
-    alphas = [
+def _bind_alphas(code: _Code, block: Any) -> list[tuple[str, str]]:
+    return [
         code.bind(alpha_part(a, f"alpha_{j + 1} of {block.name!r}"))
         for j, a in enumerate(block.alphas)
     ]
+
+
+def _hocbf(code: _Code, block: Any, row: int) -> None:
+    m = block.relative_degree
+    h = code.bind(barrier_part(block.barrier))
+    alphas = _bind_alphas(code, block)
     code.emit(2, f"for t in range({m + 1}):")
     code.emit(3, f"hv[t] = {h[0]}(xs[t]{h[1]})")
     _chain(code, "hv", m, alphas, lambda j: None)
@@ -351,13 +333,12 @@ def _hocbf(code: _Code, block: Any, row: int) -> None:
 
 
 def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
+    from . import kernels
+
     m = block.m
     h = code.bind(barrier_part(block.barrier))
-    alphas = [
-        code.bind(alpha_part(a, f"alpha_{j + 1} of {block.name!r}"))
-        for j, a in enumerate(block.alphas)
-    ]
-    lo = code.data([block.gamma_min, block.gamma_max, block.betas[0], block.betas[1]])
+    alphas = _bind_alphas(code, block)
+    lo = code.data([block.gamma_min, block.gamma_max])
     off = aux
     for i in range(1, m):  # gamma_i(k + t), t = 0..m-i, along chain (22)
         n = m - i
@@ -376,17 +357,16 @@ def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
     _chain(code, "hv", m, alphas, lambda j: f"pth[{j - 1}, t]" if j < m else gm)
     code.emit(2, f"out[b, {row}] = hv[0]")
     r = row + 1
+    betas = [code.bind(_Part(kernels.linear_alpha, np.array([beta]))) for beta in block.betas]
     for i in range(1, m):
-        n = m - i
+        n = m - i  # the gain limits (31c): psi chains of relative degree m - i, linear betas
         for side, expr, beta in (
-            ("lo", f"pth[{i - 1}, t] - P[{lo}]", lo + 2),
-            ("hi", f"P[{lo + 1}] - pth[{i - 1}, t]", lo + 3),
+            ("lo", f"pth[{i - 1}, t] - P[{lo}]", betas[0]),
+            ("hi", f"P[{lo + 1}] - pth[{i - 1}, t]", betas[1]),
         ):
             code.emit(2, f"for t in range({n + 1}):")
             code.emit(3, f"w[t] = {expr}")
-            code.emit(2, f"for j in range({n}):")
-            code.emit(3, "for t in range(" + f"{n} - j):")
-            code.emit(4, f"w[t] = w[t + 1] - w[t] + P[{beta}] * w[t]")
+            _chain(code, "w", n, [beta] * n, lambda j: None)
             code.emit(2, f"out[b, {r}] = w[0]  # gamma{i}_{side}")
             r += 1
     if block.clf is not None:
@@ -425,8 +405,8 @@ def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
 class RowsKernel:
     """The compiled rows of one filter: ``fn(x, k, Z, aux, P, out, xs_last)``.
 
-    ``P`` is the runtime data; ``aux_layout`` how the blocks' auxiliary states flatten into
-    ``aux``; ``source`` the generated code (for inspection).
+    ``P`` is the runtime data; :meth:`flat_aux` flattens the blocks' auxiliary states into
+    ``aux``; ``source`` is the generated code (for inspection).
     """
 
     fn: Any
@@ -511,10 +491,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         try:
             fn.compile(sig)
         except Exception as exc:  # noqa: BLE001 - Numba's typing of the parts together
-            first = str(exc).strip().splitlines()
-            raise NotCompilable(
-                "the filter's rows kernel", f"{type(exc).__name__}: {first[0] if first else ''}"
-            ) from None
+            raise NotCompilable("the filter's rows kernel", _first_line(exc)) from None
         with _LOCK:
             _KERNELS[key] = fn
             while len(_KERNELS) > KERNEL_CACHE_SIZE:

@@ -157,21 +157,18 @@ def probe_uniforms(n: int, nz: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(0.0, 1.0, (n, nz))
 
 
-def probe_points(ctx: StepContext, n: int, seed: int, *, R: np.ndarray | None = None) -> np.ndarray:
-    """``n`` random points of the variable box and their midpoints with ``z0``, ``(2 n, nz)``.
+def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
+    """``n`` random points of the variable box and their midpoints with ``z0``, ``(2 n, nz)``
+    (:func:`dtcbf.numerics.random_probes` for the seeded uniforms of :func:`probe_uniforms`).
 
-    Along an unbounded variable the points lie within one scaled unit of ``z0``. ``R``: the
-    uniforms of :func:`probe_uniforms` for ``(n, seed)``, when already drawn.
+    Along an unbounded variable the points lie within one scaled unit of ``z0``.
     """
-    if R is None:
-        R = probe_uniforms(n, ctx.z0.shape[0], seed)
-    finite = np.isfinite(ctx.lower) & np.isfinite(ctx.upper)
-    with np.errstate(over="ignore"):  # z0 +- D beyond the float range: clipped to it
-        big = np.finfo(float).max
-        lo = np.where(finite, ctx.lower, np.clip(ctx.z0 - ctx.D, -big, big))
-        hi = np.where(finite, ctx.upper, np.clip(ctx.z0 + ctx.D, -big, big))
-    P = lo * (1.0 - R) + hi * R  # (not lo + R (hi - lo): hi - lo may overflow)
-    return np.vstack([P, 0.5 * P + 0.5 * ctx.z0[None, :]])
+    from .numerics import random_probes
+
+    R = probe_uniforms(n, ctx.z0.shape[0], seed)
+    out = np.empty((2 * n, ctx.z0.shape[0]))
+    random_probes(ctx.z0, ctx.D, ctx.lower, ctx.upper, R, out, 0)
+    return out
 
 
 def box_vertices(ctx: StepContext, all_up_to: int, n_random: int, seed: int) -> np.ndarray:

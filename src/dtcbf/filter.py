@@ -433,7 +433,7 @@ class SafetyFilter:
     def check_relative_degree(self, x: Any, k: int = 0) -> None:
         """Check every CBF's declared relative degree against the system at ``x``."""
         x = as_vector(x, "x", self.system.nx)
-        scale = self._scales()[: self.system.nu]
+        scale = self._D[: self.system.nu]
         for b in self.blocks:
             b.check_relative_degree(self.system, x, k, input_scale=scale)
         self._rd_checked = True
@@ -530,9 +530,6 @@ class SafetyFilter:
         committing it (which checks the compiled rows against the host's and loads every
         kernel). A control loop that calls this first has no slow first step."""
         x = as_vector(x, "x", self.system.nx)
-        self._evaluator  # noqa: B018 - compiles
-        if self._check_rd and not self._rd_checked:
-            self.check_relative_degree(x, k)
         u0 = np.clip(np.zeros(self.system.nu), self.u_min, self.u_max)
         with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
             self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)

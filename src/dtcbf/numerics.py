@@ -16,6 +16,7 @@ import numpy as np
 __all__ = [
     "row_norms_kernel",
     "affinity_kernel",
+    "random_probes",
     "probe_design",
     "stencil_jacobian",
     "row_scale",
@@ -126,19 +127,13 @@ def affinity_kernel(g0, J, z0, D, Z, G, affine_tol, ok, curvature):  # type: ign
 
 
 @numba.njit(error_model="numpy", cache=True)
-def probe_design(z0, D, lower, upper, R, Z):  # type: ignore[no-untyped-def]
-    """The probe points of one step into ``Z (1 + 2 nz + 2 n, nz)``: ``z0``, the wide stencil
-    ``z0 +- D_i e_i``, and :func:`dtcbf.evaluate.probe_points` for the uniforms ``R (n, nz)``."""
+def random_probes(z0, D, lower, upper, R, Z, base):  # type: ignore[no-untyped-def]
+    """Rows ``base ..`` of ``Z``: for the uniforms ``R (n, nz)``, the points
+    ``lo (1 - R) + hi R`` of the variable box (within one scaled unit of ``z0`` along an
+    unbounded variable, clipped to the float range), then their midpoints with ``z0``."""
     nz = z0.shape[0]
     n = R.shape[0]
     big = 1.7976931348623157e308
-    for i in range(1 + 2 * nz):
-        for c in range(nz):
-            Z[i, c] = z0[c]
-    for i in range(nz):
-        Z[1 + i, i] = z0[i] + D[i]
-        Z[1 + nz + i, i] = z0[i] - D[i]
-    base = 1 + 2 * nz
     for c in range(nz):
         finite = abs(lower[c]) < math.inf and abs(upper[c]) < math.inf
         if finite:
@@ -147,9 +142,23 @@ def probe_design(z0, D, lower, upper, R, Z):  # type: ignore[no-untyped-def]
             lo = min(max(z0[c] - D[c], -big), big)
             hi = min(max(z0[c] + D[c], -big), big)
         for p in range(n):
-            v = lo * (1.0 - R[p, c]) + hi * R[p, c]
+            v = lo * (1.0 - R[p, c]) + hi * R[p, c]  # (not lo + R (hi - lo): may overflow)
             Z[base + p, c] = v
             Z[base + n + p, c] = 0.5 * v + 0.5 * z0[c]
+
+
+@numba.njit(error_model="numpy", cache=True)
+def probe_design(z0, D, lower, upper, R, Z):  # type: ignore[no-untyped-def]
+    """The probe points of one step into ``Z (1 + 2 nz + 2 n, nz)``: ``z0``, the wide stencil
+    ``z0 +- D_i e_i``, and the random probes of :func:`random_probes` for ``R (n, nz)``."""
+    nz = z0.shape[0]
+    for i in range(1 + 2 * nz):
+        for c in range(nz):
+            Z[i, c] = z0[c]
+    for i in range(nz):
+        Z[1 + i, i] = z0[i] + D[i]
+        Z[1 + nz + i, i] = z0[i] - D[i]
+    random_probes(z0, D, lower, upper, R, Z, 1 + 2 * nz)
 
 
 @numba.njit(error_model="numpy", cache=True)
@@ -214,14 +223,16 @@ def clip_to_box(z, lower, upper, tol, D, excess, zc):  # type: ignore[no-untyped
 
 
 @numba.njit(error_model="numpy", cache=True)
-def rows_hold(g, grad_norm, tol, tols, ok):  # type: ignore[no-untyped-def]
-    """Row ``j`` holds when ``g_j >= -(tol ||grad_j|| + 64 eps |g_j|)`` (the tolerance 0 where
-    it is not finite); writes the tolerances and the mask, returns whether every row holds."""
+def rows_hold(g, grad_norm, mag, noise, tol, tols, ok):  # type: ignore[no-untyped-def]
+    """Row ``j`` holds when ``g_j >= -(tol ||grad_j|| + 64 eps mag_j + noise_j)``, with
+    ``mag_j`` the largest ``|g_j|`` nearby (the first term taken as 0 where it is not finite);
+    writes the tolerances and the mask, returns whether every row holds."""
     every = True
     for j in range(g.shape[0]):
-        t = tol * grad_norm[j] + 64.0 * _EPS * abs(g[j])
+        t = tol * grad_norm[j] + 64.0 * _EPS * mag[j]
         if not abs(t) < math.inf:
             t = 0.0
+        t += noise[j]
         tols[j] = t
         holds = abs(g[j]) < math.inf and g[j] >= -t
         ok[j] = holds
@@ -274,6 +285,6 @@ def warm_up() -> None:
     stencil_jacobian(np.ones((3, 1)), one, np.empty((1, 1)))
     row_scale(two, two, one, np.empty(1))
     clip_to_box(one, -one, one, 1e-9, one, np.empty(1), np.empty(1))
-    rows_hold(one, one, 1e-9, np.empty(1), flag)
+    rows_hold(one, one, one, one, 1e-9, np.empty(1), flag)
     normalise_rows(one, two, one, one, np.empty(1), flag)
     _WARM[0] = True

@@ -29,8 +29,6 @@ from .problem import StepContext, row_norms
 
 __all__ = ["Verdict", "verify"]
 
-_EPS = np.finfo(float).eps
-
 
 @dataclass(frozen=True)
 class Verdict:
@@ -63,16 +61,6 @@ class Verdict:
         return float(np.max(np.maximum(0.0, -g), initial=0.0))
 
 
-def row_tolerance(
-    g: np.ndarray, grad_norm: np.ndarray, g_stencil: np.ndarray, tol: float
-) -> np.ndarray:
-    """``tol * ||grad|| + 64 eps max |g|`` per row (``g_stencil``: ``(P, n_rows)`` nearby values)."""
-    mag = np.max(np.abs(np.vstack([g[None, :], g_stencil])), axis=0)
-    with np.errstate(invalid="ignore", over="ignore"):
-        out = tol * grad_norm + 64 * _EPS * mag
-    return np.where(np.isfinite(out), out, 0.0)
-
-
 def verify(
     ctx: StepContext,
     evaluator: HostEvaluator,
@@ -95,11 +83,11 @@ def verify(
         np.ascontiguousarray(z, dtype=float), ctx.lower, ctx.upper, options.tol, D, excess, zc
     )
     g, xs = evaluator.rows_exact(ctx, zc)
+    R = g.shape[0]
+    tol, rows_ok = np.empty(R), np.empty(R, dtype=np.bool_)
     if affine_grad is not None:
         grad_norm = row_norms(affine_grad * D[None, :]) if grad_norms is None else grad_norms
-        tol = np.empty(g.shape[0])
-        rows_ok = np.empty(g.shape[0], dtype=np.bool_)
-        if rows_hold(g, grad_norm, options.tol, tol, rows_ok) and bounds_ok:
+        if rows_hold(g, grad_norm, np.abs(g), np.zeros(R), options.tol, tol, rows_ok) and bounds_ok:
             return Verdict(
                 z=zc, feasible=True, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
                 bound_excess=excess, rows_ok=rows_ok,
@@ -112,8 +100,8 @@ def verify(
     nz = zc.shape[0]
     Jz = difference_jacobian(g, G[:nz], G[nz:], h) * D[None, :]  # (rows, nz), scaled
     grad_norm = row_norms(np.where(np.isfinite(Jz), Jz, 0.0))
-    finite_stencil = np.where(np.isfinite(G), G, 0.0)
-    tol = row_tolerance(g, grad_norm, finite_stencil, options.tol)
+    # the rounding level: 64 eps times the largest |g_j| nearby (the stencil's finite values)
+    mag = np.max(np.abs(np.vstack([g[None, :], np.where(np.isfinite(G), G, 0.0)])), axis=0)
     # the rows' rounding noise here, measured: the central stencil's second differences (for
     # an affine row nothing but rounding; for a curved one curvature times 1e-12 as well).
     # A row computed from terms far larger than its value (states of 1e5 in h, differences of
@@ -121,10 +109,8 @@ def verify(
     with np.errstate(invalid="ignore", over="ignore"):
         second = np.abs(G[:nz] + G[nz:] - 2.0 * g[None, :])
     noise = np.max(np.where(np.isfinite(second), second, 0.0), axis=0, initial=0.0)
-    tol = tol + 4.0 * noise
-    with np.errstate(invalid="ignore"):
-        rows_ok = np.isfinite(g) & (g >= -tol)
-    feasible = bool(bounds_ok and np.all(rows_ok))
+    every = rows_hold(g, grad_norm, mag, 4.0 * noise, options.tol, tol, rows_ok)
+    feasible = bool(bounds_ok and every)
     return Verdict(
         z=zc, feasible=feasible, g=g, tol=tol, grad_norm=grad_norm, xs=xs,
         bound_excess=excess, rows_ok=rows_ok,
