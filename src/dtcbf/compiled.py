@@ -465,11 +465,18 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         f"    pth = np.empty(({width}, {width}))",
         "    for b in range(Z.shape[0]):",
         f"        u = Z[b, :{nu}].copy()",
-        "        xs[0, :] = x",
+        f"        for c in range({nx}):",
+        "            xs[0, c] = x[c]",
         f"        for i in range({horizon}):",
-        f"            xs[i + 1, :] = {sys_fn}(xs[i], u, k + i{sys_data})",
+        f"            y = {sys_fn}(xs[i], u, k + i{sys_data})",
+        f"            if y.shape[0] != {nx}:",
+        "                raise ValueError('the step returned a state of another size')",
+        f"            for c in range({nx}):",
+        "                xs[i + 1, c] = y[c]",
         *code.lines,
-        "    xs_last[:, :] = xs",
+        f"    for i in range({horizon + 1}):",
+        f"        for c in range({nx}):",
+        "            xs_last[i, c] = xs[i, c]",
     ]
     source = "\n".join(src) + "\n"
     key = (
@@ -525,6 +532,11 @@ class CompiledEvaluator(HostEvaluator):
     @property
     def engine(self) -> str:
         return "host" if self.fallback is not None else "compiled"
+
+    @property
+    def kernel_ready(self) -> bool:
+        """The kernel's rows were checked against the host's and are in use."""
+        return self._agreed and self.fallback is None
 
     def _flat(self, aux: tuple[Any, ...]) -> np.ndarray:
         if aux is not self._aux_key:

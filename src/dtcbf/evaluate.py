@@ -31,6 +31,11 @@ class HostEvaluator:
         """The engine that evaluates the rows: ``"host"`` here."""
         return "host"
 
+    @property
+    def kernel_ready(self) -> bool:
+        """A compiled rows kernel is in use (the compiled engine's first pass applies)."""
+        return False
+
     def __init__(self, system: DiscreteSystem, blocks: Sequence[ConstraintBlock]) -> None:
         self.system = system
         self.blocks = list(blocks)

@@ -31,14 +31,16 @@ and the result is flagged infeasible.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import enum
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from ._interrupts import saving
 from .blocks import ConstraintBlock
 from .engine import check_engine, default_engine, make_evaluator
 from .errors import (
@@ -50,10 +52,12 @@ from .errors import (
     known_kwargs,
 )
 from .evaluate import HostEvaluator, affinity, box_vertices, probe_points, probe_uniforms
+from .fused import REDO, SOLVED, Layout, compile_first_pass
 from .infeasibility import best_over_box, describe, diagnose, least_violation
 from .numerics import probe_design, row_scale, stencil_jacobian, warm_up
 from .options import FilterOptions
 from .problem import StepContext, StepProblem, scaled_cost
+from .solvers.daqp_native import native
 from .solvers.qp import solve_qp
 from .solvers.sqp import min_max_violation, normalised_rows, sqp
 from .systems import DiscreteSystem
@@ -137,6 +141,14 @@ class FilterResult:
     starts: int = 0
     search_budget_hit: bool = False
 
+    @classmethod
+    def _of(cls, **fields: Any) -> FilterResult:
+        """A result from the filter's own fields, without the frozen dataclass's per-field
+        ``__init__`` (2 us of a step's 20); unnamed fields take their defaults."""
+        r = object.__new__(cls)
+        r.__dict__.update(_RESULT_DEFAULTS, **fields)
+        return r
+
     @property
     def report(self) -> dict[str, float]:
         """Named barrier / ψ / V / gain values at ``x_k`` under ``u`` (computed when first
@@ -153,6 +165,11 @@ class FilterResult:
         if not self.diagnosis:
             return text
         return f"{text}. {self.diagnosis[0].upper()}{self.diagnosis[1:]}"
+
+
+_RESULT_DEFAULTS = {
+    f.name: f.default for f in dataclasses.fields(FilterResult) if f.default is not MISSING
+}
 
 
 @dataclass(frozen=True)
@@ -174,6 +191,14 @@ class _SearchLog:
 
     starts: int = 0
     budget_hit: bool = False
+
+
+def _plain(a: Any, n: int) -> bool:
+    """``a`` is a contiguous float64 vector of ``n`` entries (finiteness not checked)."""
+    return type(a) is np.ndarray and a.dtype == _F64 and a.shape == (n,) and a.flags.c_contiguous
+
+
+_F64 = np.dtype(np.float64)
 
 
 def _step_index(k: Any) -> int:
@@ -365,7 +390,13 @@ class SafetyFilter:
         self.n_rows = r
         self._soft = np.array([f for b in self.blocks for f in b.soft_rows], dtype=bool)
         self.horizon = max([b.horizon for b in self.blocks], default=0)
-        self._delta_idx = [i for i, n in enumerate(self.var_names) if n.startswith("delta")]
+        self._delta_idx = np.array(
+            [i for i, n in enumerate(self.var_names) if n.startswith("delta")], dtype=np.intp
+        )
+        self._stateful = [
+            i for i, b in enumerate(self.blocks)
+            if type(b).next_aux is not ConstraintBlock.next_aux or hasattr(b, "project_aux")
+        ]  # fmt: skip
         if options is not None and not isinstance(options, FilterOptions):
             raise ValidationError(
                 f"options must be a dtcbf.FilterOptions, got {type(options).__name__}"
@@ -386,6 +417,10 @@ class SafetyFilter:
         self._probe_R = probe_uniforms(self.options.probes, self.nz, self.options.seed)
         self._engine = default_engine() if engine is None else check_engine(engine)
         self._ev: HostEvaluator | None = None
+        self._fp: Any = None  # the compiled first pass (dtcbf.fused), once it is wanted
+        self._fp_wanted = False  # a step was decided by the exact QP on the compiled engine
+        self._fp_off = False  # never use it (the tests compare both paths)
+        self._nx, self._nu = system.nx, nu
         self.reset()
 
     @property
@@ -400,6 +435,43 @@ class SafetyFilter:
             warm_up()  # the shared decision kernels, loaded once per process
             self._ev = make_evaluator(self.system, self.blocks, self._engine)
         return self._ev
+
+    def _one_time(self) -> None:
+        """The one-time work a step must not count: the engine, and the first pass once wanted."""
+        self._evaluator  # noqa: B018 - compiles the rows kernel
+        if self._fp_wanted and self._fp is None and not self._fp_off:
+            self._compile_first_pass()
+
+    def _compile_first_pass(self) -> None:
+        """Compile the first pass (about 1 s per structure) for a filter whose steps the exact
+        QP decides: once a step of it was, on the compiled engine with the native QP on."""
+        kernel = getattr(self._ev, "kernel", None)
+        if kernel is not None and self._ev.kernel_ready and native() is not None:  # type: ignore[union-attr]
+            with saving():
+                self._fp = compile_first_pass(kernel.fn)
+            self._layout = Layout(self.nz, self.n_rows, self.horizon, self._nx)
+        else:
+            self._fp_wanted = False
+
+    def _first_pass(self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray):
+        """The compiled engine's first pass of the step (:mod:`dtcbf.fused`): ``None`` where
+        it does not apply (host engine, rows not yet checked against the host's, the native
+        QP off) or when the rows kernel raised (the Python path raises the library's error)."""
+        fp, ev = self._fp, self._ev
+        if fp is None or self._fp_off or ev is None or not ev.kernel_ready:
+            return None
+        nat, opts = native(), self.options
+        if nat is None:
+            return None
+        try:
+            return fp(
+                x if x.flags.c_contiguous else np.ascontiguousarray(x), k, ev._flat(aux), ev.kernel.P,  # type: ignore[attr-defined]
+                u_nom if u_nom.flags.c_contiguous else np.ascontiguousarray(u_nom), self._x_target, self._lower, self._upper,
+                self._far_lower, self._far_upper, self._D, self._cost_r, self._H,
+                self._probe_R, opts.margin * opts.tol, opts.tol, opts.affine_tol, self.n_rows, self.horizon, nat.address, nat.settings,
+            )  # fmt: skip
+        except Exception:  # noqa: BLE001 - decided again on the Python path, which reports it
+            return None
 
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -533,6 +605,7 @@ class SafetyFilter:
         u0 = np.clip(np.zeros(self.system.nu), self.u_min, self.u_max)
         with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
             self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)
+        self._one_time()  # compiles the first pass if the dry step wants it
 
     # -- the step ---------------------------------------------------------------------------
     @known_kwargs
@@ -560,17 +633,46 @@ class SafetyFilter:
             input raises :class:`InfeasibleError` carrying that result instead, and a solver
             failure raises :class:`SolverError`.
         """
-        self._evaluator  # noqa: B018 - the one-time compilation is not the step's time
+        self._one_time()  # the one-time compilation is not the step's time
         t0 = time.perf_counter()
-        x, u_nom = self._inputs(x, u_nom)
+        # a float64 vector of the right size is checked for finiteness by the compiled first
+        # pass (it returns REDO for a non-finite entry, and the Python path raises)
+        plain = (
+            self._fp is not None and not self._fp_off
+            and _plain(x, self._nx) and _plain(u_nom, self._nu)
+        )  # fmt: skip
+        if not plain:
+            x, u_nom = self._inputs(x, u_nom)
         k = _step_index(k)
         commit = as_flag(commit, "commit")
         if self._check_rd and not self._rd_checked:
+            x, u_nom = self._inputs(x, u_nom)
             self.check_relative_degree(x, k)
         aux = self._aux(aux)
-        ctx = self._context(x, k, aux, u_nom)
-        outcome = self._solve(ctx, t0)
-        result = self._finish(ctx, outcome, t0)
+        first = self._first_pass(x, k, aux, u_nom)
+        if first is None or first[0] == REDO:
+            if plain:
+                x, u_nom = self._inputs(x, u_nom)
+            result = self._finish(self._solve(self._context(x, k, aux, u_nom), t0), aux, t0)
+        elif first[0] == SOLVED and not self._stateful:
+            result = self._solved_first(first[1], aux, t0)
+        else:
+            out, L = first[1], self._layout
+            ctx = StepContext(
+                x=x, k=k, aux=aux, lower=self._lower, upper=self._upper, weight=self._weight,
+                target=out[L.target], D=self._D, z0=out[L.z0], Hs=self._Hs, fs=out[L.fs],
+            )  # fmt: skip
+            if first[0] == SOLVED:
+                v = Verdict(
+                    z=out[L.zc], feasible=True, g=out[L.g], tol=out[L.tols],
+                    grad_norm=out[L.norms], bound_excess=out[L.excess],
+                    xs=out[L.xs].reshape(self.horizon + 1, 1, self._nx),
+                    rows_ok=out[L.rows_ok] > 0.5,
+                )  # fmt: skip
+                outcome = _Outcome(v, Status.SOLVED, "optimal", 1, None)
+            else:
+                outcome = self._solve(ctx, t0, L.probe(out))
+            result = self._finish(outcome, aux, t0)
         if not result.feasible and self.policy == "raise":
             if result.status is Status.SOLVER_FAILURE:
                 raise SolverError(result.message)
@@ -579,15 +681,16 @@ class SafetyFilter:
             self.aux = result.aux_next
         return result
 
-    def _solve(self, ctx: StepContext, t0: float) -> _Outcome:
-        """Search for a verified feasible input; decide the status; apply the policy."""
+    def _solve(self, ctx: StepContext, t0: float, probe: tuple | None = None) -> _Outcome:
+        """Search for a verified feasible input; decide the status; apply the policy
+        (``probe``: the step's probe when already evaluated, as :meth:`_probe` returns it)."""
         log = _SearchLog()
-        out = self._solve_inner(ctx, t0, log)
+        out = self._solve_inner(ctx, t0, log, self._probe(ctx) if probe is None else probe)
         return replace(out, starts=log.starts, budget_hit=log.budget_hit)
 
-    def _solve_inner(self, ctx: StepContext, t0: float, log: _SearchLog) -> _Outcome:
+    def _solve_inner(self, ctx: StepContext, t0: float, log: _SearchLog, probe) -> _Outcome:
         ev, opts = self._evaluator, self.options
-        g0, J, affine, _, row_scale = self._probe(ctx)
+        g0, J, affine, _, row_scale = probe
         D, lbs, ubs = ctx.D, ctx.lbs, ctx.ubs
         norms, live, A, b = normalised_rows(g0, J, ctx.z0, D)
         margin, tol = opts.margin * opts.tol, opts.tol
@@ -630,6 +733,7 @@ class SafetyFilter:
                         v = verify(ctx, ev, sol1.z * D, opts, affine_grad=J, grad_norms=norms)
                         evaluated.append(v)
                     if v.feasible:
+                        self._fp_wanted = ev.kernel_ready  # the first pass decides such steps
                         return _Outcome(v, Status.SOLVED, "optimal", iterations, None)
                 elif sol.status == "infeasible":
                     if shift < 0:  # even the rows relaxed by tol admit no point: proven
@@ -868,7 +972,33 @@ class SafetyFilter:
         return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)
 
     # -- result -----------------------------------------------------------------------------
-    def _finish(self, ctx: StepContext, out: _Outcome, t0: float) -> FilterResult:
+    def _solved_first(self, out: np.ndarray, aux: tuple[Any, ...], t0: float) -> FilterResult:
+        """The result of a step the first pass decided (stateless blocks): what
+        :meth:`_finish` makes of its verdict, read from the pass's buffer."""
+        L, nu, blocks = self._layout, self._nu, self.blocks
+        z = out[L.zc]
+        zl, gl = z.tolist(), out[L.g].tolist()
+        xs = out[L.xs]
+        shape = (self.horizon + 1, 1, self._nx)
+
+        def report() -> dict[str, float]:
+            rep: dict[str, float] = {}
+            xs_u = xs.reshape(shape)
+            for b, a in zip(blocks, aux):
+                rep.update(b.report(xs_u, a))
+            return rep
+
+        return FilterResult._of(
+            u=z[:nu].copy(), feasible=True, status=Status.SOLVED, policy="optimal", z=z.copy(),
+            extras=dict(zip(self.var_names[nu:], zl[nu:])), delta=z[self._delta_idx],
+            constraints=dict(zip(self.row_names, gl)),
+            violation=max(0.0, -min(gl)) if gl else 0.0,
+            input_violation=max(out[L.excess].tolist()[:nu], default=0.0), tol=out[L.tols],
+            solve_time=time.perf_counter() - t0, iterations=1, diagnosis=None, aux=aux,
+            aux_next=aux, _report=report,
+        )  # fmt: skip
+
+    def _finish(self, out: _Outcome, aux: tuple[Any, ...], t0: float) -> FilterResult:
         nu = self.system.nu
         v = out.verdict
         z = v.z
@@ -878,44 +1008,54 @@ class SafetyFilter:
             status, diagnosis = Status.SOLVED, None
         elif status is Status.SOLVED:  # cannot happen: a SOLVED outcome carries a feasible verdict
             status = Status.SOLVER_FAILURE
-            diagnosis = "the returned input failed the final check: " + self._describe(v, ctx)
+            diagnosis = "the returned input failed the final check: " + describe(
+                v, self.row_names, self.var_names, self._lower, self._upper
+            )
         xs_u, blocks = v.xs[:, :1], self.blocks
 
         def report() -> dict[str, float]:
             out: dict[str, float] = {}
-            for b, a in zip(blocks, ctx.aux):
+            for b, a in zip(blocks, aux):
                 out.update(b.report(xs_u, a))
             return out
 
-        aux_next = []
+        aux_next = list(aux)
         projected = []
-        for b, sl, a in zip(self.blocks, self._slices, ctx.aux):
-            nxt = b.next_aux(a, z[sl])
+        for i in self._stateful:  # the blocks whose auxiliary state moves (adaptive gains)
+            b = self.blocks[i]
+            nxt = b.next_aux(aux[i], z[self._slices[i]])
             project = getattr(b, "project_aux", None)
             if project is not None:
                 nxt, note = project(nxt)
                 if note:
                     projected.append(note)
-            aux_next.append(nxt)
+            aux_next[i] = nxt
         if projected:
             note = "; ".join(projected)
             diagnosis = (diagnosis + ". " + note) if diagnosis else note
+        zl, gl = z.tolist(), v.g.tolist()
+        if v.feasible:  # every row and bound finite and held: the largest shortfalls in Python
+            violation = max(0.0, -min(gl)) if gl else 0.0
+            input_violation = max(v.bound_excess.tolist()[:nu], default=0.0)
+        else:
+            violation = v.violation()
+            input_violation = float(np.max(v.bound_excess[:nu], initial=0.0))
         return FilterResult(
             u=z[:nu].copy(),
             feasible=bool(v.feasible),
             status=status,
             policy=out.policy,
             z=z.copy(),
-            extras=dict(zip(self.var_names[nu:], z[nu:].tolist())),
-            delta=z[self._delta_idx].copy(),
-            constraints=dict(zip(self.row_names, v.g.tolist())),
-            violation=v.violation(),
-            input_violation=float(np.max(v.bound_excess[:nu], initial=0.0)),
+            extras=dict(zip(self.var_names[nu:], zl[nu:])),
+            delta=z[self._delta_idx],
+            constraints=dict(zip(self.row_names, gl)),
+            violation=violation,
+            input_violation=input_violation,
             tol=v.tol,
             solve_time=time.perf_counter() - t0,
             iterations=out.iterations,
             diagnosis=diagnosis,
-            aux=ctx.aux,
+            aux=aux,
             aux_next=tuple(aux_next),
             _report=report,
             starts=out.starts,

@@ -31,6 +31,7 @@ __all__ = [
     "arm3_force",
     "make_manipulator_step",
     "spd_solve",
+    "spd_solve_into",
 ]
 
 # numpy's error model: a division by zero gives inf / nan as on the host, not an exception
@@ -111,55 +112,60 @@ def arm3_force(q, qd, p):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
-def spd_solve(B, r):  # type: ignore[no-untyped-def]
-    """``B^-1 r`` for a symmetric positive-definite ``B`` (Cholesky; LU when it is not)."""
+def spd_solve_into(B, r, out):  # type: ignore[no-untyped-def]
+    """``out = B^-1 r`` for a symmetric positive-definite ``B``, by Cholesky in place of
+    ``B``'s lower triangle (``B`` is overwritten); returns ``False``, with ``out``
+    undefined, when ``B`` is not positive definite."""
     n = B.shape[0]
-    L = np.zeros((n, n))
-    ok = True
     for j in range(n):
         s = B[j, j]
         for t in range(j):
-            s -= L[j, t] * L[j, t]
+            s -= B[j, t] * B[j, t]
         if not s > 0.0:
-            ok = False
-            break
-        L[j, j] = math.sqrt(s)
+            return False
+        B[j, j] = math.sqrt(s)
         for i in range(j + 1, n):
             s = B[i, j]
             for t in range(j):
-                s -= L[i, t] * L[j, t]
-            L[i, j] = s / L[j, j]
-    if not ok:
-        return np.linalg.solve(B, r)
-    y = np.empty(n)
+                s -= B[i, t] * B[j, t]
+            B[i, j] = s / B[j, j]
     for i in range(n):
         s = r[i]
         for t in range(i):
-            s -= L[i, t] * y[t]
-        y[i] = s / L[i, i]
-    out = np.empty(n)
+            s -= B[i, t] * out[t]
+        out[i] = s / B[i, i]
     for i in range(n - 1, -1, -1):
-        s = y[i]
+        s = out[i]
         for t in range(i + 1, n):
-            s -= L[t, i] * out[t]
-        out[i] = s / L[i, i]
-    return out
+            s -= B[t, i] * out[t]
+        out[i] = s / B[i, i]
+    return True
+
+
+@numba.njit(error_model="numpy", cache=True)
+def spd_solve(B, r):  # type: ignore[no-untyped-def]
+    """``B^-1 r`` for a symmetric positive-definite ``B`` (Cholesky; LU when it is not)."""
+    out = np.empty(B.shape[0])
+    if spd_solve_into(B.copy(), r, out):
+        return out
+    return np.linalg.solve(B, r)
 
 
 def make_manipulator_step(inertia: Any, force: Any) -> Any:
     """The kernel of eqs. (27)/(28) with ``a_k = 1`` for ``inertia(q, pm)``,
-    ``force(q, qd, pm)``; its ``p`` is ``(T, pm...)``."""
+    ``force(q, qd, pm)``; its ``p`` is ``(T, pm...)``. Five arrays per step (the models'
+    three and two here): the allocations are most of a 3-link step's cost."""
 
     @numba.njit(error_model="numpy")
     def manipulator_step(x, u, k, p):  # type: ignore[no-untyped-def]
         n = u.shape[0]
         T = p[0]
         pm = p[1:]
-        q = x[:n].copy()
-        qd = x[n:].copy()
-        q1 = np.empty(n)
+        q = x[:n]
+        qd = x[n:]
+        out = np.empty(2 * n)
         for i in range(n):
-            q1[i] = q[i] + T * qd[i]
+            out[i] = q[i] + T * qd[i]
         B0 = inertia(q, pm)
         f = force(q, qd, pm)
         rhs = np.empty(n)
@@ -168,9 +174,11 @@ def make_manipulator_step(inertia: Any, force: Any) -> Any:
             for j in range(n):
                 s += B0[i, j] * qd[j]
             rhs[i] = s + T * (f[i] + u[i])
-        out = np.empty(2 * n)
-        out[:n] = q1
-        out[n:] = spd_solve(inertia(q1, pm), rhs)
+        q1 = out[:n]
+        if not spd_solve_into(inertia(q1, pm), rhs, out[n:]):
+            qd1 = spd_solve(inertia(q1, pm), rhs)  # LU (cached: compiling np.linalg here
+            for i in range(n):  # would cost seconds per process)
+                out[n + i] = qd1[i]
         return out
 
     return manipulator_step

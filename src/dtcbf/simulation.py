@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -474,7 +475,8 @@ def simulate(
 
     if filter is not None:
         filter.reset()
-        filter.engine  # noqa: B018 - compiles the kernel now, not inside the first step
+        with contextlib.suppress(DTCBFError):  # the run's first step reports any error itself
+            filter.prepare(X[0])  # compiles the kernels now, not inside the first steps
     try:
         for k in range(N):
             x = X[k]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import sys
@@ -314,8 +315,9 @@ def execute(
             stage = f"in run {spec.name!r}"
             meta = {"experiment": experiment, "run": spec.name, "adaptive": spec.adaptive}
             try:
-                if spec.filter is not None:
-                    spec.filter.engine  # noqa: B018 - compiles before the run (and its bar)
+                if spec.filter is not None:  # compiles before the run (and its bar); the
+                    with contextlib.suppress(DTCBFError):  # run reports any error itself
+                        spec.filter.prepare(spec.x0)
                 tr = run_with_progress(f"{experiment} {spec.name}", spec.steps, _runner(spec, meta))
             except SimulationInterrupted as exc:
                 keep_partial(exc.trajectory, spec.name, f"run {spec.name!r} interrupted")

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 import daqp
 import numpy as np
 
+from .daqp_native import BIG, PRIMAL_TOL, native, solve_ge
+
 __all__ = ["QPSolution", "solve_qp"]
 
-_BIG = 1e30
 # DAQP exit flags (https://darnstrom.github.io/daqp/parameters).
 _FLAGS = {
     1: "optimal",
@@ -50,26 +51,37 @@ def solve_qp(
     lb: np.ndarray,
     ub: np.ndarray,
     *,
-    primal_tol: float = 1e-11,
+    primal_tol: float = PRIMAL_TOL,
 ) -> QPSolution:
-    """Solve the QP with DAQP; see the module docstring for the form."""
+    """Solve the QP with DAQP; see the module docstring for the form.
+
+    Through DAQP's C entry directly when :func:`~dtcbf.solvers.daqp_native.native` is on
+    (the same solver and settings, without ``daqp.solve``'s Python layer), else ``daqp.solve``.
+    """
     n = f.shape[0]
     m = A.shape[0]
-    bupper = np.empty(n + m)
-    np.minimum(ub, _BIG, out=bupper[:n])
-    bupper[n:] = _BIG
-    blower = np.empty(n + m)
-    np.maximum(lb, -_BIG, out=blower[:n])
-    np.maximum(b, -_BIG, out=blower[n:])
-    z, _fval, flag, info = daqp.solve(
-        np.ascontiguousarray(H, dtype=float),
-        np.ascontiguousarray(f, dtype=float),
-        np.ascontiguousarray(A.reshape(m, n), dtype=float),
-        bupper,
-        blower,
-        np.zeros(n + m, dtype=np.int32),
-        primal_tol=primal_tol,
-    )
+    H = np.ascontiguousarray(H, dtype=float)
+    f = np.ascontiguousarray(f, dtype=float)
+    A = np.ascontiguousarray(A.reshape(m, n), dtype=float)
+    nat = native() if primal_tol == PRIMAL_TOL else None
+    if nat is not None:
+        z, lam = np.empty(n), np.empty(n + m)
+        flag, its = solve_ge(
+            nat.address, nat.settings, H, f, A,
+            np.ascontiguousarray(b, dtype=float), np.ascontiguousarray(lb, dtype=float),
+            np.ascontiguousarray(ub, dtype=float), z, lam,
+        )  # fmt: skip
+        info = {"lam": lam, "iterations": its}
+    else:
+        bupper = np.empty(n + m)
+        np.minimum(ub, BIG, out=bupper[:n])
+        bupper[n:] = BIG
+        blower = np.empty(n + m)
+        np.maximum(lb, -BIG, out=blower[:n])
+        np.maximum(b, -BIG, out=blower[n:])
+        z, _fval, flag, info = daqp.solve(
+            H, f, A, bupper, blower, np.zeros(n + m, dtype=np.int32), primal_tol=primal_tol
+        )
     flag = int(flag)
     if flag in (1, 2):
         status = "optimal"

@@ -1,0 +1,270 @@
+"""The compiled engine's first pass of a step, in one call: probe, exact QP and check.
+
+A step of :class:`~dtcbf.filter.SafetyFilter` starts with the same work whatever its rows:
+the context (the clipped target ``z0``, the scaled cost), the probe (the rows at ``z0``, the
+wide stencil and the random probes: the linear model, which rows are affine, each row's
+scale) and, when every row is affine, the exact QP and the check of its solution. On the
+compiled engine that work is one Numba function (:func:`make_first_pass`) around the filter's
+rows kernel, with DAQP called through its C entry (:mod:`dtcbf.solvers.daqp_native`): the
+same arithmetic, in the same order, as the filter's Python path, so the two give the same
+``u`` bit for bit (tested).
+
+Its outcome is one of
+
+* :data:`SOLVED`: every row affine, the QP (rows tightened by the margin) optimal, and its
+  solution passed the check of :func:`dtcbf.verify.verify` (with the affine rows' gradients):
+  the step is decided, exactly as the Python path decides it;
+* :data:`PROBED`: the probe is complete, the rest is not decided here (a curved row, a QP that
+  is not optimal, a solution that failed the check): the filter's Python path carries on from
+  the probe, without evaluating it again;
+* :data:`REDO`: the probe left the finite range, or ``x`` or ``u_nom`` is not finite (the
+  Python path checks the inputs, repeats the probe and handles it).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from typing import Any
+
+import numba
+import numpy as np
+
+from .numerics import (
+    affinity_kernel,
+    clip_to_box,
+    normalise_rows,
+    probe_design,
+    row_scale,
+    rows_hold,
+    stencil_jacobian,
+)
+from .solvers.daqp_native import BIG, quadprog
+
+__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "compile_first_pass"]
+
+SOLVED, PROBED, REDO = 0, 1, 2
+
+_CACHE: OrderedDict[Any, Any] = OrderedDict()
+_LOCK = threading.Lock()
+_CACHE_SIZE = 256
+
+
+def compile_first_pass(rows_fn: Any) -> Any:
+    """The first pass (module docstring) around the rows kernel ``rows_fn``, compiled (one per
+    kernel, kept in an LRU of 256 like the kernels).
+
+    ``fn(x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
+    margin, tol, affine_tol, nrows, horizon, qp, settings)`` returns ``(outcome, out)``, its
+    outputs in the float buffer ``out`` laid out by :class:`Layout` (the context's ``z0``,
+    ``target``, ``fs``; the probe; the verdict's entries, valid when ``outcome`` is
+    :data:`SOLVED`).
+    """
+    with _LOCK:
+        fn = _CACHE.get(rows_fn)
+        if fn is not None:
+            _CACHE.move_to_end(rows_fn)
+            return fn
+    fn = _build(rows_fn)
+    t = numba.types
+    v, m = t.float64[::1], t.float64[:, ::1]
+    f, i = t.float64, t.int64
+    fn.compile((v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v))
+    with _LOCK:
+        _CACHE[rows_fn] = fn
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return fn
+
+
+class Layout:
+    """Where the first pass writes each of its outputs in its one float buffer (one array
+    crosses back to Python: returning fifteen costs 5 us). Each output's span is an attribute
+    (a ``slice``)."""
+
+    NAMES = ("z0", "target", "fs", "zc", "excess", "g0", "curvature", "scales", "g", "tols",
+             "norms", "affine", "rows_ok", "J", "xs")  # fmt: skip
+
+    z0: slice
+    target: slice
+    fs: slice
+    zc: slice
+    excess: slice
+    g0: slice
+    curvature: slice
+    scales: slice
+    g: slice
+    tols: slice
+    norms: slice
+    affine: slice
+    rows_ok: slice
+    J: slice
+    xs: slice
+
+    def __init__(self, nz: int, nrows: int, horizon: int, nx: int) -> None:
+        self.nz, self.nrows, self.horizon, self.nx = nz, nrows, horizon, nx
+        sizes = [nz] * 5 + [nrows] * 8 + [nrows * nz, (horizon + 1) * nx]
+        off = 0
+        for name, size in zip(self.NAMES, sizes):
+            setattr(self, name, slice(off, off + size))
+            off += size
+        self.size = off
+
+    def probe(self, out: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(g0, J, affine, curvature, scales)`` as :meth:`SafetyFilter._probe` returns them."""
+        return (
+            out[self.g0], out[self.J].reshape(self.nrows, self.nz), out[self.affine] > 0.5,
+            out[self.curvature], out[self.scales],
+        )  # fmt: skip
+
+
+_CHECK = 3  # decide: a candidate to evaluate and check
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _views(out, nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
+    """The outputs' views into ``out``, in :class:`Layout`'s order."""
+    R = nrows
+    o = 5 * nz
+    return (
+        out[0:nz], out[nz : 2 * nz], out[2 * nz : 3 * nz], out[3 * nz : 4 * nz],
+        out[4 * nz : 5 * nz], out[o : o + R], out[o + R : o + 2 * R],
+        out[o + 2 * R : o + 3 * R], out[o + 3 * R : o + 4 * R], out[o + 4 * R : o + 5 * R],
+        out[o + 5 * R : o + 6 * R], out[o + 6 * R : o + 7 * R], out[o + 7 * R : o + 8 * R],
+        out[o + 8 * R : o + 8 * R + R * nz].reshape((R, nz)),
+        out[o + 8 * R + R * nz : o + 8 * R + R * nz + (horizon + 1) * nx].reshape(
+            (horizon + 1, nx)
+        ),
+    )  # fmt: skip
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, R, nrows,  # type: ignore[no-untyped-def]
+             horizon):  # fmt: skip
+    """The inputs' check, the context (``SafetyFilter._context``) and the probe points:
+    ``(ok, out, Z, G, xs)``."""
+    nz = D.shape[0]
+    nu = u_nom.shape[0]
+    nx = x.shape[0]
+    out = np.zeros(5 * nz + 8 * nrows + nrows * nz + (horizon + 1) * nx)
+    Z = np.empty((1 + 2 * nz + 2 * R.shape[0], nz))
+    G = np.empty((Z.shape[0], nrows))
+    xs = np.empty((horizon + 1, nx))
+    for i in range(nx):  # the inputs were not checked on the Python side
+        if not abs(x[i]) < np.inf:
+            return False, out, Z, G, xs
+    for i in range(nu):
+        if not abs(u_nom[i]) < np.inf:
+            return False, out, Z, G, xs
+    v = _views(out, nz, nrows, horizon, nx)
+    z0, target, fs = v[0], v[1], v[2]
+    for i in range(nz):
+        t = u_nom[i] if i < nu else x_target[i - nu]
+        z0[i] = min(max(t, lower[i]), upper[i])
+        t = min(max(t, far_lower[i]), far_upper[i])
+        target[i] = t
+        fs[i] = -cost_r[i] * (t / D[i])
+    probe_design(z0, D, lower, upper, R, Z)
+    return True, out, Z, G, xs
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings):  # type: ignore[no-untyped-def]
+    """The probe (``SafetyFilter._probe``) from the rows ``G`` at ``Z``, and, when every row
+    is affine, the exact QP and the candidate clipped into the box: ``(outcome, Z1)`` with
+    the candidate in ``Z1`` when the outcome is ``_CHECK``."""
+    nz = D.shape[0]
+    nrows = G.shape[1]
+    (z0, _, fs, zc, excess, g0, curvature, scales, _, _, norms, affine_f, _, J,
+     _) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
+    Z1 = np.empty((1, nz))
+    for r in range(nrows):
+        g0[r] = G[0, r]
+        if not abs(g0[r]) < np.inf:
+            return REDO, Z1
+    if not stencil_jacobian(G, D, J):
+        return REDO, Z1
+    affine = np.empty(nrows, dtype=np.bool_)
+    affinity_kernel(g0, J, z0, D, Z[1:], G[1:], affine_tol, affine, curvature)
+    row_scale(G, J, D, scales)
+    for r in range(nrows):
+        affine_f[r] = 1.0 if affine[r] else 0.0
+    live = np.empty(nrows, dtype=np.bool_)
+    A, b = normalise_rows(g0, J, z0, D, norms, live)
+    for r in range(nrows):
+        if not affine[r] or (not live[r] and g0[r] < 0):
+            return PROBED, Z1
+    # the exact QP, rows tightened by the margin (solve_qp)
+    m = A.shape[0]
+    bupper = np.empty(nz + m)
+    blower = np.empty(nz + m)
+    for i in range(nz):
+        bupper[i] = min(upper[i] / D[i], BIG)
+        blower[i] = max(lower[i] / D[i], -BIG)
+    for j in range(m):
+        bupper[nz + j] = BIG
+        blower[nz + j] = max(b[j] + margin, -BIG)
+    zeta = np.empty(nz)
+    lam = np.empty(nz + m)
+    flag, _ = quadprog(qp, settings, H, fs, A, bupper, blower, np.zeros(nz + m, np.int32),
+                       zeta, lam)  # fmt: skip
+    if flag != 1 and flag != 2:
+        return PROBED, Z1
+    # the check's first half (verify): the candidate clipped into the box
+    z = np.empty(nz)
+    for i in range(nz):
+        z[i] = zeta[i] * D[i]
+    if not clip_to_box(z, lower, upper, tol, D, excess, zc):
+        return PROBED, Z1
+    Z1[0] = zc
+    return _CHECK, Z1
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _check(out, G1, nz, horizon, nx, tol):  # type: ignore[no-untyped-def]
+    """The check's second half (verify with the affine rows' gradients) on the rows ``G1`` at
+    the candidate, its prediction in ``out``'s ``xs``: the outcome."""
+    nrows = G1.shape[1]
+    (_, _, _, _, _, _, _, _, g, tols, norms, _, rows_ok_f, _,
+     xs) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
+    for i in range(horizon + 1):
+        for c in range(nx):
+            if not abs(xs[i, c]) < np.inf:
+                return PROBED
+    for r in range(nrows):
+        g[r] = G1[0, r]
+    rows_ok = np.empty(nrows, dtype=np.bool_)
+    every = rows_hold(g, norms, np.abs(g), np.zeros(nrows), tol, tols, rows_ok)
+    for r in range(nrows):
+        rows_ok_f[r] = 1.0 if rows_ok[r] else 0.0
+    return SOLVED if every else PROBED
+
+
+def _build(rows_fn: Any) -> Any:
+    """The per-kernel part: the two calls of the rows kernel between the generic parts
+    (compiled once per machine, in Numba's cache), so a new structure compiles little."""
+
+    @numba.njit(error_model="numpy")
+    def first_pass(  # type: ignore[no-untyped-def]
+        x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
+        margin, tol, affine_tol, nrows, horizon, qp, settings,
+    ):  # fmt: skip
+        ok, out, Z, G, xs = _prepare(
+            x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, R, nrows, horizon
+        )
+        if not ok:
+            return REDO, out
+        rows_fn(x, k, Z, aux, P, G, xs)
+        nx = x.shape[0]
+        outcome, Z1 = _decide(
+            out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings
+        )
+        if outcome != _CHECK:
+            return outcome, out
+        nz = D.shape[0]
+        G1 = np.empty((1, nrows))
+        o = out.shape[0] - (horizon + 1) * nx
+        rows_fn(x, k, Z1, aux, P, G1, out[o:].reshape((horizon + 1, nx)))
+        return _check(out, G1, nz, horizon, nx, tol), out
+
+    return first_pass

@@ -1,0 +1,212 @@
+"""DAQP called from compiled code, and the compiled first pass of a step: the same numbers as
+the Python path, bit for bit, whatever decides the step."""
+
+from __future__ import annotations
+
+import math
+
+import daqp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import dtcbf
+from dtcbf import fused
+from dtcbf.bench import CASES
+from dtcbf.filter import FilterResult, Status
+from dtcbf.solvers import daqp_native, qp
+
+BOTH_ENGINES = False  # the first pass is the compiled engine's; each test picks its engine
+
+
+def _daqp_reference(H, f, A, b, lbs, ubs):
+    n, m = f.shape[0], A.shape[0]
+    bupper = np.concatenate([np.minimum(ubs, 1e30), np.full(m, 1e30)])
+    blower = np.concatenate([np.maximum(lbs, -1e30), np.maximum(b, -1e30)])
+    return daqp.solve(H, f, A, bupper, blower, np.zeros(n + m, dtype=np.int32), primal_tol=1e-11)
+
+
+def test_the_native_entry_is_on_for_this_daqp():
+    """The installed daqp is one of the verified versions and passes the self-test (CI
+    installs the newest from the registry: a new layout shows here, not as a crash)."""
+    assert daqp_native.native() is not None, daqp_native.REASON
+    assert daqp_native.REASON is None
+
+
+@given(
+    n=st.integers(1, 6),
+    m=st.integers(0, 8),
+    seed=st.integers(0, 2**32 - 1),
+    unbounded=st.floats(0.0, 1.0),
+    spread=st.sampled_from([1e-3, 1.0, 1e3]),
+)
+def test_native_qp_equals_daqp_solve_exactly(n, m, seed, unbounded, spread):
+    """Solution, multipliers, exit flag and iterations equal ``daqp.solve``'s to the bit, on
+    solvable, infeasible and unbounded-variable problems."""
+    nat = daqp_native.native()
+    rng = np.random.default_rng(seed)
+    H = np.diag(rng.uniform(1e-3, 1.0, n))
+    f = rng.normal(size=n) * spread
+    A = rng.normal(size=(m, n))
+    b = rng.normal(size=m) * spread
+    lbs = np.where(rng.uniform(size=n) < unbounded, -np.inf, -rng.uniform(0.1, 2.0, n) * spread)
+    ubs = np.where(rng.uniform(size=n) < unbounded, np.inf, rng.uniform(0.1, 2.0, n) * spread)
+    x, lam = np.empty(n), np.empty(n + m)
+    flag, its = daqp_native.solve_ge(nat.address, nat.settings, H, f, A, b, lbs, ubs, x, lam)
+    ref, _, ref_flag, info = _daqp_reference(H, f, A, b, lbs, ubs)
+    assert (int(flag), int(its)) == (int(ref_flag), int(info["iterations"]))
+    if int(flag) in (1, 2):
+        np.testing.assert_array_equal(x, ref)
+        np.testing.assert_array_equal(lam, info["lam"])
+
+
+def test_solve_qp_without_the_native_entry_is_the_same(monkeypatch, rng):
+    """With the native entry off (another DAQP version, a failed self-test) ``solve_qp`` runs
+    ``daqp.solve`` and returns the same solution."""
+    H = np.diag([1.0, 0.5])
+    f, A, b = np.array([-1.0, 2.0]), rng.normal(size=(3, 2)), rng.normal(size=3) - 1.0
+    lbs, ubs = np.array([-1.0, -np.inf]), np.array([1.0, 3.0])
+    on = qp.solve_qp(H, f, A, b, lbs, ubs)
+    monkeypatch.setattr(daqp_native, "_STATE", [None])
+    off = qp.solve_qp(H, f, A, b, lbs, ubs)
+    assert on.status == off.status
+    np.testing.assert_array_equal(on.z, off.z)
+    np.testing.assert_array_equal(on.lam, off.lam)
+
+
+def test_an_unverified_daqp_version_leaves_the_native_entry_off(monkeypatch):
+    monkeypatch.setattr(daqp_native.importlib.metadata, "version", lambda name: "9.1.0")
+    monkeypatch.setattr(daqp_native, "_STATE", [])
+    monkeypatch.setattr(daqp_native, "REASON", None)
+    assert daqp_native.native() is None
+    assert "daqp 9.1.0" in daqp_native.REASON and "not verified" in daqp_native.REASON
+
+
+def test_a_disagreeing_native_entry_is_refused(monkeypatch):
+    """The self-test compares exactly: a call that returns anything else leaves it off."""
+    real = daqp_native.solve_ge
+
+    def off_by_a_bit(address, settings, H, f, A, b, lbs, ubs, x, lam):
+        flag, its = real(address, settings, H, f, A, b, lbs, ubs, x, lam)
+        x *= 1.0 + 1e-15
+        return flag, its
+
+    monkeypatch.setattr(daqp_native, "solve_ge", off_by_a_bit)
+    monkeypatch.setattr(daqp_native, "_STATE", [])
+    monkeypatch.setattr(daqp_native, "REASON", None)
+    assert daqp_native.native() is None
+    assert "disagreed with daqp.solve" in daqp_native.REASON
+
+
+def _closed_loop(flt, system, x0, nominal, steps):
+    x = np.asarray(x0, dtype=float)
+    out = []
+    for k in range(steps):
+        un = np.asarray(nominal(k, x.copy()), dtype=float)
+        r = flt.solve(x, un, k)
+        out.append((r.z, r.feasible, r.status, r.policy, r.iterations, r.tol, r.constraints,
+                    r.violation, r.input_violation, r.starts))  # fmt: skip
+        x = system.step(x, r.u, k)
+    return out
+
+
+def _same(a, b):
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b):
+        np.testing.assert_array_equal(ra[0], rb[0])
+        assert ra[1:5] == rb[1:5]
+        np.testing.assert_array_equal(ra[5], rb[5])
+        assert ra[6] == rb[6] and ra[7:] == rb[7:]
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_first_pass_gives_the_python_paths_steps_bit_for_bit(monkeypatch, name):
+    """Every bench case (affine rows decided in the pass: hocbf, example1; curved rows carried
+    on from its probe: adaptive, unicycle): the same z, verdict, policy, iterations,
+    tolerances, rows and violations as with the first pass switched off."""
+    monkeypatch.setenv("DTCBF_ENGINE", "compiled")
+    runs = []
+    for on in (True, False):
+        case = CASES[name]()
+        assert case.filter.engine == "compiled"
+        case.filter._fp_off = not on
+        steps = min(case.steps, 120)
+        runs.append(_closed_loop(case.filter, case.system, case.x0, case.nominal, steps))
+        # compiled only for the filters whose steps the exact QP decides
+        assert (case.filter._fp is not None) == (on and name in ("hocbf", "example1"))
+    _same(*runs)
+
+
+@given(seed=st.integers(0, 2**32 - 1), nu=st.integers(1, 3), m=st.integers(1, 2))
+def test_first_pass_on_random_linear_systems_is_the_python_path(seed, nu, m):
+    """Random LTI systems with random half-space barriers of relative degree m, random
+    bounds (some unbounded) and random nominal inputs: feasible, infeasible and unbounded
+    steps alike give the same results with and without the first pass."""
+    rng = np.random.default_rng(seed)
+    nx = m * nu
+    A = np.eye(nx) + 0.1 * rng.normal(size=(nx, nx))
+    B = np.zeros((nx, nu))
+    B[-nu:] = rng.normal(size=(nu, nu)) + 2.0 * np.eye(nu)
+    system = dtcbf.LinearSystem(A, B)
+    u_max = np.where(rng.uniform(size=nu) < 0.3, np.inf, rng.uniform(0.05, 3.0, nu))
+    runs = []
+    for on in (True, False):
+        cbfs = [
+            dtcbf.HighOrderCBF(
+                dtcbf.half_space(rng2.normal(size=nx), float(rng2.uniform(0.5, 2.0))),
+                gammas=tuple(rng2.uniform(0.1, 0.9, m)),
+            )
+            for rng2 in [np.random.default_rng(seed + j) for j in range(2)]
+        ]
+        flt = dtcbf.SafetyFilter(
+            system, cbfs, u_min=-u_max, u_max=u_max, engine="compiled",
+            check_relative_degree=False,  # the degree does not matter here: the same rows
+        )  # fmt: skip
+        flt._fp_off = not on
+        r2 = np.random.default_rng(seed + 7)
+        out = []
+        for k in range(6):
+            x = r2.normal(size=nx)
+            un = r2.normal(size=nu) * 3.0
+            res = flt.solve(x, un, k)
+            out.append((res.z, res.feasible, res.status, res.policy, res.iterations, res.tol,
+                        res.constraints, res.violation, res.input_violation, res.starts))  # fmt: skip
+        runs.append(out)
+    _same(*runs)
+
+
+def test_non_finite_inputs_are_still_named(monkeypatch):
+    """The first pass does not check ``x`` and ``u_nom`` on the Python side; a NaN or inf in
+    them is still an error naming the argument and the entry."""
+    system = dtcbf.LinearSystem(np.eye(2), np.eye(2))
+    flt = dtcbf.SafetyFilter(
+        system, [dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))], engine="compiled"
+    )
+    flt.prepare(np.zeros(2))
+    with pytest.raises(dtcbf.ValidationError, match=r"x\[1\] is nan"):
+        flt.solve(np.array([0.0, math.nan]), np.zeros(2))
+    with pytest.raises(dtcbf.ValidationError, match=r"u_nom\[0\] is inf"):
+        flt.solve(np.zeros(2), np.array([math.inf, 0.0]))
+    assert flt.solve(np.zeros(2), np.zeros(2)).feasible
+
+
+def test_the_layout_covers_the_buffer_without_overlap():
+    L = fused.Layout(nz=4, nrows=3, horizon=2, nx=5)
+    spans = sorted((getattr(L, n).start, getattr(L, n).stop) for n in L.NAMES)
+    assert spans[0][0] == 0 and spans[-1][1] == L.size
+    assert all(a[1] == b[0] for a, b in zip(spans, spans[1:]))
+
+
+def test_result_built_directly_equals_the_dataclass():
+    z = np.arange(3.0)
+    fields = dict(
+        u=z[:2], feasible=True, status=Status.SOLVED, policy="optimal", z=z, extras={"v": 2.0},
+        delta=z[:0], constraints={"h": 1.0}, violation=0.0, input_violation=0.0, tol=z,
+        solve_time=1e-5, iterations=1, diagnosis=None, aux=(None,), aux_next=(None,),
+    )  # fmt: skip
+    fast, slow = FilterResult._of(**fields), FilterResult(**fields)
+    assert repr(fast) == repr(slow)
+    assert fast.starts == 0 and fast.search_budget_hit is False and fast.report == {}
+    with pytest.raises(AttributeError):
+        fast.u = z  # still frozen
