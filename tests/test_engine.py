@@ -227,3 +227,23 @@ def test_prepare_does_the_one_time_work(no_default):
     assert flt.aux == (None,)
     res = flt.solve(case.x0, case.nominal(0, case.x0), 0)
     assert res.feasible and res.solve_time < 0.05
+
+
+@pytest.mark.parametrize("engine", ["compiled", "host"])
+def test_sqp_stops_at_the_finite_difference_resolution(monkeypatch, engine):
+    """Adaptive-400 at k = 106: SQP reaches the optimum to 1e-8 (scaled) in four QPs, then
+    its steps are rounding the line search damps; it stops there instead of creeping along
+    the gain CLF (it used to take 81 QPs, 36x the median step)."""
+    monkeypatch.setenv("DTCBF_ENGINE", engine)
+    cfg = adaptive.Config()
+    system = arm.build_system(cfg.arm)
+    flt = adaptive.make_adaptive(cfg, system, -400.0)
+    nominal = arm.pd_nominal(cfg.arm)
+    x = arm.initial_state()
+    iterations = []
+    for k in range(110):
+        res = flt.solve(x, nominal(k, x.copy()), k)
+        assert res.feasible, k
+        iterations.append(res.iterations)
+        x = system.step(x, res.u, k)
+    assert max(iterations) <= 10, (int(np.argmax(iterations)), max(iterations))

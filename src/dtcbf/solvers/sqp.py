@@ -183,10 +183,13 @@ def sqp(
                 # second chance: a step that reduces the violation and does not raise the merit
                 vt, v0 = max_viol(Gt), max_viol(g[None, :])[0]
                 ok = np.flatnonzero((vt <= v0) & (phit <= phi0))
-        if ok.size == 0:
-            if not restoring and np.max(np.abs(d), initial=0.0) <= 1e-6:
-                # a step below the resolution of the finite-difference model: the merit's
-                # change is rounding, and the iterate is a KKT point to that resolution
+        tiny = not restoring and np.max(np.abs(d), initial=0.0) <= 1e-6
+        if ok.size == 0 or (tiny and ok[0] > 0):
+            if tiny:
+                # a step below the resolution of the finite-difference model that the line
+                # search rejects or damps: the merit's change is rounding, and the iterate is
+                # a KKT point to that resolution (taking such steps creeps along a boundary
+                # by 1e-8 per QP: one step of the adaptive arm took 80 QPs doing so)
                 return SQPResult(
                     zeta * D, True, iterations, "converged (finite-difference resolution)",
                     tuple(visited),
