@@ -115,6 +115,8 @@ def sqp(
     iterations = 0
     visited: list[np.ndarray] = []
     alphas = 0.5 ** np.arange(10)
+    shifts = (options.margin * tol, 0.0, -0.5 * tol)
+    first_shift = 0
 
     def merit(G: np.ndarray, Z: np.ndarray, mu: float) -> np.ndarray:
         viol = np.sum(np.maximum(0.0, -G) / row_scale[None, :], axis=1)
@@ -145,11 +147,15 @@ def sqp(
         # rows kept margin * tol inside; where that admits nothing (rows tight against each
         # other, a feasible set that is a single point along some direction), on the boundary,
         # then relaxed by half the tolerance the check allows
-        for shift in (options.margin * tol, 0.0, -0.5 * tol):
+        # (from the shift the last iteration needed: rows tight at one iteration stay tight,
+        # and retrying the margin would double the QPs of every later iteration)
+        for shift in shifts[first_shift:]:
             sol = solve_qp(Hq, grad_f - Hq @ zeta, A, b + shift, lbs, ubs)
             iterations += 1
             if sol.status != "infeasible":
                 break
+        if sol.status == "optimal":
+            first_shift = shifts.index(shift)
         b = b + shift
         restoring = False
         if sol.status == "infeasible":
