@@ -92,3 +92,19 @@ def engine(request, monkeypatch):
             fn, "_hypothesis_internal_use_settings", settings(current, max_examples=cap)
         )
     return value
+
+
+def unicycle_system(T: float = 0.05):
+    """An Euler unicycle in plain ``math`` (state px, py, theta, v; inputs turn rate and
+    acceleration), as a user writes one: the compiled engine's curved-row test system."""
+    import math
+
+    import dtcbf
+
+    def step(x, u, k):
+        return np.array(
+            [x[0] + T * x[3] * math.cos(x[2]), x[1] + T * x[3] * math.sin(x[2]),
+             x[2] + T * u[0], x[3] + T * u[1]]
+        )  # fmt: skip
+
+    return dtcbf.DiscreteSystem(step, nx=4, nu=2, name="unicycle")

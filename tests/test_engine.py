@@ -3,7 +3,6 @@ against the host's, one compilation per structure, and the reproduced results on
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 import scipy.special
 
 import dtcbf
+from conftest import unicycle_system
 from dtcbf import compiled
 from dtcbf.bench import CASES
 from dtcbf.experiments import adaptive, arm, hocbf
@@ -24,18 +24,6 @@ def no_default(monkeypatch):
     monkeypatch.delenv("DTCBF_ENGINE", raising=False)
 
 
-def _unicycle_system():
-    T = 0.05
-
-    def step(x, u, k):
-        return np.array(
-            [x[0] + T * x[3] * math.cos(x[2]), x[1] + T * x[3] * math.sin(x[2]),
-             x[2] + T * u[0], x[3] + T * u[1]]
-        )  # fmt: skip
-
-    return dtcbf.DiscreteSystem(step, nx=4, nu=2, name="unicycle")
-
-
 @pytest.mark.parametrize("name", list(CASES))
 def test_shipped_cases_compile_without_an_argument(no_default, name):
     """The paper's arm (ElbowArm3 through discrete_manipulator), Example 1 (LinearSystem and
@@ -47,7 +35,7 @@ def test_shipped_cases_compile_without_an_argument(no_default, name):
 
 
 def test_clf_and_nonlinear_alpha_compile(no_default):
-    system = _unicycle_system()
+    system = unicycle_system()
     cbf = dtcbf.HighOrderCBF(
         dtcbf.Barrier(lambda x: 1.0 - x[0] ** 2, name="h"),
         alphas=(lambda r: 0.5 * r / (1.0 + abs(r)), 0.4),

@@ -12,6 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import dtcbf
+from conftest import unicycle_system
 from dtcbf import fused
 from dtcbf.bench import CASES
 from dtcbf.filter import FilterResult, Status
@@ -210,3 +211,84 @@ def test_result_built_directly_equals_the_dataclass():
     assert fast.starts == 0 and fast.search_budget_hit is False and fast.report == {}
     with pytest.raises(AttributeError):
         fast.u = z  # still frozen
+
+
+# -- the compiled SQP -------------------------------------------------------------------------
+
+
+def _with_python_sqp(flt):
+    """The filter's SQP in Python: the kernel's C entry never made."""
+    flt.engine  # noqa: B018
+    flt._ev.make_entry = lambda: None
+    flt._fp_off = True
+    return flt
+
+
+@pytest.mark.parametrize("name", ["adaptive", "unicycle"])
+def test_compiled_sqp_takes_the_python_sqps_steps(monkeypatch, name):
+    """Curved rows (the gain CLF, the obstacle): the compiled SQP takes the same iterations to
+    the same points as the Python SQP (to rounding: its sums run in a fixed order)."""
+    monkeypatch.setenv("DTCBF_ENGINE", "compiled")
+    runs = []
+    for compiled_sqp in (True, False):
+        case = CASES[name]()
+        flt = case.filter if compiled_sqp else _with_python_sqp(case.filter)
+        flt.prepare(case.x0)
+        assert (flt._ev.entry is not None) == compiled_sqp
+        runs.append(_closed_loop(flt, case.system, case.x0, case.nominal, 150))
+    for a, b in zip(*runs):
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-12)
+        assert a[1:5] == b[1:5]
+
+
+_OBSTACLE = dtcbf.Barrier(lambda x: (x[0] - 1.0) ** 2 + (x[1] - 0.2) ** 2 - 0.25, name="obs")
+
+
+@given(
+    px=st.floats(-1.0, 0.4), py=st.floats(-1.0, 1.0), th=st.floats(-math.pi, math.pi),
+    v=st.floats(0.0, 2.0), u1=st.floats(-5.0, 5.0), u2=st.floats(-5.0, 5.0),
+    g1=st.floats(0.05, 0.95), g2=st.floats(0.05, 0.95), bound=st.floats(0.2, 4.0),
+)  # fmt: skip
+def test_compiled_sqp_verdicts_equal_the_python_sqps(px, py, th, v, u1, u2, g1, g2, bound):
+    """Random states, nominal inputs, gains and bounds of one structure: the same verdict,
+    policy and QP count, and the same input to rounding, with and without the compiled SQP."""
+    x, un = np.array([px, py, th, v]), np.array([u1, u2])
+    out = []
+    for compiled_sqp in (True, False):
+        flt = dtcbf.SafetyFilter(
+            unicycle_system(), [dtcbf.HighOrderCBF(_OBSTACLE, gammas=(g1, g2))],
+            u_min=[-bound, -bound], u_max=[bound, bound], engine="compiled",
+        )  # fmt: skip
+        if not compiled_sqp:
+            _with_python_sqp(flt)
+        flt.prepare(x)
+        r = flt.solve(x, un)
+        out.append((r.u, r.feasible, r.status, r.policy, r.iterations))
+    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-9, atol=1e-9 * bound)
+    assert out[0][1:] == out[1][1:]
+
+
+def test_a_kernel_raising_inside_the_compiled_sqp_is_reported():
+    """An index past the state inside the compiled SQP: the kernel's C entry returns a
+    status, the compiled SQP gives the start back, and the Python SQP repeats it on the host,
+    whose error names the barrier."""
+    from dtcbf.solvers.sqp import sqp
+
+    def h(x):
+        i = 0 if x[3] < 5.0 else 7  # index 7 of a 4-state vector past a speed of 5
+        return (x[i] - 1.0) ** 2 + (x[1] - 0.2) ** 2 - 0.25
+
+    flt = dtcbf.SafetyFilter(
+        unicycle_system(), [dtcbf.HighOrderCBF(dtcbf.Barrier(h, name="bad"), gammas=(0.3, 0.3))],
+        u_min=[-2.0, -20.0], u_max=[2.0, 20.0], engine="compiled", check_relative_degree=False,
+    )  # fmt: skip
+    x = np.array([0.0, 0.0, 0.0, 1.0])
+    flt.prepare(x)
+    ev = flt._ev
+    assert ev.entry is not None  # the dry step ran SQP: the compiled SQP is in use
+    assert flt.solve(x, np.array([0.0, 0.0])).feasible
+    bad = flt._context(np.array([0.0, 0.0, 0.0, 4.99]), 0, flt.aux, np.array([0.0, 20.0]))
+    scale = np.ones(flt.n_rows)
+    assert ev.compiled_sqp(bad, bad.z0, flt.options, scale, True) is None
+    with pytest.raises(dtcbf.DTCBFError, match="barrier 'bad' failed.*IndexError"):
+        sqp(bad, ev, bad.z0, flt.options, scale)

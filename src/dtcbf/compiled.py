@@ -526,6 +526,9 @@ class CompiledEvaluator(HostEvaluator):
         self.kernel = kernel
         self.fallback: str | None = None
         self._agreed = False
+        self.entry: Any = None  # the kernel's C entry, once wanted
+        self.entry_wanted = False
+        self._pairs: np.ndarray | None = None
         self._aux_key: Any = None
         self._aux_flat = _EMPTY
 
@@ -537,6 +540,56 @@ class CompiledEvaluator(HostEvaluator):
     def kernel_ready(self) -> bool:
         """The kernel's rows were checked against the host's and are in use."""
         return self._agreed and self.fallback is None
+
+    def make_entry(self) -> Any:
+        """The kernel's C entry (:mod:`dtcbf.rows_abi`), compiled on first use (about 0.5 s
+        per structure); the compiled first pass and SQP call the kernel through it."""
+        if self.entry is None:
+            from . import fused
+            from .rows_abi import c_entry
+            from .solvers import sqp_compiled
+
+            k = self.kernel
+            self.entry = c_entry(k.fn, k.nx, self.nz, k.n_rows, k.horizon)
+            fused.load()
+            sqp_compiled.load()
+        return self.entry
+
+    def compiled_sqp(
+        self, ctx: StepContext, z_start: np.ndarray, options: Any, row_scale: np.ndarray,
+        curved: bool,
+    ) -> Any:  # fmt: skip
+        """:func:`dtcbf.solvers.sqp.sqp` compiled (:mod:`dtcbf.solvers.sqp_compiled`), or
+        ``None``: the C entry not compiled yet (it is then wanted: :attr:`entry_wanted`), the
+        rows not checked yet, the native QP off, or the kernel raised (the Python SQP repeats
+        the start on the host and reports it)."""
+        from .solvers.daqp_native import native
+        from .solvers.qp import _FLAGS
+        from .solvers.sqp import SQPResult
+        from .solvers.sqp_compiled import RAISED, REASONS, SOLVER_FAILED, sqp_kernel
+
+        if not self.kernel_ready:
+            return None
+        nat = native()
+        if self.entry is None or nat is None:
+            self.entry_wanted = nat is not None
+            return None
+        offsets, pairs = self._hessian_stencil(options.hess_step)
+        if self._pairs is None or self._pairs.shape[0] != len(pairs):
+            self._pairs = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+        z, converged, its, reason, flag = sqp_kernel(
+            self.entry.address, ctx.x, ctx.k, self._flat(ctx.aux), self.kernel.P,
+            np.ascontiguousarray(z_start, dtype=float), ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs,
+            np.ascontiguousarray(row_scale, dtype=float), options.tol, options.margin,
+            options.grad_step, options.hess_step, offsets, self._pairs, options.max_iter,
+            bool(curved), self.horizon, nat.address, nat.settings,
+        )  # fmt: skip
+        if reason == RAISED:
+            return None
+        text = REASONS[reason]
+        if reason == SOLVER_FAILED:
+            text = f"DAQP: {_FLAGS.get(int(flag), f'exit flag {int(flag)}')}"
+        return SQPResult(z, bool(converged), int(its), text)
 
     def _flat(self, aux: tuple[Any, ...]) -> np.ndarray:
         if aux is not self._aux_key:

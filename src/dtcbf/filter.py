@@ -52,7 +52,7 @@ from .errors import (
     known_kwargs,
 )
 from .evaluate import HostEvaluator, affinity, box_vertices, probe_points, probe_uniforms
-from .fused import REDO, SOLVED, Layout, compile_first_pass
+from .fused import REDO, SOLVED, Layout, first_pass
 from .infeasibility import best_over_box, describe, diagnose, least_violation
 from .numerics import probe_design, row_scale, stencil_jacobian, warm_up
 from .options import FilterOptions
@@ -441,14 +441,19 @@ class SafetyFilter:
         self._evaluator  # noqa: B018 - compiles the rows kernel
         if self._fp_wanted and self._fp is None and not self._fp_off:
             self._compile_first_pass()
+        if getattr(self._ev, "entry_wanted", False):
+            with saving():
+                self._ev.make_entry()  # type: ignore[union-attr]
+            self._ev.entry_wanted = False  # type: ignore[union-attr]
 
     def _compile_first_pass(self) -> None:
-        """Compile the first pass (about 1 s per structure) for a filter whose steps the exact
-        QP decides: once a step of it was, on the compiled engine with the native QP on."""
-        kernel = getattr(self._ev, "kernel", None)
-        if kernel is not None and self._ev.kernel_ready and native() is not None:  # type: ignore[union-attr]
-            with saving():
-                self._fp = compile_first_pass(kernel.fn)
+        """Use the compiled first pass for a filter whose steps the exact QP decides: once a
+        step of it was, on the compiled engine with the native QP on (the kernel's C entry
+        compiles now, about 0.5 s per structure)."""
+        ev = self._ev
+        if ev is not None and ev.kernel_ready and native() is not None:
+            ev.make_entry()  # type: ignore[attr-defined]
+            self._fp = first_pass
             self._layout = Layout(self.nz, self.n_rows, self.horizon, self._nx)
         else:
             self._fp_wanted = False
@@ -465,6 +470,7 @@ class SafetyFilter:
             return None
         try:
             return fp(
+                ev.entry.address,  # type: ignore[attr-defined]
                 x if x.flags.c_contiguous else np.ascontiguousarray(x), k, ev._flat(aux), ev.kernel.P,  # type: ignore[attr-defined]
                 u_nom if u_nom.flags.c_contiguous else np.ascontiguousarray(u_nom), self._x_target, self._lower, self._upper,
                 self._far_lower, self._far_upper, self._D, self._cost_r, self._H,

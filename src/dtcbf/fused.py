@@ -4,10 +4,10 @@ A step of :class:`~dtcbf.filter.SafetyFilter` starts with the same work whatever
 the context (the clipped target ``z0``, the scaled cost), the probe (the rows at ``z0``, the
 wide stencil and the random probes: the linear model, which rows are affine, each row's
 scale) and, when every row is affine, the exact QP and the check of its solution. On the
-compiled engine that work is one Numba function (:func:`make_first_pass`) around the filter's
-rows kernel, with DAQP called through its C entry (:mod:`dtcbf.solvers.daqp_native`): the
-same arithmetic, in the same order, as the filter's Python path, so the two give the same
-``u`` bit for bit (tested).
+compiled engine that work is one Numba function (:func:`first_pass`), compiled once per
+machine, calling the filter's rows kernel through its C entry (:mod:`dtcbf.rows_abi`) and DAQP
+through its own (:mod:`dtcbf.solvers.daqp_native`): the same arithmetic, in the same order,
+as the filter's Python path, so the two give the same ``u`` bit for bit (tested).
 
 Its outcome is one of
 
@@ -17,15 +17,12 @@ Its outcome is one of
 * :data:`PROBED`: the probe is complete, the rest is not decided here (a curved row, a QP that
   is not optimal, a solution that failed the check): the filter's Python path carries on from
   the probe, without evaluating it again;
-* :data:`REDO`: the probe left the finite range, or ``x`` or ``u_nom`` is not finite (the
-  Python path checks the inputs, repeats the probe and handles it).
+* :data:`REDO`: the probe left the finite range, ``x`` or ``u_nom`` is not finite, or the
+  rows kernel raised (the Python path checks the inputs, repeats the probe on the host and
+  reports what it finds).
 """
 
 from __future__ import annotations
-
-import threading
-from collections import OrderedDict
-from typing import Any
 
 import numba
 import numpy as np
@@ -39,42 +36,12 @@ from .numerics import (
     rows_hold,
     stencil_jacobian,
 )
+from .rows_abi import call_rows
 from .solvers.daqp_native import BIG, quadprog
 
-__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "compile_first_pass"]
+__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "load"]
 
 SOLVED, PROBED, REDO = 0, 1, 2
-
-_CACHE: OrderedDict[Any, Any] = OrderedDict()
-_LOCK = threading.Lock()
-_CACHE_SIZE = 256
-
-
-def compile_first_pass(rows_fn: Any) -> Any:
-    """The first pass (module docstring) around the rows kernel ``rows_fn``, compiled (one per
-    kernel, kept in an LRU of 256 like the kernels).
-
-    ``fn(x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
-    margin, tol, affine_tol, nrows, horizon, qp, settings)`` returns ``(outcome, out)``, its
-    outputs in the float buffer ``out`` laid out by :class:`Layout` (the context's ``z0``,
-    ``target``, ``fs``; the probe; the verdict's entries, valid when ``outcome`` is
-    :data:`SOLVED`).
-    """
-    with _LOCK:
-        fn = _CACHE.get(rows_fn)
-        if fn is not None:
-            _CACHE.move_to_end(rows_fn)
-            return fn
-    fn = _build(rows_fn)
-    t = numba.types
-    v, m = t.float64[::1], t.float64[:, ::1]
-    f, i = t.float64, t.int64
-    fn.compile((v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v))
-    with _LOCK:
-        _CACHE[rows_fn] = fn
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    return fn
 
 
 class Layout:
@@ -171,19 +138,21 @@ def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, 
 @numba.njit(error_model="numpy", cache=True)
 def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings):  # type: ignore[no-untyped-def]
     """The probe (``SafetyFilter._probe``) from the rows ``G`` at ``Z``, and, when every row
-    is affine, the exact QP and the candidate clipped into the box: ``(outcome, Z1)`` with
-    the candidate in ``Z1`` when the outcome is ``_CHECK``."""
+    is affine, the exact QP and the candidate clipped into the box: ``(outcome, Z1, xs)`` with
+    the candidate in ``Z1`` when the outcome is ``_CHECK``, and the view of ``out`` its
+    prediction is written to."""
     nz = D.shape[0]
     nrows = G.shape[1]
     (z0, _, fs, zc, excess, g0, curvature, scales, _, _, norms, affine_f, _, J,
      _) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
     Z1 = np.empty((1, nz))
+    xs = _views(out, nz, nrows, horizon, nx)[14]
     for r in range(nrows):
         g0[r] = G[0, r]
         if not abs(g0[r]) < np.inf:
-            return REDO, Z1
+            return REDO, Z1, xs
     if not stencil_jacobian(G, D, J):
-        return REDO, Z1
+        return REDO, Z1, xs
     affine = np.empty(nrows, dtype=np.bool_)
     affinity_kernel(g0, J, z0, D, Z[1:], G[1:], affine_tol, affine, curvature)
     row_scale(G, J, D, scales)
@@ -193,7 +162,7 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     A, b = normalise_rows(g0, J, z0, D, norms, live)
     for r in range(nrows):
         if not affine[r] or (not live[r] and g0[r] < 0):
-            return PROBED, Z1
+            return PROBED, Z1, xs
     # the exact QP, rows tightened by the margin (solve_qp)
     m = A.shape[0]
     bupper = np.empty(nz + m)
@@ -209,15 +178,15 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     flag, _ = quadprog(qp, settings, H, fs, A, bupper, blower, np.zeros(nz + m, np.int32),
                        zeta, lam)  # fmt: skip
     if flag != 1 and flag != 2:
-        return PROBED, Z1
+        return PROBED, Z1, xs
     # the check's first half (verify): the candidate clipped into the box
     z = np.empty(nz)
     for i in range(nz):
         z[i] = zeta[i] * D[i]
     if not clip_to_box(z, lower, upper, tol, D, excess, zc):
-        return PROBED, Z1
+        return PROBED, Z1, xs
     Z1[0] = zc
-    return _CHECK, Z1
+    return _CHECK, Z1, xs
 
 
 @numba.njit(error_model="numpy", cache=True)
@@ -240,31 +209,47 @@ def _check(out, G1, nz, horizon, nx, tol):  # type: ignore[no-untyped-def]
     return SOLVED if every else PROBED
 
 
-def _build(rows_fn: Any) -> Any:
-    """The per-kernel part: the two calls of the rows kernel between the generic parts
-    (compiled once per machine, in Numba's cache), so a new structure compiles little."""
+@numba.njit(inline="always")
+def _rows(rows, x, k, Z, aux, P, G, xs):  # type: ignore[no-untyped-def]
+    """The rows kernel at address ``rows`` (:mod:`dtcbf.rows_abi`) on the candidates ``Z``;
+    ``False`` when it raised."""
+    status = call_rows(
+        rows, x.ctypes.data, k, Z.ctypes.data, Z.shape[0], aux.ctypes.data, aux.shape[0],
+        P.ctypes.data, P.shape[0], G.ctypes.data, xs.ctypes.data,
+    )  # fmt: skip
+    return status == 0
 
-    @numba.njit(error_model="numpy")
-    def first_pass(  # type: ignore[no-untyped-def]
-        x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
-        margin, tol, affine_tol, nrows, horizon, qp, settings,
-    ):  # fmt: skip
-        ok, out, Z, G, xs = _prepare(
-            x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, R, nrows, horizon
-        )
-        if not ok:
-            return REDO, out
-        rows_fn(x, k, Z, aux, P, G, xs)
-        nx = x.shape[0]
-        outcome, Z1 = _decide(
-            out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings
-        )
-        if outcome != _CHECK:
-            return outcome, out
-        nz = D.shape[0]
-        G1 = np.empty((1, nrows))
-        o = out.shape[0] - (horizon + 1) * nx
-        rows_fn(x, k, Z1, aux, P, G1, out[o:].reshape((horizon + 1, nx)))
-        return _check(out, G1, nz, horizon, nx, tol), out
 
-    return first_pass
+@numba.njit(error_model="numpy", cache=True)
+def first_pass(  # type: ignore[no-untyped-def]
+    rows, x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
+    margin, tol, affine_tol, nrows, horizon, qp, settings,
+):  # fmt: skip
+    """The first pass (module docstring) with the rows kernel at address ``rows``: returns
+    ``(outcome, out)``, the outputs in ``out`` as :class:`Layout` lays them out (the context's
+    ``z0``, ``target``, ``fs``; the probe; the verdict's entries, valid when ``outcome`` is
+    :data:`SOLVED`). A kernel that raised gives :data:`REDO`."""
+    ok, out, Z, G, xs = _prepare(
+        x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, R, nrows, horizon
+    )
+    if not ok or not _rows(rows, x, k, Z, aux, P, G, xs):
+        return REDO, out
+    nx = x.shape[0]
+    outcome, Z1, xs_out = _decide(
+        out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings
+    )
+    if outcome != _CHECK:
+        return outcome, out
+    G1 = np.empty((1, nrows))
+    if not _rows(rows, x, k, Z1, aux, P, G1, xs_out):
+        return REDO, out
+    return _check(out, G1, D.shape[0], horizon, nx, tol), out
+
+
+def load() -> None:
+    """Load :func:`first_pass` (from Numba's cache, or compiling it on a new machine) before a
+    step needs it."""
+    t = numba.types
+    v, m = t.float64[::1], t.float64[:, ::1]
+    f, i = t.float64, t.int64
+    first_pass.compile((i, v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v))

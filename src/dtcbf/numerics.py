@@ -18,6 +18,7 @@ __all__ = [
     "affinity_kernel",
     "random_probes",
     "probe_design",
+    "central_stencil",
     "stencil_jacobian",
     "row_scale",
     "clip_to_box",
@@ -151,14 +152,20 @@ def random_probes(z0, D, lower, upper, R, Z, base):  # type: ignore[no-untyped-d
 def probe_design(z0, D, lower, upper, R, Z):  # type: ignore[no-untyped-def]
     """The probe points of one step into ``Z (1 + 2 nz + 2 n, nz)``: ``z0``, the wide stencil
     ``z0 +- D_i e_i``, and the random probes of :func:`random_probes` for ``R (n, nz)``."""
-    nz = z0.shape[0]
+    central_stencil(z0, D, Z)
+    random_probes(z0, D, lower, upper, R, Z, 1 + 2 * z0.shape[0])
+
+
+@numba.njit(error_model="numpy", cache=True)
+def central_stencil(z, h, Z):  # type: ignore[no-untyped-def]
+    """Rows ``0 .. 2 nz`` of ``Z``: ``z``, then ``z + h_i e_i``, then ``z - h_i e_i``."""
+    nz = z.shape[0]
     for i in range(1 + 2 * nz):
         for c in range(nz):
-            Z[i, c] = z0[c]
+            Z[i, c] = z[c]
     for i in range(nz):
-        Z[1 + i, i] = z0[i] + D[i]
-        Z[1 + nz + i, i] = z0[i] - D[i]
-    random_probes(z0, D, lower, upper, R, Z, 1 + 2 * nz)
+        Z[1 + i, i] = z[i] + h[i]
+        Z[1 + nz + i, i] = z[i] - h[i]
 
 
 @numba.njit(error_model="numpy", cache=True)

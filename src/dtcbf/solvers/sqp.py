@@ -106,6 +106,11 @@ def sqp(
     violation instead. Steps are accepted by an Armijo test on the l1 merit
     ``cost + mu sum_j max(0, -g_j) / row_scale_j``.
     """
+    compiled = getattr(evaluator, "compiled_sqp", None)
+    if compiled is not None:  # the same iteration compiled (dtcbf.solvers.sqp_compiled)
+        out = compiled(ctx, z_start, options, row_scale, curved)
+        if out is not None:
+            return out
     D, lbs, ubs, Hs, fs = ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs
     tol = options.tol
     zeta = np.clip(z_start / D, lbs, ubs)
