@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import math
 import os
 import platform
@@ -187,6 +188,11 @@ def _closed_loop(
     flt.reset()
     x = np.asarray(case.x0, dtype=float)
     flt.prepare(x)  # the one-time work (compilation, checks) before the loop
+    # as a control loop with a latency bound should: the objects made so far (Numba's, the
+    # compiled kernels') out of the collector's reach, so that a full collection (which
+    # traverses every tracked object: about 1 ms here) does not land inside a step
+    gc.collect()
+    gc.freeze()
     times, iters, visited = [], [], []
     infeasible = 0
     for k in range(case.steps):
@@ -199,6 +205,7 @@ def _closed_loop(
         infeasible += int(not res.feasible)
         visited.append((k, x.copy(), un, aux, res.z.copy()))
         x = system.step(x, res.u, k)
+    gc.unfreeze()
     us = np.array(times) * 1e6
     stats = _stats(us) | {
         "engine": flt.engine,
@@ -207,6 +214,7 @@ def _closed_loop(
         "iterations_median": float(np.median(iters)),
         "iterations_max": int(np.max(iters)),
         "max_over_median": float(np.max(us) / np.median(us)),
+        "gc": "collected and frozen after prepare (gc.freeze)",
     }
     return stats, visited
 

@@ -609,9 +609,14 @@ class SafetyFilter:
         kernel). A control loop that calls this first has no slow first step."""
         x = as_vector(x, "x", self.system.nx)
         u0 = np.clip(np.zeros(self.system.nu), self.u_min, self.u_max)
-        with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
-            self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)
-        self._one_time()  # compiles the first pass if the dry step wants it
+        for _ in range(2):  # again once the dry step made the compiled paths it wants, so that
+            # their first call (Numba's dispatch) is made here too
+            with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
+                self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)
+            before = (self._fp, getattr(self._ev, "entry", None))
+            self._one_time()  # the first pass / compiled SQP, if the dry step wants them
+            if (self._fp, getattr(self._ev, "entry", None)) == before:
+                break
 
     # -- the step ---------------------------------------------------------------------------
     @known_kwargs
