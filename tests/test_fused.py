@@ -193,7 +193,7 @@ def test_non_finite_inputs_are_still_named(monkeypatch):
 
 
 def test_the_layout_covers_the_buffer_without_overlap():
-    L = fused.Layout(nz=4, nrows=3, horizon=2, nx=5)
+    L = fused.Layout(nz=4, nrows=3, horizon=2, nx=5, nu=2)
     spans = sorted((getattr(L, n).start, getattr(L, n).stop) for n in L.NAMES)
     assert spans[0][0] == 0 and spans[-1][1] == L.size
     assert all(a[1] == b[0] for a, b in zip(spans, spans[1:]))

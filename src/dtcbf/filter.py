@@ -382,6 +382,7 @@ class SafetyFilter:
             n for b in self.blocks for n in b.extra_names
         ]
         self.row_names = [n for b in self.blocks for n in b.row_names]
+        self._extra_names = self.var_names[nu:]
         self._row_slices: list[slice] = []
         r = 0
         for b in self.blocks:
@@ -420,6 +421,7 @@ class SafetyFilter:
         self._fp: Any = None  # the compiled first pass (dtcbf.fused), once it is wanted
         self._fp_wanted = False  # a step was decided by the exact QP on the compiled engine
         self._fp_off = False  # never use it (the tests compare both paths)
+        self._fp_data: tuple[Any, ...] = (None, ())
         self._nx, self._nu = system.nx, nu
         self.reset()
 
@@ -453,8 +455,9 @@ class SafetyFilter:
         ev = self._ev
         if ev is not None and ev.kernel_ready and native() is not None:
             ev.make_entry()  # type: ignore[attr-defined]
+            self._fp_data = self._first_pass_data()
             self._fp = first_pass
-            self._layout = Layout(self.nz, self.n_rows, self.horizon, self._nx)
+            self._layout = Layout(self.nz, self.n_rows, self.horizon, self._nx, self._nu)
         else:
             self._fp_wanted = False
 
@@ -465,19 +468,28 @@ class SafetyFilter:
         fp, ev = self._fp, self._ev
         if fp is None or self._fp_off or ev is None or not ev.kernel_ready:
             return None
-        nat, opts = native(), self.options
-        if nat is None:
-            return None
+        if self._fp_data[0] is not self.options:
+            self._fp_data = self._first_pass_data()
+        cev: Any = ev  # a CompiledEvaluator (kernel_ready)
         try:
             return fp(
-                ev.entry.address,  # type: ignore[attr-defined]
-                x if x.flags.c_contiguous else np.ascontiguousarray(x), k, ev._flat(aux), ev.kernel.P,  # type: ignore[attr-defined]
-                u_nom if u_nom.flags.c_contiguous else np.ascontiguousarray(u_nom), self._x_target, self._lower, self._upper,
-                self._far_lower, self._far_upper, self._D, self._cost_r, self._H,
-                self._probe_R, opts.margin * opts.tol, opts.tol, opts.affine_tol, self.n_rows, self.horizon, nat.address, nat.settings,
+                cev.entry.address, x if x.flags.c_contiguous else np.ascontiguousarray(x), k,
+                cev._flat(aux), cev.kernel.P,
+                u_nom if u_nom.flags.c_contiguous else np.ascontiguousarray(u_nom),
+                *self._fp_data[1],
             )  # fmt: skip
         except Exception:  # noqa: BLE001 - decided again on the Python path, which reports it
             return None
+
+    def _first_pass_data(self) -> tuple[FilterOptions, tuple[Any, ...]]:
+        """The first pass's arguments that do not change from step to step (for the options
+        they were read from)."""
+        opts, nat = self.options, native()
+        return opts, (
+            self._x_target, self._lower, self._upper, self._far_lower, self._far_upper, self._D,
+            self._cost_r, self._H, self._probe_R, opts.margin * opts.tol, opts.tol,
+            opts.affine_tol, self.n_rows, self.horizon, nat.address, nat.settings,  # type: ignore[union-attr]
+        )  # fmt: skip
 
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -988,7 +1000,7 @@ class SafetyFilter:
         :meth:`_finish` makes of its verdict, read from the pass's buffer."""
         L, nu, blocks = self._layout, self._nu, self.blocks
         z = out[L.zc]
-        zl, gl = z.tolist(), out[L.g].tolist()
+        zl, gl = z.tolist(), out[L.g].tolist()  # (z: a view of this step's own buffer)
         xs = out[L.xs]
         shape = (self.horizon + 1, 1, self._nx)
 
@@ -999,12 +1011,12 @@ class SafetyFilter:
                 rep.update(b.report(xs_u, a))
             return rep
 
+        violation, input_violation = out[L.summary].tolist()
         return FilterResult._of(
-            u=z[:nu].copy(), feasible=True, status=Status.SOLVED, policy="optimal", z=z.copy(),
-            extras=dict(zip(self.var_names[nu:], zl[nu:])), delta=z[self._delta_idx],
-            constraints=dict(zip(self.row_names, gl)),
-            violation=max(0.0, -min(gl)) if gl else 0.0,
-            input_violation=max(out[L.excess].tolist()[:nu], default=0.0), tol=out[L.tols],
+            u=z[:nu].copy(), feasible=True, status=Status.SOLVED, policy="optimal", z=z,
+            extras=dict(zip(self._extra_names, zl[nu:])) if self._extra_names else {},
+            delta=z[self._delta_idx], constraints=dict(zip(self.row_names, gl)),
+            violation=violation, input_violation=input_violation, tol=out[L.tols],
             solve_time=time.perf_counter() - t0, iterations=1, diagnosis=None, aux=aux,
             aux_next=aux, _report=report,
         )  # fmt: skip

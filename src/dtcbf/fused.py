@@ -50,7 +50,7 @@ class Layout:
     (a ``slice``)."""
 
     NAMES = ("z0", "target", "fs", "zc", "excess", "g0", "curvature", "scales", "g", "tols",
-             "norms", "affine", "rows_ok", "J", "xs")  # fmt: skip
+             "norms", "affine", "rows_ok", "J", "xs", "summary")  # fmt: skip
 
     z0: slice
     target: slice
@@ -67,10 +67,11 @@ class Layout:
     rows_ok: slice
     J: slice
     xs: slice
+    summary: slice  # the result's violation and input violation, when SOLVED
 
-    def __init__(self, nz: int, nrows: int, horizon: int, nx: int) -> None:
+    def __init__(self, nz: int, nrows: int, horizon: int, nx: int, nu: int) -> None:
         self.nz, self.nrows, self.horizon, self.nx = nz, nrows, horizon, nx
-        sizes = [nz] * 5 + [nrows] * 8 + [nrows * nz, (horizon + 1) * nx]
+        sizes = [nz] * 5 + [nrows] * 8 + [nrows * nz, (horizon + 1) * nx, 2]
         off = 0
         for name, size in zip(self.NAMES, sizes):
             setattr(self, name, slice(off, off + size))
@@ -102,6 +103,7 @@ def _views(out, nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
         out[o + 8 * R + R * nz : o + 8 * R + R * nz + (horizon + 1) * nx].reshape(
             (horizon + 1, nx)
         ),
+        out[out.shape[0] - 2 :],
     )  # fmt: skip
 
 
@@ -113,7 +115,7 @@ def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, 
     nz = D.shape[0]
     nu = u_nom.shape[0]
     nx = x.shape[0]
-    out = np.zeros(5 * nz + 8 * nrows + nrows * nz + (horizon + 1) * nx)
+    out = np.zeros(5 * nz + 8 * nrows + nrows * nz + (horizon + 1) * nx + 2)
     Z = np.empty((1 + 2 * nz + 2 * R.shape[0], nz))
     G = np.empty((Z.shape[0], nrows))
     xs = np.empty((horizon + 1, nx))
@@ -143,7 +145,7 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     prediction is written to."""
     nz = D.shape[0]
     nrows = G.shape[1]
-    (z0, _, fs, zc, excess, g0, curvature, scales, _, _, norms, affine_f, _, J,
+    (z0, _, fs, zc, excess, g0, curvature, scales, _, _, norms, affine_f, _, J, _,
      _) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
     Z1 = np.empty((1, nz))
     xs = _views(out, nz, nrows, horizon, nx)[14]
@@ -190,12 +192,12 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _check(out, G1, nz, horizon, nx, tol):  # type: ignore[no-untyped-def]
+def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
     """The check's second half (verify with the affine rows' gradients) on the rows ``G1`` at
     the candidate, its prediction in ``out``'s ``xs``: the outcome."""
     nrows = G1.shape[1]
-    (_, _, _, _, _, _, _, _, g, tols, norms, _, rows_ok_f, _,
-     xs) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
+    (_, _, _, _, excess, _, _, _, g, tols, norms, _, rows_ok_f, _, xs,
+     summary) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
     for i in range(horizon + 1):
         for c in range(nx):
             if not abs(xs[i, c]) < np.inf:
@@ -204,8 +206,14 @@ def _check(out, G1, nz, horizon, nx, tol):  # type: ignore[no-untyped-def]
         g[r] = G1[0, r]
     rows_ok = np.empty(nrows, dtype=np.bool_)
     every = rows_hold(g, norms, np.abs(g), np.zeros(nrows), tol, tols, rows_ok)
+    violation, input_violation = 0.0, 0.0
     for r in range(nrows):
         rows_ok_f[r] = 1.0 if rows_ok[r] else 0.0
+        violation = max(violation, -g[r])
+    for i in range(nu):
+        input_violation = max(input_violation, excess[i])
+    summary[0] = violation
+    summary[1] = input_violation
     return SOLVED if every else PROBED
 
 
@@ -243,7 +251,7 @@ def first_pass(  # type: ignore[no-untyped-def]
     G1 = np.empty((1, nrows))
     if not _rows(rows, x, k, Z1, aux, P, G1, xs_out):
         return REDO, out
-    return _check(out, G1, D.shape[0], horizon, nx, tol), out
+    return _check(out, G1, D.shape[0], u_nom.shape[0], horizon, nx, tol), out
 
 
 def load() -> None:
