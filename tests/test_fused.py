@@ -134,8 +134,8 @@ def test_first_pass_gives_the_python_paths_steps_bit_for_bit(monkeypatch, name):
         case.filter._fp_off = not on
         steps = min(case.steps, 120)
         runs.append(_closed_loop(case.filter, case.system, case.x0, case.nominal, steps))
-        # compiled only for the filters whose steps the exact QP decides
-        assert (case.filter._fp is not None) == (on and name in ("hocbf", "example1"))
+        # in use once a step was decided by the exact QP or by the search's first start
+        assert (case.filter._fp is not None) == on
     _same(*runs)
 
 
@@ -250,22 +250,28 @@ _OBSTACLE = dtcbf.Barrier(lambda x: (x[0] - 1.0) ** 2 + (x[1] - 0.2) ** 2 - 0.25
     g1=st.floats(0.05, 0.95), g2=st.floats(0.05, 0.95), bound=st.floats(0.2, 4.0),
 )  # fmt: skip
 def test_compiled_sqp_verdicts_equal_the_python_sqps(px, py, th, v, u1, u2, g1, g2, bound):
-    """Random states, nominal inputs, gains and bounds of one structure: the same verdict,
-    policy and QP count, and the same input to rounding, with and without the compiled SQP."""
+    """Random states, nominal inputs, gains and bounds of one structure (curved rows): the
+    same verdict, policy, QP count and starts, and the same input, with the first pass, with
+    the compiled SQP alone, and with the Python SQP."""
     x, un = np.array([px, py, th, v]), np.array([u1, u2])
     out = []
-    for compiled_sqp in (True, False):
+    for mode in ("first pass", "compiled SQP", "Python SQP"):
         flt = dtcbf.SafetyFilter(
             unicycle_system(), [dtcbf.HighOrderCBF(_OBSTACLE, gammas=(g1, g2))],
             u_min=[-bound, -bound], u_max=[bound, bound], engine="compiled",
         )  # fmt: skip
-        if not compiled_sqp:
+        if mode == "Python SQP":
             _with_python_sqp(flt)
         flt.prepare(x)
+        flt._fp_off = mode != "first pass"
         r = flt.solve(x, un)
-        out.append((r.u, r.feasible, r.status, r.policy, r.iterations))
-    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-9, atol=1e-9 * bound)
+        out.append((r.u, r.feasible, r.status, r.policy, r.iterations, r.starts))
+    # the first pass takes the Python path's decisions bit for bit; the compiled SQP equals
+    # the Python SQP to rounding
+    np.testing.assert_array_equal(out[0][0], out[1][0])
     assert out[0][1:] == out[1][1:]
+    np.testing.assert_allclose(out[1][0], out[2][0], rtol=1e-9, atol=1e-9 * bound)
+    assert out[1][1:] == out[2][1:]
 
 
 def test_a_kernel_raising_inside_the_compiled_sqp_is_reported():

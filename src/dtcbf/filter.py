@@ -419,7 +419,7 @@ class SafetyFilter:
         self._engine = default_engine() if engine is None else check_engine(engine)
         self._ev: HostEvaluator | None = None
         self._fp: Any = None  # the compiled first pass (dtcbf.fused), once it is wanted
-        self._fp_wanted = False  # a step was decided by the exact QP on the compiled engine
+        self._fp_wanted = False  # a step the first pass decides was seen on the compiled engine
         self._fp_off = False  # never use it (the tests compare both paths)
         self._fp_data: tuple[Any, ...] = (None, ())
         self._nx, self._nu = system.nx, nu
@@ -449,9 +449,9 @@ class SafetyFilter:
             self._ev.entry_wanted = False  # type: ignore[union-attr]
 
     def _compile_first_pass(self) -> None:
-        """Use the compiled first pass for a filter whose steps the exact QP decides: once a
-        step of it was, on the compiled engine with the native QP on (the kernel's C entry
-        compiles now, about 0.5 s per structure)."""
+        """Use the compiled first pass (:mod:`dtcbf.fused`) once a step was decided by the
+        exact QP or by the search's first start, on the compiled engine with the native QP on
+        (the kernel's C entry compiles now, about 0.5 s per structure)."""
         ev = self._ev
         if ev is not None and ev.kernel_ready and native() is not None:
             ev.make_entry()  # type: ignore[attr-defined]
@@ -484,11 +484,14 @@ class SafetyFilter:
     def _first_pass_data(self) -> tuple[FilterOptions, tuple[Any, ...]]:
         """The first pass's arguments that do not change from step to step (for the options
         they were read from)."""
-        opts, nat = self.options, native()
+        opts, nat, ev = self.options, native(), self._ev
+        offsets, pairs = ev._hessian_stencil(opts.hess_step)  # type: ignore[union-attr]
         return opts, (
             self._x_target, self._lower, self._upper, self._far_lower, self._far_upper, self._D,
             self._cost_r, self._H, self._probe_R, opts.margin * opts.tol, opts.tol,
             opts.affine_tol, self.n_rows, self.horizon, nat.address, nat.settings,  # type: ignore[union-attr]
+            self._Hs, opts.grad_step, opts.hess_step, offsets,
+            np.array(pairs, dtype=np.int64).reshape(-1, 2), opts.max_iter, opts.margin,
         )  # fmt: skip
 
     # -- state ------------------------------------------------------------------------------
@@ -692,7 +695,8 @@ class SafetyFilter:
                     xs=out[L.xs].reshape(self.horizon + 1, 1, self._nx),
                     rows_ok=out[L.rows_ok] > 0.5,
                 )  # fmt: skip
-                outcome = _Outcome(v, Status.SOLVED, "optimal", 1, None)
+                _, _, qps, starts = out[L.summary].tolist()
+                outcome = _Outcome(v, Status.SOLVED, "optimal", int(qps), None, starts=int(starts))
             else:
                 outcome = self._solve(ctx, t0, L.probe(out))
             result = self._finish(outcome, aux, t0)
@@ -756,7 +760,7 @@ class SafetyFilter:
                         v = verify(ctx, ev, sol1.z * D, opts, affine_grad=J, grad_norms=norms)
                         evaluated.append(v)
                     if v.feasible:
-                        self._fp_wanted = ev.kernel_ready  # the first pass decides such steps
+                        self._fp_wanted |= ev.kernel_ready  # the first pass decides it
                         return _Outcome(v, Status.SOLVED, "optimal", iterations, None)
                 elif sol.status == "infeasible":
                     if shift < 0:  # even the rows relaxed by tol admit no point: proven
@@ -899,6 +903,8 @@ class SafetyFilter:
                     break
                 v = w
             if v.feasible:
+                if i == 0 and r.converged:  # what the compiled first pass decides too
+                    self._fp_wanted = self._fp_wanted or ev.kernel_ready
                 return v, iterations
             tried.append(f"SQP from {label}: {r.reason}")
         return None, iterations
@@ -1011,14 +1017,14 @@ class SafetyFilter:
                 rep.update(b.report(xs_u, a))
             return rep
 
-        violation, input_violation = out[L.summary].tolist()
+        violation, input_violation, qps, starts = out[L.summary].tolist()
         return FilterResult._of(
             u=z[:nu].copy(), feasible=True, status=Status.SOLVED, policy="optimal", z=z,
             extras=dict(zip(self._extra_names, zl[nu:])) if self._extra_names else {},
             delta=z[self._delta_idx], constraints=dict(zip(self.row_names, gl)),
             violation=violation, input_violation=input_violation, tol=out[L.tols],
-            solve_time=time.perf_counter() - t0, iterations=1, diagnosis=None, aux=aux,
-            aux_next=aux, _report=report,
+            solve_time=time.perf_counter() - t0, iterations=int(qps), diagnosis=None, aux=aux,
+            aux_next=aux, _report=report, starts=int(starts),
         )  # fmt: skip
 
     def _finish(self, out: _Outcome, aux: tuple[Any, ...], t0: float) -> FilterResult:

@@ -3,7 +3,9 @@
 A step of :class:`~dtcbf.filter.SafetyFilter` starts with the same work whatever its rows:
 the context (the clipped target ``z0``, the scaled cost), the probe (the rows at ``z0``, the
 wide stencil and the random probes: the linear model, which rows are affine, each row's
-scale) and, when every row is affine, the exact QP and the check of its solution. On the
+scale); then, when every row is affine, the exact QP and the check of its solution, and when
+a row is curved, the QP of the affine rows alone, SQP from the clipped nominal (the search's
+first start, :mod:`dtcbf.solvers.sqp_compiled`) and the full check of its end point. On the
 compiled engine that work is one Numba function (:func:`first_pass`), compiled once per
 machine, calling the filter's rows kernel through its C entry (:mod:`dtcbf.rows_abi`) and DAQP
 through its own (:mod:`dtcbf.solvers.daqp_native`): the same arithmetic, in the same order,
@@ -12,11 +14,12 @@ as the filter's Python path, so the two give the same ``u`` bit for bit (tested)
 Its outcome is one of
 
 * :data:`SOLVED`: every row affine, the QP (rows tightened by the margin) optimal, and its
-  solution passed the check of :func:`dtcbf.verify.verify` (with the affine rows' gradients):
-  the step is decided, exactly as the Python path decides it;
-* :data:`PROBED`: the probe is complete, the rest is not decided here (a curved row, a QP that
-  is not optimal, a solution that failed the check): the filter's Python path carries on from
-  the probe, without evaluating it again;
+  solution passed the check of :func:`dtcbf.verify.verify` (with the affine rows' gradients);
+  or a curved row, SQP from the clipped nominal converged, and its end point passed the full
+  check: the step is decided, exactly as the Python path decides it;
+* :data:`PROBED`: the probe is complete, the rest is not decided here (a QP that is not
+  optimal, a point that failed the check, affine rows that admit no point, SQP that did not
+  converge): the filter's Python path carries on from the probe, without evaluating it again;
 * :data:`REDO`: the probe left the finite range, ``x`` or ``u_nom`` is not finite, or the
   rows kernel raised (the Python path checks the inputs, repeats the probe on the host and
   reports what it finds).
@@ -32,12 +35,14 @@ from .numerics import (
     clip_to_box,
     normalise_rows,
     probe_design,
+    row_norms_kernel,
     row_scale,
     rows_hold,
     stencil_jacobian,
 )
-from .rows_abi import call_rows
+from .rows_abi import rows_ok as _rows
 from .solvers.daqp_native import BIG, quadprog
+from .solvers.sqp_compiled import RAISED, _difference_jacobian, _solve, sqp_kernel
 
 __all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "load"]
 
@@ -67,11 +72,11 @@ class Layout:
     rows_ok: slice
     J: slice
     xs: slice
-    summary: slice  # the result's violation and input violation, when SOLVED
+    summary: slice  # the result's violation, input violation, QPs and starts, when SOLVED
 
     def __init__(self, nz: int, nrows: int, horizon: int, nx: int, nu: int) -> None:
         self.nz, self.nrows, self.horizon, self.nx = nz, nrows, horizon, nx
-        sizes = [nz] * 5 + [nrows] * 8 + [nrows * nz, (horizon + 1) * nx, 2]
+        sizes = [nz] * 5 + [nrows] * 8 + [nrows * nz, (horizon + 1) * nx, 4]
         off = 0
         for name, size in zip(self.NAMES, sizes):
             setattr(self, name, slice(off, off + size))
@@ -87,6 +92,7 @@ class Layout:
 
 
 _CHECK = 3  # decide: a candidate to evaluate and check
+_CURVED = 4  # decide: a curved row, and no constant one violated: the search's first start
 
 
 @numba.njit(error_model="numpy", cache=True)
@@ -103,7 +109,7 @@ def _views(out, nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
         out[o + 8 * R + R * nz : o + 8 * R + R * nz + (horizon + 1) * nx].reshape(
             (horizon + 1, nx)
         ),
-        out[out.shape[0] - 2 :],
+        out[out.shape[0] - 4 :],
     )  # fmt: skip
 
 
@@ -115,7 +121,7 @@ def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, 
     nz = D.shape[0]
     nu = u_nom.shape[0]
     nx = x.shape[0]
-    out = np.zeros(5 * nz + 8 * nrows + nrows * nz + (horizon + 1) * nx + 2)
+    out = np.zeros(5 * nz + 8 * nrows + nrows * nz + (horizon + 1) * nx + 4)
     Z = np.empty((1 + 2 * nz + 2 * R.shape[0], nz))
     G = np.empty((Z.shape[0], nrows))
     xs = np.empty((horizon + 1, nx))
@@ -162,9 +168,13 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
         affine_f[r] = 1.0 if affine[r] else 0.0
     live = np.empty(nrows, dtype=np.bool_)
     A, b = normalise_rows(g0, J, z0, D, norms, live)
+    curved = False
     for r in range(nrows):
-        if not affine[r] or (not live[r] and g0[r] < 0):
-            return PROBED, Z1, xs
+        if affine[r] and not live[r] and g0[r] < 0:
+            return PROBED, Z1, xs  # a constant row violated: the Python path decides it
+        curved = curved or not affine[r]
+    if curved:
+        return _CURVED, Z1, xs
     # the exact QP, rows tightened by the margin (solve_qp)
     m = A.shape[0]
     bupper = np.empty(nz + m)
@@ -214,24 +224,134 @@ def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
         input_violation = max(input_violation, excess[i])
     summary[0] = violation
     summary[1] = input_violation
+    summary[2] = 1.0  # one QP
+    summary[3] = 0.0  # no SQP start
     return SOLVED if every else PROBED
 
 
-@numba.njit(inline="always")
-def _rows(rows, x, k, Z, aux, P, G, xs):  # type: ignore[no-untyped-def]
-    """The rows kernel at address ``rows`` (:mod:`dtcbf.rows_abi`) on the candidates ``Z``;
-    ``False`` when it raised."""
-    status = call_rows(
-        rows, x.ctypes.data, k, Z.ctypes.data, Z.shape[0], aux.ctypes.data, aux.shape[0],
-        P.ctypes.data, P.shape[0], G.ctypes.data, xs.ctypes.data,
+@numba.njit(error_model="numpy", cache=True)
+def _curved(  # type: ignore[no-untyped-def]
+    rows, x, k, aux, P, out, nu, nrows, lower, upper, D, H, Hs, tol, margin, grad_step,
+    hess_step, offsets, pairs, max_iter, horizon, qp, settings,
+):  # fmt: skip
+    """A step with a curved row, as the Python path takes it (``SafetyFilter._solve_inner``
+    and ``_search``): the QP of the affine rows alone (relaxed by ``tol``), then SQP from the
+    clipped nominal and the full check of its end point (:func:`dtcbf.verify.verify` with the
+    tangent stencil). :data:`SOLVED` when that end point is a converged, verified feasible
+    one; otherwise :data:`PROBED` (the affine rows infeasible: the Python path decides the
+    proof; SQP not converged or its point infeasible: the Python path polishes it or tries
+    its other starts) or :data:`REDO` (the rows kernel raised)."""
+    nz, nx = D.shape[0], x.shape[0]
+    (z0, _, fs, zc, excess, g0, _, scales, g, tols, norms, affine_f, rows_ok_f, J, xs,
+     summary) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
+    lbs = np.empty(nz)
+    ubs = np.empty(nz)
+    for i in range(nz):
+        lbs[i] = lower[i] / D[i]
+        ubs[i] = upper[i] / D[i]
+    live = np.empty(nrows, dtype=np.bool_)
+    A, b = normalise_rows(g0, J, z0, D, norms, live)
+    iterations = 0
+    n_flat, n_live = 0, 0
+    for r in range(nrows):
+        if live[r]:
+            n_live += 1
+            if affine_f[r] > 0.5:
+                n_flat += 1
+    if 0 < n_flat < n_live:
+        A_f = np.empty((n_flat, nz))
+        b_f = np.empty(n_flat)
+        i_live, i_f = 0, 0
+        for r in range(nrows):
+            if live[r]:
+                if affine_f[r] > 0.5:
+                    A_f[i_f] = A[i_live]
+                    b_f[i_f] = b[i_live] - tol
+                    i_f += 1
+                i_live += 1
+        flag, _, _ = _solve(qp, settings, H, fs, A_f, b_f, lbs, ubs)
+        iterations += 1
+        if flag == -1:
+            return PROBED
+    z, converged, its, reason, _ = sqp_kernel(
+        rows, x, k, aux, P, z0, D, lbs, ubs, Hs, fs, scales, tol, margin, grad_step, hess_step,
+        offsets, pairs, max_iter, True, horizon, qp, settings,
     )  # fmt: skip
-    return status == 0
+    if reason == RAISED:
+        return REDO
+    iterations += its
+    if not converged:
+        return PROBED
+    bounds_ok = clip_to_box(z, lower, upper, tol, D, excess, zc)
+    Z1 = np.empty((1, nz))
+    Z1[0] = zc
+    G1 = np.empty((1, nrows))
+    if not _rows(rows, x, k, Z1, aux, P, G1, xs):
+        return REDO
+    for i in range(horizon + 1):
+        for c in range(nx):
+            if not abs(xs[i, c]) < np.inf:
+                return REDO  # the host's step names a non-finite prediction
+    h = np.empty(nz)
+    for i in range(nz):
+        h[i] = grad_step * D[i]
+    Gs = np.empty((1 + 2 * nz, nrows))
+    Zt = np.empty((2 * nz, nz))
+    for p in range(2 * nz):
+        for c in range(nz):
+            Zt[p, c] = zc[c]
+    for i in range(nz):
+        Zt[i, i] = zc[i] + h[i]
+        Zt[nz + i, i] = zc[i] - h[i]
+    Gt = np.empty((2 * nz, nrows))
+    xs_t = np.empty((horizon + 1, nx))
+    if not _rows(rows, x, k, Zt, aux, P, Gt, xs_t):
+        return REDO
+    mag = np.empty(nrows)
+    noise = np.zeros(nrows)
+    for r in range(nrows):
+        g[r] = G1[0, r]
+        Gs[0, r] = g[r]
+        mag[r] = abs(g[r])
+        for p in range(2 * nz):
+            v = Gt[p, r]
+            Gs[1 + p, r] = v
+            if abs(v) < np.inf:
+                mag[r] = max(mag[r], abs(v))
+        for p in range(nz):
+            second = abs(Gt[p, r] + Gt[nz + p, r] - 2.0 * g[r])
+            if abs(second) < np.inf:
+                noise[r] = max(noise[r], second)
+        noise[r] = 4.0 * noise[r]
+    Jz = np.empty((nrows, nz))
+    _difference_jacobian(Gs, h, Jz)
+    for r in range(nrows):
+        for i in range(nz):
+            v = Jz[r, i] * D[i]
+            Jz[r, i] = v if abs(v) < np.inf else 0.0
+    row_norms_kernel(Jz, norms)
+    rows_ok = np.empty(nrows, dtype=np.bool_)
+    every = rows_hold(g, norms, mag, noise, tol, tols, rows_ok)
+    if not (bounds_ok and every):
+        return PROBED
+    violation, input_violation = 0.0, 0.0
+    for r in range(nrows):
+        rows_ok_f[r] = 1.0
+        violation = max(violation, -g[r])
+    for i in range(nu):
+        input_violation = max(input_violation, excess[i])
+    summary[0] = violation
+    summary[1] = input_violation
+    summary[2] = iterations
+    summary[3] = 1.0  # one SQP start: the clipped nominal
+    return SOLVED
 
 
 @numba.njit(error_model="numpy", cache=True)
 def first_pass(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
-    margin, tol, affine_tol, nrows, horizon, qp, settings,
+    margin, tol, affine_tol, nrows, horizon, qp, settings, Hs, grad_step, hess_step, offsets,
+    pairs, max_iter, sqp_margin,
 ):  # fmt: skip
     """The first pass (module docstring) with the rows kernel at address ``rows``: returns
     ``(outcome, out)``, the outputs in ``out`` as :class:`Layout` lays them out (the context's
@@ -246,6 +366,11 @@ def first_pass(  # type: ignore[no-untyped-def]
     outcome, Z1, xs_out = _decide(
         out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings
     )
+    if outcome == _CURVED:
+        return _curved(
+            rows, x, k, aux, P, out, u_nom.shape[0], nrows, lower, upper, D, H, Hs, tol,
+            sqp_margin, grad_step, hess_step, offsets, pairs, max_iter, horizon, qp, settings,
+        ), out  # fmt: skip
     if outcome != _CHECK:
         return outcome, out
     G1 = np.empty((1, nrows))
@@ -260,4 +385,7 @@ def load() -> None:
     t = numba.types
     v, m = t.float64[::1], t.float64[:, ::1]
     f, i = t.float64, t.int64
-    first_pass.compile((i, v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v))
+    first_pass.compile(
+        (i, v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v, v, f, f, m,
+         t.int64[:, ::1], i, f)
+    )  # fmt: skip

@@ -29,7 +29,7 @@ from llvmlite import ir
 from numba import carray, types
 from numba.extending import intrinsic
 
-__all__ = ["c_entry", "call_rows"]
+__all__ = ["c_entry", "call_rows", "rows_ok"]
 
 _F = types.CPointer(types.float64)
 SIGNATURE = types.int64(_F, types.int64, _F, types.int64, _F, types.int64, _F, types.int64, _F, _F)
@@ -82,3 +82,14 @@ def c_entry(kernel_fn: Any, nx: int, nz: int, n_rows: int, horizon: int) -> Any:
         while len(_ADAPTERS) > 256:
             _ADAPTERS.popitem(last=False)
     return entry
+
+
+@numba.njit(inline="always")
+def rows_ok(rows, x, k, Z, aux, P, G, xs):  # type: ignore[no-untyped-def]
+    """The rows kernel at address ``rows`` (:mod:`dtcbf.rows_abi`) on the candidates ``Z``;
+    ``False`` when it raised."""
+    status = call_rows(
+        rows, x.ctypes.data, k, Z.ctypes.data, Z.shape[0], aux.ctypes.data, aux.shape[0],
+        P.ctypes.data, P.shape[0], G.ctypes.data, xs.ctypes.data,
+    )  # fmt: skip
+    return status == 0

@@ -19,8 +19,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..fused import _rows
 from ..numerics import central_stencil, normalise_rows
+from ..rows_abi import rows_ok as _rows
 from .daqp_native import solve_ge
 
 __all__ = ["sqp_kernel", "load", "REASONS", "SOLVER_FAILED", "RAISED"]
