@@ -46,6 +46,7 @@ _WHERE: dict[str, str] = {
     "SimulationInterrupted": "simulation",
     "Trajectory": "simulation",
     "simulate": "simulation",
+    "check_picklable": "portable",
     "DiscreteSystem": "systems",
     "LinearSystem": "systems",
 }
@@ -73,6 +74,7 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from .filter import FilterResult, SafetyFilter, Status, StepProblem
     from .options import FilterOptions
+    from .portable import check_picklable
     from .simulation import SimulationInterrupted, Trajectory, simulate
     from .systems import DiscreteSystem, LinearSystem
 
@@ -123,6 +125,7 @@ __all__ = [
     "Status",
     "StepProblem",
     "simulate",
+    "check_picklable",
     "Trajectory",
     "SimulationInterrupted",
     "DiscreteSystem",

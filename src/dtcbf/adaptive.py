@@ -40,7 +40,7 @@ import numpy as np
 from .barriers import Barrier
 from .blocks import ConstraintBlock
 from .cbf import psi_table, require_relative_degree
-from .classk import ClassK, as_class_k
+from .classk import ClassK, _Gain, as_class_k
 from .errors import (
     ClassKError,
     ShapeError,
@@ -249,7 +249,7 @@ class AdaptiveCBF(ConstraintBlock):
             raise ClassKError(f"betas = {betas}; each beta must lie in (0, 1]")
         if alphas is None:
             self.alphas = tuple(
-                ClassK(lambda r: r, name="identity", linear_gain=1.0) for _ in range(self.m)
+                ClassK(_Gain(1.0), name="identity", linear_gain=1.0) for _ in range(self.m)
             )
         else:
             example = ", ".join(["0.5"] * self.m) + ("," if self.m == 1 else "")
@@ -492,4 +492,4 @@ class AdaptiveCBF(ConstraintBlock):
 
 
 def _lin(beta: float) -> ClassK:
-    return ClassK(lambda r: beta * r, name="beta", linear_gain=beta)
+    return ClassK(_Gain(beta), name="beta", linear_gain=beta)

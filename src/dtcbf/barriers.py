@@ -230,6 +230,36 @@ class Barrier:
         return f"Barrier({self.name!r})"
 
 
+class _HalfSpace:
+    """``x -> offset - normal . x`` (a module-level callable: picklable, unlike a lambda)."""
+
+    def __init__(self, normal: np.ndarray, offset: float) -> None:
+        self.normal, self.offset = normal, offset
+
+    def __call__(self, x: np.ndarray) -> Any:
+        return self.offset - self.normal @ x
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        return self.offset - X @ self.normal
+
+
+class _Limit:
+    """``x -> sign (x[index] - value)``: ``sign = 1`` a lower limit, ``-1`` an upper one."""
+
+    def __init__(self, index: int, value: float, sign: float) -> None:
+        self.index, self.value, self.sign = index, value, sign
+
+    def __call__(self, x: np.ndarray) -> Any:
+        if self.sign > 0:
+            return x[self.index] - self.value
+        return self.value - x[self.index]
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        if self.sign > 0:
+            return X[:, self.index] - self.value
+        return self.value - X[:, self.index]
+
+
 def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     """``h(x) = offset - normal . x`` (safe where ``normal . x <= offset``)."""
     a = as_vector(normal, "normal")
@@ -239,7 +269,8 @@ def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     if not np.isfinite(b):
         raise ValidationError(f"offset is {offset!r}; it must be finite")
     name = as_name(name)
-    out = Barrier(lambda x: b - a @ x, name=name, fn_batch=lambda X: b - X @ a, affine=True)
+    fn = _HalfSpace(a, b)
+    out = Barrier(fn, name=name, fn_batch=fn.batch, affine=True)
     out._exact_nx = a.shape[0]
     out._kernel = ("half_space", np.concatenate([[b], a]))
     return out
@@ -271,7 +302,8 @@ def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     i = _index(index, "index")
     v = _limit(value, "an upper limit")
     name = as_name(name, default=f"x{i}_max")
-    out = Barrier(lambda x: v - x[i], name=name, fn_batch=lambda X: v - X[:, i], affine=True)
+    fn = _Limit(i, v, -1.0)
+    out = Barrier(fn, name=name, fn_batch=fn.batch, affine=True)
     out._kernel = ("upper_limit", np.array([i, v], dtype=float))
     return _reads(out, i)
 
@@ -281,7 +313,8 @@ def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     i = _index(index, "index")
     v = _limit(value, "a lower limit")
     name = as_name(name, default=f"x{i}_min")
-    out = Barrier(lambda x: x[i] - v, name=name, fn_batch=lambda X: X[:, i] - v, affine=True)
+    fn = _Limit(i, v, 1.0)
+    out = Barrier(fn, name=name, fn_batch=fn.batch, affine=True)
     out._kernel = ("lower_limit", np.array([i, v], dtype=float))
     return _reads(out, i)
 

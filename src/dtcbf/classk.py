@@ -150,7 +150,17 @@ def Linear(gamma: float, *, name: str = "gamma") -> ClassK:
             f"{name} = {gamma!r} is outside (0, 1]; a discrete-time CBF needs "
             "alpha(r) = gamma r < r for r > 0 (Remark 2: 0 < gamma <= 1)"
         )
-    return ClassK(lambda r: g * r, name=name, linear_gain=g)
+    return ClassK(_Gain(g), name=name, linear_gain=g)
+
+
+class _Gain:
+    """``r -> gain r`` (a module-level callable: picklable, unlike a lambda)."""
+
+    def __init__(self, gain: float) -> None:
+        self.gain = gain
+
+    def __call__(self, r: Any) -> Any:
+        return self.gain * r
 
 
 def as_class_k(value: Any, name: str) -> ClassK:

@@ -425,6 +425,14 @@ class SafetyFilter:
         self._nx, self._nu = system.nx, nu
         self.reset()
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without its engine (compiled code is not data): a filter sent to another
+        process (a process pool, a Dask worker) compiles or loads its kernels there."""
+        state = self.__dict__.copy()
+        state.update(_ev=None, _fp=None, _fp_data=(None, ()))
+        state.pop("_layout", None)
+        return state
+
     @property
     def engine(self) -> str:
         """The engine evaluating the rows, ``"compiled"`` or ``"host"`` (compiles the kernel
