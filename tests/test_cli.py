@@ -133,7 +133,9 @@ def test_out_that_cannot_be_created_exits_2(tmp_path, capsys, where):
         where = str(tmp_path / "file" / "sub")
     assert cli.main(["reproduce", "example1", "--set", "steps=3", "--out", where]) == 2
     line = _one_error_line(capsys.readouterr().err)
-    assert line.startswith(f"dtcbf: error: --out {where}: cannot create or write to it (")
+    # (a path over 80 characters is shortened on the line: pytest's tmp paths can be)
+    shown = where if len(where) <= 80 else cli.one_line(where, 80)
+    assert line.startswith(f"dtcbf: error: --out {shown}: cannot create or write to it (")
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs a non-root POSIX user")

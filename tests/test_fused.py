@@ -8,7 +8,7 @@ import math
 import daqp
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import dtcbf
@@ -132,6 +132,7 @@ def test_first_pass_gives_the_python_paths_steps_bit_for_bit(monkeypatch, name):
         case = CASES[name]()
         assert case.filter.engine == "compiled"
         case.filter._fp_off = not on
+        case.filter.prepare(case.x0)  # compiles the paths the dry step wants
         steps = min(case.steps, 120)
         runs.append(_closed_loop(case.filter, case.system, case.x0, case.nominal, steps))
         # in use once a step was decided by the exact QP or by the search's first start
@@ -139,6 +140,7 @@ def test_first_pass_gives_the_python_paths_steps_bit_for_bit(monkeypatch, name):
     _same(*runs)
 
 
+@settings(max_examples=200)  # two filters per example, each prepared and run 6 steps
 @given(seed=st.integers(0, 2**32 - 1), nu=st.integers(1, 3), m=st.integers(1, 2))
 def test_first_pass_on_random_linear_systems_is_the_python_path(seed, nu, m):
     """Random LTI systems with random half-space barriers of relative degree m, random
@@ -165,6 +167,7 @@ def test_first_pass_on_random_linear_systems_is_the_python_path(seed, nu, m):
             check_relative_degree=False,  # the degree does not matter here: the same rows
         )  # fmt: skip
         flt._fp_off = not on
+        flt.prepare(np.zeros(nx))  # compiles the paths the dry step wants
         r2 = np.random.default_rng(seed + 7)
         out = []
         for k in range(6):
@@ -242,22 +245,24 @@ def test_compiled_sqp_takes_the_python_sqps_steps(monkeypatch, name):
 
 
 _OBSTACLE = dtcbf.Barrier(lambda x: (x[0] - 1.0) ** 2 + (x[1] - 0.2) ** 2 - 0.25, name="obs")
+_UNICYCLE = unicycle_system()  # one structure for every example: compiled once
 
 
+@settings(max_examples=80)  # each example solves three filters (about 10 ms each)
 @given(
     px=st.floats(-1.0, 0.4), py=st.floats(-1.0, 1.0), th=st.floats(-math.pi, math.pi),
     v=st.floats(0.0, 2.0), u1=st.floats(-5.0, 5.0), u2=st.floats(-5.0, 5.0),
     g1=st.floats(0.05, 0.95), g2=st.floats(0.05, 0.95), bound=st.floats(0.2, 4.0),
 )  # fmt: skip
 def test_compiled_sqp_verdicts_equal_the_python_sqps(px, py, th, v, u1, u2, g1, g2, bound):
-    """Random states, nominal inputs, gains and bounds of one structure (curved rows): the
-    same verdict, policy, QP count and starts, and the same input, with the first pass, with
-    the compiled SQP alone, and with the Python SQP."""
+    """Random states, nominal inputs, gains and bounds of one structure (curved rows): with
+    the first pass, the same result as the compiled SQP alone, bit for bit; with the Python
+    SQP, the same verdict, status and policy, and the input to SQP's resolution."""
     x, un = np.array([px, py, th, v]), np.array([u1, u2])
     out = []
     for mode in ("first pass", "compiled SQP", "Python SQP"):
         flt = dtcbf.SafetyFilter(
-            unicycle_system(), [dtcbf.HighOrderCBF(_OBSTACLE, gammas=(g1, g2))],
+            _UNICYCLE, [dtcbf.HighOrderCBF(_OBSTACLE, gammas=(g1, g2))],
             u_min=[-bound, -bound], u_max=[bound, bound], engine="compiled",
         )  # fmt: skip
         if mode == "Python SQP":
@@ -266,12 +271,13 @@ def test_compiled_sqp_verdicts_equal_the_python_sqps(px, py, th, v, u1, u2, g1, 
         flt._fp_off = mode != "first pass"
         r = flt.solve(x, un)
         out.append((r.u, r.feasible, r.status, r.policy, r.iterations, r.starts))
-    # the first pass takes the Python path's decisions bit for bit; the compiled SQP equals
-    # the Python SQP to rounding
+    # the first pass takes the Python path's decisions bit for bit; the compiled SQP's sums
+    # run in another order, so its iterates equal the Python SQP's to rounding, which near
+    # the end of a search can change where it stops within its resolution (1e-6 scaled)
     np.testing.assert_array_equal(out[0][0], out[1][0])
     assert out[0][1:] == out[1][1:]
-    np.testing.assert_allclose(out[1][0], out[2][0], rtol=1e-9, atol=1e-9 * bound)
-    assert out[1][1:] == out[2][1:]
+    np.testing.assert_allclose(out[1][0], out[2][0], rtol=0, atol=1e-6 * bound)
+    assert out[1][1:4] == out[2][1:4]
 
 
 def test_a_kernel_raising_inside_the_compiled_sqp_is_reported():
@@ -298,3 +304,28 @@ def test_a_kernel_raising_inside_the_compiled_sqp_is_reported():
     assert ev.compiled_sqp(bad, bad.z0, flt.options, scale, True) is None
     with pytest.raises(dtcbf.DTCBFError, match="barrier 'bad' failed.*IndexError"):
         sqp(bad, ev, bad.z0, flt.options, scale)
+
+
+def test_short_lived_filters_do_not_compile_the_paths_long_runs_do():
+    """The compiled paths cost about 0.5 s to make: a filter compiles them once its steps
+    that want them have spent that long on the Python path, or when prepare() asks."""
+    system = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
+    make = lambda: dtcbf.SafetyFilter(  # noqa: E731
+        system, [dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.3, 0.3))],
+        u_min=[-1.0], u_max=[1.0], engine="compiled",
+    )  # fmt: skip
+    short = make()
+    for k in range(5):
+        short.solve(np.zeros(2), np.ones(1), k)
+    assert short._fp is None  # 5 steps of ~0.1 ms: not worth 0.5 s
+    long = make()
+    long._wanting_s = 0.49
+    for k in range(200):
+        long.solve(np.zeros(2), np.ones(1), k)
+    assert long._fp is not None  # past the payback time
+    asked = make()
+    asked.prepare(np.zeros(2))
+    assert asked._fp is not None
+    lazy = make()
+    lazy.prepare(np.zeros(2), compiled_paths=False)
+    assert lazy._fp is None

@@ -47,6 +47,8 @@ _WHERE: dict[str, str] = {
     "Trajectory": "simulation",
     "simulate": "simulation",
     "check_picklable": "portable",
+    "sweep": "sweeps",
+    "SweepResult": "sweeps",
     "DiscreteSystem": "systems",
     "LinearSystem": "systems",
 }
@@ -76,6 +78,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .options import FilterOptions
     from .portable import check_picklable
     from .simulation import SimulationInterrupted, Trajectory, simulate
+    from .sweeps import SweepResult, sweep
     from .systems import DiscreteSystem, LinearSystem
 
 
@@ -126,6 +129,8 @@ __all__ = [
     "StepProblem",
     "simulate",
     "check_picklable",
+    "sweep",
+    "SweepResult",
     "Trajectory",
     "SimulationInterrupted",
     "DiscreteSystem",

@@ -123,17 +123,34 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--no-reproduce", action="store_true", help="skip timing 'dtcbf reproduce all'"
     )
+    sw = sub.add_parser(
+        "sweep",
+        help="run an experiment over a grid or a random sample of its settings; writes "
+        "OUT/sweep.parquet (or .csv) and OUT/rows/",
+    )
+    sw.add_argument(
+        "spec", type=Path,
+        help='JSON file: {"experiment": ..., "grid": {key: [values]} or "sample": {key: [lo, hi]}'
+        ', "n": .., "seed": .., "runs": [..], "settings": {key: value}}',
+    )  # fmt: skip
+    sw.add_argument("--out", default="results/sweep", type=Path, help="output folder")
+    sw.add_argument("--workers", type=int, default=None, help="processes (default: one per CPU)")
+    sw.add_argument(
+        "--resume", action="store_true", help="keep the rows already in OUT/rows, run the rest"
+    )
     sub.add_parser("list", help="list the experiments")
     show = sub.add_parser("config", help="print an experiment's default settings as JSON")
     show.add_argument("experiment", choices=list(REGISTRY))
     return p
 
 
-def _load_overrides(config_file: Path | None, items: Sequence[str]) -> dict:
+def _load_overrides(
+    config_file: Path | None, items: Sequence[str], label: str = "--config"
+) -> dict:
     import json
 
     from .errors import ConfigError
-    from .experiments.common import parse_assignments
+    from .experiments.common import merge_settings, parse_assignments
 
     data: dict = {}
     if config_file is not None:
@@ -141,26 +158,20 @@ def _load_overrides(config_file: Path | None, items: Sequence[str]) -> dict:
             with open(config_file, "rb") as fh:  # bounded: --config /dev/zero must not hang
                 raw = fh.read(_MAX_CONFIG_BYTES + 1)
         except OSError as exc:
-            raise ConfigError(f"--config {config_file}: cannot read it ({exc.strerror})") from exc
+            raise ConfigError(f"{label} {config_file}: cannot read it ({exc.strerror})") from exc
         if len(raw) > _MAX_CONFIG_BYTES:
             raise ConfigError(
-                f"--config {config_file}: larger than {_MAX_CONFIG_BYTES // 2**20} MiB; "
+                f"{label} {config_file}: larger than {_MAX_CONFIG_BYTES // 2**20} MiB; "
                 "a settings file is a small JSON object"
             )
         try:
             data = json.loads(raw.decode())
         except (ValueError, RecursionError) as exc:  # JSONDecodeError, not UTF-8, too deep
-            raise ConfigError(f"--config {config_file}: not valid JSON ({exc})") from exc
+            raise ConfigError(f"{label} {config_file}: not valid JSON ({exc})") from exc
         if not isinstance(data, dict):
-            raise ConfigError(f"--config {config_file}: expected a JSON object of settings")
+            raise ConfigError(f"{label} {config_file}: expected a JSON object of settings")
 
-    def merge(a: dict, b: dict) -> dict:
-        out = dict(a)
-        for k, v in b.items():
-            out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-        return out
-
-    return merge(data, parse_assignments(items))
+    return merge_settings(data, parse_assignments(items))
 
 
 def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> int:
@@ -275,6 +286,47 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
             print(f"    {c['evidence']}")
         print()
     return status
+
+
+_SWEEP_KEYS = ("experiment", "grid", "sample", "n", "seed", "runs", "settings")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from .errors import ConfigError, DTCBFError
+    from .sweeps import sweep
+
+    try:
+        spec = _load_overrides(args.spec, [], label="sweep spec")
+        unknown = [k for k in spec if k not in _SWEEP_KEYS]
+        if unknown or "experiment" not in spec:
+            raise ConfigError(
+                f"{args.spec}: "
+                + (f"unknown keys {unknown}" if unknown else "no experiment")
+                + f"; a sweep spec has {', '.join(_SWEEP_KEYS)}"
+            )
+        if args.workers is not None and args.workers < 1:
+            raise ConfigError(f"--workers {args.workers}: give at least 1")
+        problem = _check_writable(args.out)
+        if problem is not None:
+            raise ConfigError(f"--out {one_line(args.out, 80)}: {problem}")
+        result = sweep(
+            spec.pop("experiment"), **spec, out=args.out, workers=args.workers,
+            resume=args.resume,
+        )  # fmt: skip
+    except ConfigError as exc:
+        print(f"dtcbf: error: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
+        return EXIT_USAGE
+    except DTCBFError as exc:
+        print(f"dtcbf: sweep failed: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
+        return EXIT_FAILED
+    except TypeError as exc:  # a spec value of the wrong kind (e.g. "n": "ten")
+        print(f"dtcbf: error: {args.spec}: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
+        return EXIT_USAGE
+    print(
+        f"{len(result.rows)} rows ({result.computed} points run, "
+        f"{len({r['point'] for r in result.rows}) - result.computed} resumed) -> {result.table}"
+    )
+    return EXIT_OK
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -444,6 +496,8 @@ def _main(argv: Sequence[str] | None) -> int:
         return EXIT_OK
     if args.command == "bench":
         return _bench(args)
+    if args.command == "sweep":
+        return _sweep(args)
     from .errors import ConfigError
     from .experiments import REGISTRY
 

@@ -66,6 +66,9 @@ from .verify import Verdict, verify
 __all__ = ["SafetyFilter", "FilterResult", "Status", "StepProblem", "POLICIES"]
 
 POLICIES = ("least-violation", "raise", "nominal-clipped")
+#: Python-path time [s] after which a filter compiles the paths its steps want (about the cost
+#: of compiling them): short-lived filters never do, long runs gain at once.
+_PAYBACK_S = 0.5
 
 
 class Status(enum.Enum):
@@ -422,6 +425,7 @@ class SafetyFilter:
         self._fp_wanted = False  # a step the first pass decides was seen on the compiled engine
         self._fp_off = False  # never use it (the tests compare both paths)
         self._fp_data: tuple[Any, ...] = (None, ())
+        self._wanting_s = 0.0  # time of Python-path steps a compiled path would have taken
         self._nx, self._nu = system.nx, nu
         self.reset()
 
@@ -446,12 +450,19 @@ class SafetyFilter:
             self._ev = make_evaluator(self.system, self.blocks, self._engine)
         return self._ev
 
-    def _one_time(self) -> None:
-        """The one-time work a step must not count: the engine, and the first pass once wanted."""
+    def _one_time(self, now: bool = False) -> None:
+        """The one-time work a step must not count: the engine; and the compiled paths (the
+        first pass, the compiled SQP: the kernel's C entry, about 0.5 s) once steps wanting
+        them have taken :data:`_PAYBACK_S` on the Python path — a filter used for a few steps
+        never pays for them — or at once (``now``: :meth:`prepare`)."""
         self._evaluator  # noqa: B018 - compiles the rows kernel
-        if self._fp_wanted and self._fp is None and not self._fp_off:
+        fp = self._fp_wanted and self._fp is None and not self._fp_off
+        entry = getattr(self._ev, "entry_wanted", False)
+        if not (fp or entry) or not (now or self._wanting_s >= _PAYBACK_S):
+            return
+        if fp:
             self._compile_first_pass()
-        if getattr(self._ev, "entry_wanted", False):
+        if entry:
             with saving():
                 self._ev.make_entry()  # type: ignore[union-attr]
             self._ev.entry_wanted = False  # type: ignore[union-attr]
@@ -625,11 +636,16 @@ class SafetyFilter:
         ctx = self._context(x, k, self._aux(aux), z[: self.system.nu])
         return self._evaluator.tangent(ctx, z, self.options.grad_step)
 
-    def prepare(self, x: Any, k: int = 0) -> None:
+    def prepare(self, x: Any, k: int = 0, *, compiled_paths: bool = True) -> None:
         """Do now what the first solve would do once: compile the engine's kernel, check the
         relative degrees at ``x`` (when enabled), and solve one step at ``x`` without
         committing it (which checks the compiled rows against the host's and loads every
-        kernel). A control loop that calls this first has no slow first step."""
+        kernel). A control loop that calls this first has no slow first step.
+
+        ``compiled_paths``: also compile the compiled paths the dry step wants (the first pass,
+        the compiled SQP: about 0.5 s per structure). ``False`` leaves them to be compiled once
+        the filter's steps have spent as long on the Python path (what :func:`~dtcbf.simulate`
+        does: a short run never pays for them)."""
         x = as_vector(x, "x", self.system.nx)
         u0 = np.clip(np.zeros(self.system.nu), self.u_min, self.u_max)
         for _ in range(2):  # again once the dry step made the compiled paths it wants, so that
@@ -637,7 +653,7 @@ class SafetyFilter:
             with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
                 self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)
             before = (self._fp, getattr(self._ev, "entry", None))
-            self._one_time()  # the first pass / compiled SQP, if the dry step wants them
+            self._one_time(now=compiled_paths)  # the compiled paths the dry step wants
             if (self._fp, getattr(self._ev, "entry", None)) == before:
                 break
 
@@ -714,6 +730,8 @@ class SafetyFilter:
             raise InfeasibleError(result.message, result)
         if commit:
             self.aux = result.aux_next
+        if (self._fp_wanted and self._fp is None) or getattr(self._ev, "entry_wanted", False):
+            self._wanting_s += result.solve_time
         return result
 
     def _solve(self, ctx: StepContext, t0: float, probe: tuple | None = None) -> _Outcome:

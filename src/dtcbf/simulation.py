@@ -476,7 +476,7 @@ def simulate(
     if filter is not None:
         filter.reset()
         with contextlib.suppress(DTCBFError):  # the run's first step reports any error itself
-            filter.prepare(X[0])  # compiles the kernels now, not inside the first steps
+            filter.prepare(X[0], compiled_paths=False)  # compiles the kernel now, not in a step
     try:
         for k in range(N):
             x = X[k]

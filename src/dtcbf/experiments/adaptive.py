@@ -122,8 +122,9 @@ def _first_diagnosis(tr: Trajectory) -> str:
     return f"k = {int(bad[0])}: {tr.diagnosis[bad[0]]}" if bad.size else "none"
 
 
-def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
-    cfg = config or Config()
+def run_specs(cfg: Config) -> list[RunSpec]:
+    """The experiment's closed-loop runs for ``cfg`` (what ``reproduce`` and ``sweep`` run):
+    fixed and adaptive gains for each ``u1_min``."""
     a = cfg.arm
     system = build_system(a)
     x0, nominal = initial_state(), pd_nominal(a)
@@ -144,6 +145,12 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
                     adaptive=kind == "adaptive",
                 )  # fmt: skip
             )
+    return specs
+
+
+def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
+    cfg = config or Config()
+    specs = run_specs(cfg)
 
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
         fixed = {u: trajs[f"fixed-{_label(u)}"] for u in cfg.u1_mins}

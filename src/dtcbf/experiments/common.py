@@ -450,13 +450,30 @@ def parse_assignments(items: Sequence[str]) -> dict[str, Any]:
             raise ConfigError(
                 f"--set {key.strip()}=...: the JSON value is nested too deeply to read"
             ) from exc
-        parts = key.strip().split(".")
-        if not all(parts):
-            raise ConfigError(f"--set {item!r}: empty part in the key {key!r}")
-        node = out
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {item!r}: {p} is set both as a value and as a group")
-        node[parts[-1]] = value
+        set_dotted(out, key.strip(), value, f"--set {item!r}")
     return out
+
+
+def merge_settings(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """``a`` updated by ``b``, nested groups merged key by key."""
+    out = dict(a)
+    for k, v in b.items():
+        both = isinstance(v, dict) and isinstance(out.get(k), dict)
+        out[k] = merge_settings(out[k], v) if both else v
+    return out
+
+
+def set_dotted(out: dict[str, Any], key: str, value: Any, where: str) -> None:
+    """``out["a"]["b"] = value`` for ``key = "a.b"`` (groups created as needed); ``where``
+    names the setting in the errors."""
+    from ..errors import ConfigError
+
+    parts = key.split(".")
+    if not all(parts):
+        raise ConfigError(f"{where}: empty part in the key {key!r}")
+    node = out
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{where}: {p} is set both as a value and as a group")
+    node[parts[-1]] = value

@@ -88,6 +88,17 @@ def make_filter(cfg: Config, system, barrier) -> SafetyFilter:
     return SafetyFilter(system, [cbf], u_min=[cfg.u_min], u_max=[cfg.u_max])
 
 
+def run_specs(cfg: Config) -> list[RunSpec]:
+    """The experiment's closed-loop runs for ``cfg`` (what ``reproduce`` and ``sweep`` run)."""
+    system, barrier, x0, nominal = build(cfg)
+    flt = make_filter(cfg, system, barrier)
+    lo, hi = [cfg.u_min], [cfg.u_max]
+    return [
+        RunSpec("hocbf", system, flt, x0, cfg.steps, nominal, u_min=lo, u_max=hi),
+        RunSpec("unfiltered", system, None, x0, cfg.steps, nominal, lo, hi, barriers=[barrier]),
+    ]
+
+
 def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
     cfg = config or Config()
     system, barrier, x0, nominal = build(cfg)
@@ -101,12 +112,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     except RelativeDegreeError as exc:
         raised, detected = True, exc.detected
 
-    flt = make_filter(cfg, system, barrier)
-    lo, hi = [cfg.u_min], [cfg.u_max]
-    specs = [
-        RunSpec("hocbf", system, flt, x0, cfg.steps, nominal, u_min=lo, u_max=hi),
-        RunSpec("unfiltered", system, None, x0, cfg.steps, nominal, lo, hi, barriers=[barrier]),
-    ]
+    specs = run_specs(cfg)
 
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
         h, free = trajs["hocbf"], trajs["unfiltered"]

@@ -98,19 +98,25 @@ def _direction_evidence(tr: Trajectory) -> tuple[bool, str]:
     return ok and tested, "; ".join(parts)
 
 
-def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
-    cfg = config or Config()
+def run_specs(cfg: Config) -> list[RunSpec]:
+    """The experiment's closed-loop runs for ``cfg`` (what ``reproduce`` and ``sweep`` run)."""
     a = cfg.arm
     system = build_system(a)
     flt = make_filter(cfg, system)
     x0, nominal = initial_state(), pd_nominal(a)
     barriers = [limit_barrier(n, a) for n in cfg.gammas]
-    specs = [
+    return [
         RunSpec("hocbf", system, flt, x0, a.steps, nominal, a.u_min, a.u_max),
         RunSpec(
             "unfiltered", system, None, x0, a.steps, nominal, a.u_min, a.u_max, barriers=barriers
         ),
     ]
+
+
+def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> ExperimentOutput:
+    cfg = config or Config()
+    a = cfg.arm
+    specs = run_specs(cfg)
 
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
         h, free = trajs["hocbf"], trajs["unfiltered"]

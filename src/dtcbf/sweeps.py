@@ -1,0 +1,302 @@
+"""Parameter sweeps: many closed-loop runs of an experiment, one table row per run.
+
+:func:`sweep` runs an experiment (``example1``, ``hocbf``, ``adaptive``) at every point of a
+grid, or at random points of a box, over any of its settings (dotted keys, as ``--set`` takes
+them: ``gammas.h1``, ``arm.steps``, ``u1_mins``, ``gamma2_star`` ...), and records for each of
+its closed-loop runs
+
+* the point (one column per parameter; a list value as JSON text),
+* feasibility: ``infeasible_steps``, ``first_infeasible_step``,
+* safety: ``max_violation`` (max over k and barriers of ``max(0, -h(x_k))``),
+  ``min_barrier.<h>``, ``max_input_violation``,
+* intervention: ``mean_intervention`` and ``max_intervention`` (``||u_k - u_nom,k||``),
+* step time: ``solve_time_us.median``, ``solve_time_us.p99``.
+
+Every point is checked before any run starts (an unknown key, an empty grid, a value the
+experiment's configuration or its filter rejects: one :class:`~dtcbf.errors.ConfigError`
+naming the point). Runs go to a process pool over the cores (``workers``); each finished row
+is written at once, atomically, to ``DIR/rows/``, so an interrupted sweep (Ctrl-C, a killed
+worker) loses nothing, and ``resume=True`` skips the rows already there. The table is
+``DIR/sweep.parquet`` (pyarrow) or, without pyarrow, ``DIR/sweep.csv``; both load with pandas.
+Rows are deterministic except the step times: whichever way a sweep ran, the same points give
+the same rows.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, DTCBFError
+from .io import atomic_write
+
+__all__ = ["sweep", "SweepResult", "points"]
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What :func:`sweep` produced: the rows (dicts, in point order, then run order), the
+    table's path (``None`` without ``out``) and how many rows this call computed (the others
+    were resumed from disk)."""
+
+    rows: list[dict[str, Any]]
+    table: Path | None
+    computed: int
+
+    def to_pandas(self) -> Any:
+        import pandas as pd
+
+        return pd.DataFrame(self.rows)
+
+
+def points(
+    grid: dict[str, Sequence[Any]] | None = None,
+    sample: dict[str, Sequence[float]] | None = None,
+    n: int | None = None,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """The sweep's points: the product of ``grid``'s value lists (in the order given), or
+    ``n`` uniform random points of ``sample``'s ``[lo, hi]`` ranges (seeded)."""
+    if (grid is None) == (sample is None):
+        raise ConfigError("give a grid ({key: [values]}) or a sample ({key: [lo, hi]}), not both")
+    if grid is not None:
+        if not isinstance(grid, dict) or not grid:
+            raise ConfigError('grid is empty; give {key: [values]}, e.g. {"gammas.h1": [...]}')
+        for key, values in grid.items():
+            if not isinstance(values, (list, tuple)) or len(values) == 0:
+                raise ConfigError(f"grid.{key} = {values!r}; give a non-empty list of values")
+        keys = list(grid)
+        return [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
+    assert sample is not None
+    if not isinstance(sample, dict) or not sample:
+        raise ConfigError('sample is empty; give {key: [lo, hi]}, e.g. {"gamma2_star": [0, 1]}')
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ConfigError(f"n = {n!r}; a sample needs the number of points, an integer >= 1")
+    ranges = {}
+    for key, rng in sample.items():
+        ok = isinstance(rng, (list, tuple)) and len(rng) == 2
+        if ok:
+            lo, hi = rng
+            ok = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (lo, hi)) and lo < hi
+        if not ok:
+            raise ConfigError(f"sample.{key} = {rng!r}; give [lo, hi] with finite lo < hi")
+        ranges[key] = (float(rng[0]), float(rng[1]))
+    gen = np.random.default_rng(seed)
+    U = gen.uniform(size=(n, len(ranges)))
+    return [{k: lo + u * (hi - lo) for (k, (lo, hi)), u in zip(ranges.items(), row)} for row in U]
+
+
+def _nested(flat: dict[str, Any]) -> dict[str, Any]:
+    from .experiments.common import set_dotted
+
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        set_dotted(out, key, value, key)
+    return out
+
+
+def _config(experiment: str, overrides: dict[str, Any]) -> Any:
+    from .experiments import get
+    from .experiments.common import apply_overrides
+
+    module = get(experiment)
+    return apply_overrides(module.Config(), overrides)
+
+
+def _label(value: Any) -> Any:
+    """A parameter's value as a table cell: numbers and strings as they are, anything else
+    (lists, tuples) as JSON text."""
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return value
+    return json.dumps(value)
+
+
+def _run_point(experiment: str, overrides: dict[str, Any], runs: list[str] | None) -> list[dict]:
+    """The rows of one point: its runs simulated and summarised (in a worker process)."""
+    from .experiments.common import run_summary
+    from .simulation import simulate
+
+    module = __import__(f"dtcbf.experiments.{experiment}", fromlist=["run_specs"])
+    cfg = _config(experiment, overrides)
+    out = []
+    for spec in module.run_specs(cfg):
+        if runs is not None and spec.name not in runs:
+            continue
+        tr = simulate(
+            spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
+            barriers=spec.barriers,
+        )  # fmt: skip
+        s = run_summary(spec.name, tr, u_min=spec.u_min, u_max=spec.u_max, adaptive=spec.adaptive)
+        du = np.linalg.norm(tr.u - tr.u_nom, axis=1) if tr.steps else np.zeros(0)
+        row = {
+            "run": spec.name,
+            "adaptive": s["adaptive"],
+            "steps": s["steps"],
+            "infeasible_steps": s["infeasible_steps"],
+            "first_infeasible_step": s["first_infeasible_step"],
+            "max_violation": s["max_violation"],
+            "max_input_violation": s["max_input_violation"],
+            "mean_intervention": float(np.mean(du)) if du.size else 0.0,
+            "max_intervention": float(np.max(du)) if du.size else 0.0,
+            "solve_time_us.median": s["solve_time_us"]["median"],
+            "solve_time_us.p99": s["solve_time_us"]["p99"],
+        }
+        row.update({f"min_barrier.{k}": v for k, v in s["min_barrier"].items()})
+        out.append(row)
+    return out
+
+
+def _row_path(out: Path, index: int) -> Path:
+    return out / "rows" / f"{index:06d}.json"
+
+
+def sweep(
+    experiment: str,
+    *,
+    grid: dict[str, Sequence[Any]] | None = None,
+    sample: dict[str, Sequence[float]] | None = None,
+    n: int | None = None,
+    seed: int = 0,
+    runs: Sequence[str] | None = None,
+    settings: dict[str, Any] | None = None,
+    out: str | os.PathLike[str] | None = None,
+    workers: int | None = None,
+    resume: bool = False,
+) -> SweepResult:
+    """Run ``experiment`` at every point of ``grid`` or ``sample`` (module docstring).
+
+    Args:
+        experiment: ``"example1"``, ``"hocbf"`` or ``"adaptive"``.
+        grid: ``{key: [values]}``, every combination (dotted keys of the experiment's settings).
+        sample: ``{key: [lo, hi]}`` with ``n`` points drawn uniformly (``seed``).
+        runs: the experiment's runs to keep (default all, e.g. ``["hocbf"]`` drops the
+            unfiltered run; ``adaptive``'s are ``fixed-400``, ``adaptive-400`` ... by ``u1_min``).
+        settings: fixed overrides for every point (``{"arm.steps": 500}``).
+        out: folder for ``rows/`` and the table (``None``: nothing written).
+        workers: processes (default one per CPU; ``1`` runs here, without a pool).
+        resume: keep the rows already in ``out/rows`` (from the same sweep) and run the rest.
+
+    Raises:
+        ConfigError: a bad spec or point, before any run starts (names it).
+    """
+    from .experiments import REGISTRY
+    from .experiments.common import merge_settings
+
+    if experiment not in REGISTRY:
+        raise ConfigError(f"experiment {experiment!r}; choose one of {', '.join(REGISTRY)}")
+    pts = points(grid, sample, n, seed)
+    base = _nested(dict(settings or {}))
+    if runs is not None:
+        runs = list(runs)
+    overrides = []
+    seen: list[str] = []
+    for i, p in enumerate(pts):
+        ov = merge_settings(base, _nested(p))
+        where = ", ".join(f"{k}={_label(v)}" for k, v in p.items())
+        try:
+            cfg = _config(experiment, ov)
+            module = __import__(f"dtcbf.experiments.{experiment}", fromlist=["run_specs"])
+            names = [s.name for s in module.run_specs(cfg)]  # builds every filter: checks it
+        except DTCBFError as exc:
+            raise ConfigError(f"sweep point {i} ({where}): {exc}") from exc
+        seen += [n for n in names if n not in seen]
+        overrides.append(ov)
+    if runs is not None:  # (a run may exist at some points only: adaptive's are named by u1_min)
+        unknown = [r for r in runs if r not in seen]
+        if unknown:
+            raise ConfigError(
+                f"runs {unknown} are not runs of {experiment} at any point of the sweep; its "
+                f"runs: {', '.join(seen)}"
+            )
+    folder = Path(out) if out is not None else None
+    done: dict[int, list[dict]] = {}
+    if folder is not None:
+        (folder / "rows").mkdir(parents=True, exist_ok=True)
+        for i, p in enumerate(pts):
+            path = _row_path(folder, i)
+            if not path.exists():
+                continue
+            if not resume:
+                raise ConfigError(
+                    f"{path} exists (a previous sweep's row); pass resume=True (--resume) to "
+                    "keep it, or a new folder"
+                )
+            saved = json.loads(path.read_text())
+            if (
+                saved.get("point") != {k: _label(v) for k, v in p.items()}
+                or saved.get("experiment") != experiment
+            ):
+                raise ConfigError(
+                    f"{path} is a row of another sweep; use a new folder to run this one"
+                )
+            done[i] = saved["rows"]
+    todo = [i for i in range(len(pts)) if i not in done]
+    rows_of = dict(done)
+
+    def finish(i: int, rows: list[dict]) -> None:
+        cells = {k: _label(v) for k, v in pts[i].items()}
+        full = [{"point": i, **cells, **r} for r in rows]
+        rows_of[i] = full
+        if folder is not None:
+            text = json.dumps({"experiment": experiment, "point": cells, "rows": full})
+            atomic_write(_row_path(folder, i), lambda fh: fh.write(text.encode()))
+
+    n_workers = workers if workers is not None else (os.cpu_count() or 1)
+    if n_workers <= 1 or len(todo) <= 1:
+        for i in todo:
+            finish(i, _run_point(experiment, overrides[i], runs))
+    else:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads
+        with ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), mp_context=ctx) as pool:
+            futures = {pool.submit(_run_point, experiment, overrides[i], runs): i for i in todo}
+            try:
+                for fut in as_completed(futures):
+                    finish(futures[fut], fut.result())
+            except BrokenProcessPool as exc:
+                kept = f"; the finished rows are in {folder / 'rows'}" if folder else ""
+                raise DTCBFError(
+                    f"a sweep worker process died ({exc}){kept}; run the sweep again with "
+                    "resume=True (--resume) to finish it"
+                ) from exc
+    rows = [r for i in range(len(pts)) for r in rows_of[i]]
+    table = _write_table(folder, rows) if folder is not None else None
+    return SweepResult(rows, table, len(todo))
+
+
+def _write_table(folder: Path, rows: list[dict[str, Any]]) -> Path:
+    """``sweep.parquet`` (pyarrow) or ``sweep.csv``, written atomically."""
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        import csv
+        import io
+
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=columns)
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+        path = folder / "sweep.csv"
+        data = buf.getvalue().encode()
+        atomic_write(path, lambda fh: fh.write(data))
+        return path
+    table = pa.table({c: [r.get(c) for r in rows] for c in columns})
+    path = folder / "sweep.parquet"
+    atomic_write(path, lambda fh: pq.write_table(table, fh))
+    return path
