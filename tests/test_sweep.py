@@ -105,12 +105,15 @@ def test_a_sample_is_seeded_and_inside_its_ranges():
         ({"grid": {"gamma1": [0.3, 2.0]}}, r"point 1 \(gamma1=2.0\): gamma_1 .* outside \(0, 1\]"),
         ({"grid": {"gamma1": [0.3]}, "runs": ["filtered"]}, "not runs of example1 at any point"),
         ({}, "a grid .* or a sample"),
+        ({"grid": {"gamma1": [0.3]}, "seed": -1}, "seed = -1"),
+        ({"grid": {"gamma1": [0.3]}, "workers": 0}, "workers = 0"),
+        ({"grid": {"gamma1": [0.3]}, "runs": "hocbf"}, "list of run names"),
     ],
 )
 def test_bad_specs_fail_before_any_run(tmp_path, kwargs, match):
     out = tmp_path / "never"
     with pytest.raises(ConfigError, match=match):
-        sweeps.sweep("example1", settings=FAST, out=out, workers=1, **kwargs)
+        sweeps.sweep("example1", **{"settings": FAST, "out": out, "workers": 1, **kwargs})
     assert not out.exists()
 
 

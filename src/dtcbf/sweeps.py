@@ -194,6 +194,13 @@ def sweep(
 
     if experiment not in REGISTRY:
         raise ConfigError(f"experiment {experiment!r}; choose one of {', '.join(REGISTRY)}")
+    for label, value, low in (("seed", seed, 0), ("workers", workers, 1)):
+        if value is None and label == "workers":
+            continue
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ConfigError(f"{label} = {value!r}; give an integer >= {low}")
+    if runs is not None and (isinstance(runs, str) or not all(isinstance(r, str) for r in runs)):
+        raise ConfigError(f'runs = {runs!r}; give a list of run names, e.g. ["hocbf"]')
     pts = points(grid, sample, n, seed)
     base = _nested(dict(settings or {}))
     if runs is not None:
