@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     from pathlib import Path
 
     from ._version import __version__
-    from .experiments import REGISTRY
+    from .experiments import EXTRA, REGISTRY
 
     class _Parser(argparse.ArgumentParser):
         def error(self, message: str) -> Any:  # one line, no usage dump
@@ -89,7 +89,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "experiment",
-        choices=[*REGISTRY, "all"],
+        choices=[*REGISTRY, *EXTRA, "all"],
         help="experiment to run: " + ", ".join(REGISTRY) + ", or all",
     )
     rep.add_argument("--out", default="results", type=Path, help="output folder (default: results)")
@@ -140,7 +140,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub.add_parser("list", help="list the experiments")
     show = sub.add_parser("config", help="print an experiment's default settings as JSON")
-    show.add_argument("experiment", choices=list(REGISTRY))
+    show.add_argument("experiment", choices=[*REGISTRY, *EXTRA])
     return p
 
 
@@ -479,9 +479,9 @@ def _main(argv: Sequence[str] | None) -> int:
         _parser().print_help()
         return EXIT_USAGE
     if args.command == "list":
-        from .experiments import REGISTRY, get
+        from .experiments import EXTRA, REGISTRY, get
 
-        for name in REGISTRY:
+        for name in [*REGISTRY, *EXTRA]:
             print(f"{name:<10} {getattr(get(name), 'DESCRIPTION', '')}")
         return EXIT_OK
     if args.command == "config":

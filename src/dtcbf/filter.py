@@ -473,7 +473,8 @@ class SafetyFilter:
         (the kernel's C entry compiles now, about 0.5 s per structure)."""
         ev = self._ev
         if ev is not None and ev.kernel_ready and native() is not None:
-            ev.make_entry()  # type: ignore[attr-defined]
+            with saving():  # a Ctrl-C during Numba's compilation waits for its end
+                ev.make_entry()  # type: ignore[attr-defined]
             self._fp_data = self._first_pass_data()
             self._fp = first_pass
             self._layout = Layout(self.nz, self.n_rows, self.horizon, self._nx, self._nu)

@@ -282,8 +282,8 @@ def sweep(
     return SweepResult(rows, table, len(todo))
 
 
-def _write_table(folder: Path, rows: list[dict[str, Any]]) -> Path:
-    """``sweep.parquet`` (pyarrow) or ``sweep.csv``, written atomically."""
+def _write_table(folder: Path, rows: list[dict[str, Any]], stem: str = "sweep") -> Path:
+    """``<stem>.parquet`` (pyarrow) or ``<stem>.csv``, written atomically."""
     columns: list[str] = []
     for r in rows:
         columns += [k for k in r if k not in columns]
@@ -299,11 +299,11 @@ def _write_table(folder: Path, rows: list[dict[str, Any]]) -> Path:
         w.writeheader()
         for r in rows:
             w.writerow(r)
-        path = folder / "sweep.csv"
+        path = folder / f"{stem}.csv"
         data = buf.getvalue().encode()
         atomic_write(path, lambda fh: fh.write(data))
         return path
     table = pa.table({c: [r.get(c) for r in rows] for c in columns})
-    path = folder / "sweep.parquet"
+    path = folder / f"{stem}.parquet"
     atomic_write(path, lambda fh: pq.write_table(table, fh))
     return path

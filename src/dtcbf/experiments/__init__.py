@@ -8,17 +8,20 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-__all__ = ["REGISTRY", "get"]
+__all__ = ["REGISTRY", "EXTRA", "get"]
 
 REGISTRY: dict[str, str] = {
     "example1": "dtcbf.experiments.example1",
     "hocbf": "dtcbf.experiments.hocbf",
     "adaptive": "dtcbf.experiments.adaptive",
 }
+#: Experiments beyond the paper's, run by name only (not by ``reproduce all``).
+EXTRA: dict[str, str] = {"maps": "dtcbf.experiments.maps"}
 
 
 def get(name: str) -> ModuleType:
     """The module of experiment ``name`` (imported on demand: Matplotlib is optional)."""
-    if name not in REGISTRY:
+    where = REGISTRY.get(name) or EXTRA.get(name)
+    if where is None:
         raise KeyError(name)
-    return importlib.import_module(REGISTRY[name])
+    return importlib.import_module(where)

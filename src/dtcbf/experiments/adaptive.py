@@ -32,7 +32,9 @@ P1_READINGS = {"1e-8": 1e-8, "exp(-8)": exp(-8)}
 class Config:
     arm: ArmSetup = field(default_factory=ArmSetup)
     u1_max: float = 400.0  # [N m]
-    u1_mins: tuple[float, ...] = (-400.0, -300.0, -200.0)  # [N m]
+    u1_mins: tuple[float, ...] = field(
+        default=(-400.0, -300.0, -200.0), metadata={"any_length": True}
+    )  # [N m]
     fixed_gammas: tuple[float, float] = (0.8, 0.05)
     gamma1_star: float = 0.8  # also gamma1(0)
     gamma2_star: float = 0.05

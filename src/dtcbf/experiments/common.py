@@ -358,7 +358,7 @@ def _line(text: str) -> str:
     return " ".join(text.split())[:300]
 
 
-def _coerce(current: Any, value: Any, key: str) -> Any:
+def _coerce(current: Any, value: Any, key: str, any_length: bool = False) -> Any:
     from ..errors import ConfigError
 
     if dataclasses.is_dataclass(current):
@@ -389,7 +389,7 @@ def _coerce(current: Any, value: Any, key: str) -> Any:
     if isinstance(current, tuple):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{key} = {value!r}; expected a list like {list(current)!r}")
-        if current and len(value) != len(current) and not key.endswith("u1_mins"):
+        if current and len(value) != len(current) and not any_length:
             raise ConfigError(f"{key} has {len(value)} entries, expected {len(current)}")
         template = current[0] if current else 0.0
         return tuple(_coerce(template, v, f"{key}[{i}]") for i, v in enumerate(value))
@@ -415,14 +415,16 @@ def apply_overrides(config: Any, overrides: dict[str, Any], *, prefix: str = "")
 
     if not isinstance(overrides, dict):
         raise ConfigError(f"configuration must be an object of settings, got {overrides!r}")
-    fields = {f.name for f in dataclasses.fields(config)}
+    fields = {f.name: f for f in dataclasses.fields(config)}
     changes = {}
     for key, value in overrides.items():
         if key not in fields:
             raise ConfigError(
                 f"{prefix}{key} is not a setting of this experiment; known: {', '.join(sorted(fields))}"
             )
-        changes[key] = _coerce(getattr(config, key), value, f"{prefix}{key}")
+        # a list setting of any length declares it: field(..., metadata={"any_length": True})
+        free = bool(fields[key].metadata.get("any_length", False))
+        changes[key] = _coerce(getattr(config, key), value, f"{prefix}{key}", free)
     try:
         return dataclasses.replace(config, **changes)
     except ConfigError:  # from the configuration's own checks: it names the key already
