@@ -182,3 +182,17 @@ def test_cli_bad_spec_is_one_line_exit_2(tmp_path, spec, match):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("dtcbf: error: ") and match in lines[0]
+
+
+def test_the_progress_bar_counts_points(monkeypatch):
+    from dtcbf.experiments import common
+
+    calls = []
+    monkeypatch.setattr(common, "progress_bar", lambda label, total, unit: calls.append(
+        (label, total, unit)) or (lambda done, n: calls.append((done, n))))  # fmt: skip
+    sweeps.sweep("example1", grid={"gamma1": [0.2, 0.3, 0.4]}, settings=FAST, workers=1)
+    assert calls[0] == ("sweep example1", 3, "point")
+    assert calls[1:4] == [(1, 3), (2, 3), (3, 3)] and calls[-1] == (3, 3)
+    calls.clear()
+    sweeps.sweep("example1", grid={"gamma1": [0.2]}, settings=FAST, workers=1, progress=False)
+    assert calls == []

@@ -172,6 +172,7 @@ def sweep(
     out: str | os.PathLike[str] | None = None,
     workers: int | None = None,
     resume: bool = False,
+    progress: bool = True,
 ) -> SweepResult:
     """Run ``experiment`` at every point of ``grid`` or ``sample`` (module docstring).
 
@@ -185,6 +186,8 @@ def sweep(
         out: folder for ``rows/`` and the table (``None``: nothing written).
         workers: processes (default one per CPU; ``1`` runs here, without a pool).
         resume: keep the rows already in ``out/rows`` (from the same sweep) and run the rest.
+        progress: a progress bar of the points on stderr (tqdm, when installed; shown for
+            sweeps longer than a second).
 
     Raises:
         ConfigError: a bad spec or point, before any run starts (names it).
@@ -258,10 +261,41 @@ def sweep(
             text = json.dumps({"experiment": experiment, "point": cells, "rows": full})
             atomic_write(_row_path(folder, i), lambda fh: fh.write(text.encode()))
 
+    from .experiments.common import progress_bar
+
+    bar = progress_bar(f"sweep {experiment}", len(pts), unit="point") if progress else None
+    finished = [len(done)]
+
+    def record(i: int, rows: list[dict]) -> None:
+        finish(i, rows)
+        finished[0] += 1
+        if bar is not None:
+            bar(finished[0], len(pts))
+
+    try:
+        _execute(experiment, overrides, runs, todo, workers, folder, record)
+    finally:
+        if bar is not None:
+            bar(len(pts), len(pts))
+    rows = [r for i in range(len(pts)) for r in rows_of[i]]
+    table = _write_table(folder, rows) if folder is not None else None
+    return SweepResult(rows, table, len(todo))
+
+
+def _execute(
+    experiment: str,
+    overrides: list[dict[str, Any]],
+    runs: list[str] | None,
+    todo: list[int],
+    workers: int | None,
+    folder: Path | None,
+    record: Any,
+) -> None:
+    """Run the points ``todo``, here or in a process pool; ``record(i, rows)`` as each ends."""
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
     if n_workers <= 1 or len(todo) <= 1:
         for i in todo:
-            finish(i, _run_point(experiment, overrides[i], runs))
+            record(i, _run_point(experiment, overrides[i], runs))
     else:
         import multiprocessing
 
@@ -270,16 +304,13 @@ def sweep(
             futures = {pool.submit(_run_point, experiment, overrides[i], runs): i for i in todo}
             try:
                 for fut in as_completed(futures):
-                    finish(futures[fut], fut.result())
+                    record(futures[fut], fut.result())
             except BrokenProcessPool as exc:
                 kept = f"; the finished rows are in {folder / 'rows'}" if folder else ""
                 raise DTCBFError(
                     f"a sweep worker process died ({exc}){kept}; run the sweep again with "
                     "resume=True (--resume) to finish it"
                 ) from exc
-    rows = [r for i in range(len(pts)) for r in rows_of[i]]
-    table = _write_table(folder, rows) if folder is not None else None
-    return SweepResult(rows, table, len(todo))
 
 
 def _write_table(folder: Path, rows: list[dict[str, Any]], stem: str = "sweep") -> Path:

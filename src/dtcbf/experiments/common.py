@@ -154,7 +154,7 @@ def save_figure(fig: Any, path: Path) -> Path:
     return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=130))
 
 
-def progress_bar(label: str, total: int) -> Callable[[int, int], None] | None:
+def progress_bar(label: str, total: int, unit: str = "step") -> Callable[[int, int], None] | None:
     """A tqdm bar on stderr that shows itself only for runs longer than a second."""
     try:
         from tqdm import tqdm
@@ -167,7 +167,7 @@ def progress_bar(label: str, total: int) -> Callable[[int, int], None] | None:
         delay=1.0,
         mininterval=0.5,
         leave=False,
-        unit="step",
+        unit=unit,
     )
 
     def update(done: int, n: int) -> None:
