@@ -196,3 +196,44 @@ def test_the_progress_bar_counts_points(monkeypatch):
     calls.clear()
     sweeps.sweep("example1", grid={"gamma1": [0.2]}, settings=FAST, workers=1, progress=False)
     assert calls == []
+
+
+def test_the_same_sweep_on_a_dask_cluster(tmp_path, capsys):
+    """A LocalCluster through dask.distributed: the rows one process gives, and the CLI's
+    --scheduler reaches it."""
+    distributed = pytest.importorskip("distributed")
+    local = sweeps.sweep("example1", grid=GRID, settings=FAST, runs=["hocbf"], workers=1)
+    with (
+        distributed.LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):
+        remote = sweeps.sweep(
+            "example1", grid=GRID, settings=FAST, runs=["hocbf"], client=client,
+            out=tmp_path / "dask",
+        )  # fmt: skip
+        assert _deterministic(remote.rows) == _deterministic(local.rows)
+        spec = tmp_path / "spec.json"
+        spec.write_text(json.dumps({"experiment": "example1", "grid": {"gamma1": [0.2]},
+                                    "settings": FAST, "runs": ["hocbf"]}))  # fmt: skip
+        from dtcbf import cli
+
+        code = cli.main(["sweep", str(spec), "--out", str(tmp_path / "cli"),
+                         "--scheduler", cluster.scheduler_address])  # fmt: skip
+        assert code == 0, capsys.readouterr().err
+    assert "1 rows (1 points run, 0 resumed)" in capsys.readouterr().out
+
+
+def test_an_unreachable_scheduler_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"experiment": "example1", "grid": {"gamma1": [0.2]}}))
+    from dtcbf import cli
+
+    monkeypatch.setattr(cli, "SCHEDULER_TIMEOUT_S", 2)
+
+    code = cli.main(["sweep", str(spec), "--out", str(tmp_path / "o"),
+                     "--scheduler", "tcp://127.0.0.1:9"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "cannot connect" in err[0]

@@ -138,6 +138,10 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--resume", action="store_true", help="keep the rows already in OUT/rows, run the rest"
     )
+    sw.add_argument(
+        "--scheduler", default=None, metavar="ADDRESS",
+        help="run the points on this Dask scheduler (e.g. tcp://host:8786) instead of locally",
+    )  # fmt: skip
     sub.add_parser("list", help="list the experiments")
     show = sub.add_parser("config", help="print an experiment's default settings as JSON")
     show.add_argument("experiment", choices=[*REGISTRY, *EXTRA])
@@ -289,6 +293,7 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
 
 
 _SWEEP_KEYS = ("experiment", "grid", "sample", "n", "seed", "runs", "settings")
+SCHEDULER_TIMEOUT_S = 30  # how long --scheduler waits to connect
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -309,10 +314,28 @@ def _sweep(args: argparse.Namespace) -> int:
         problem = _check_writable(args.out)
         if problem is not None:
             raise ConfigError(f"--out {one_line(args.out, 80)}: {problem}")
-        result = sweep(
-            spec.pop("experiment"), **spec, out=args.out, workers=args.workers,
-            resume=args.resume,
-        )  # fmt: skip
+        client = None
+        if args.scheduler is not None:
+            try:
+                from distributed import Client
+            except ImportError as exc:
+                raise ConfigError(
+                    "--scheduler needs dask.distributed: pip install 'dtcbf[dask]'"
+                ) from exc
+            try:
+                client = Client(args.scheduler, timeout=SCHEDULER_TIMEOUT_S)
+            except Exception as exc:  # noqa: BLE001 - unreachable, refused, a bad address
+                raise ConfigError(
+                    f"--scheduler {args.scheduler}: cannot connect ({type(exc).__name__}: {exc})"
+                ) from exc
+        try:
+            result = sweep(
+                spec.pop("experiment"), **spec, out=args.out, workers=args.workers,
+                resume=args.resume, client=client,
+            )  # fmt: skip
+        finally:
+            if client is not None:
+                client.close()
     except ConfigError as exc:
         print(f"dtcbf: error: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
         return EXIT_USAGE

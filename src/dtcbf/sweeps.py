@@ -173,6 +173,7 @@ def sweep(
     workers: int | None = None,
     resume: bool = False,
     progress: bool = True,
+    client: Any = None,
 ) -> SweepResult:
     """Run ``experiment`` at every point of ``grid`` or ``sample`` (module docstring).
 
@@ -188,6 +189,8 @@ def sweep(
         resume: keep the rows already in ``out/rows`` (from the same sweep) and run the rest.
         progress: a progress bar of the points on stderr (tqdm, when installed; shown for
             sweeps longer than a second).
+        client: a ``dask.distributed.Client``: the points run on its cluster instead of a
+            local pool (the same rows; ``workers`` is then not used).
 
     Raises:
         ConfigError: a bad spec or point, before any run starts (names it).
@@ -273,13 +276,48 @@ def sweep(
             bar(finished[0], len(pts))
 
     try:
-        _execute(experiment, overrides, runs, todo, workers, folder, record)
+        if client is not None:
+            _execute_dask(client, experiment, overrides, runs, todo, folder, record)
+        else:
+            _execute(experiment, overrides, runs, todo, workers, folder, record)
     finally:
         if bar is not None:
             bar(len(pts), len(pts))
     rows = [r for i in range(len(pts)) for r in rows_of[i]]
     table = _write_table(folder, rows) if folder is not None else None
     return SweepResult(rows, table, len(todo))
+
+
+def _execute_dask(
+    client: Any,
+    experiment: str,
+    overrides: list[dict[str, Any]],
+    runs: list[str] | None,
+    todo: list[int],
+    folder: Path | None,
+    record: Any,
+) -> None:
+    """Run the points ``todo`` on a Dask cluster; ``record(i, rows)`` as each ends."""
+    try:
+        from distributed import as_completed as dask_completed
+    except ImportError as exc:
+        raise ConfigError("client= needs dask.distributed: pip install 'dtcbf[dask]'") from exc
+    futures = {
+        client.submit(_run_point, experiment, overrides[i], runs, pure=False): i for i in todo
+    }
+    try:
+        for fut in dask_completed(list(futures)):
+            record(futures[fut], fut.result())
+    except DTCBFError:
+        raise
+    except Exception as exc:  # a killed worker, a lost scheduler
+        kept = f"; the finished rows are in {folder / 'rows'}" if folder else ""
+        raise DTCBFError(
+            f"the Dask cluster failed the sweep ({type(exc).__name__}: {exc}){kept}; run the "
+            "sweep again with resume=True (--resume) to finish it"
+        ) from exc
+    finally:
+        client.cancel(list(futures))
 
 
 def _execute(
