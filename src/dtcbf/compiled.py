@@ -528,7 +528,7 @@ class CompiledEvaluator(HostEvaluator):
         self._agreed = False
         self.entry: Any = None  # the kernel's C entry, once wanted
         self.entry_wanted = False
-        self._pairs: np.ndarray | None = None
+        self._pairs: dict[float, np.ndarray] = {}
         self._aux_key: Any = None
         self._aux_flat = _EMPTY
 
@@ -555,6 +555,15 @@ class CompiledEvaluator(HostEvaluator):
             sqp_compiled.load()
         return self.entry
 
+    def hessian_stencil_arrays(self, step: float) -> tuple[np.ndarray, np.ndarray]:
+        """The Hessian stencil's offsets and its variable pairs as an ``(n, 2)`` int64 array,
+        as the compiled SQP takes them (built once per ``step``)."""
+        offsets, pairs = self._hessian_stencil(step)
+        arr = self._pairs.get(step)
+        if arr is None:
+            arr = self._pairs[step] = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+        return offsets, arr
+
     def compiled_sqp(
         self, ctx: StepContext, z_start: np.ndarray, options: Any, row_scale: np.ndarray,
         curved: bool,
@@ -574,14 +583,12 @@ class CompiledEvaluator(HostEvaluator):
         if self.entry is None or nat is None:
             self.entry_wanted = nat is not None
             return None
-        offsets, pairs = self._hessian_stencil(options.hess_step)
-        if self._pairs is None or self._pairs.shape[0] != len(pairs):
-            self._pairs = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+        offsets, pairs = self.hessian_stencil_arrays(options.hess_step)
         z, converged, its, reason, flag = sqp_kernel(
             self.entry.address, ctx.x, ctx.k, self._flat(ctx.aux), self.kernel.P,
             np.ascontiguousarray(z_start, dtype=float), ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs,
             np.ascontiguousarray(row_scale, dtype=float), options.tol, options.margin,
-            options.grad_step, options.hess_step, offsets, self._pairs, options.max_iter,
+            options.grad_step, options.hess_step, offsets, pairs, options.max_iter,
             bool(curved), self.horizon, nat.address, nat.settings,
         )  # fmt: skip
         if reason == RAISED:

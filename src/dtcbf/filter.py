@@ -505,13 +505,12 @@ class SafetyFilter:
         """The first pass's arguments that do not change from step to step (for the options
         they were read from)."""
         opts, nat, ev = self.options, native(), self._ev
-        offsets, pairs = ev._hessian_stencil(opts.hess_step)  # type: ignore[union-attr]
+        offsets, pairs = ev.hessian_stencil_arrays(opts.hess_step)  # type: ignore[union-attr]
         return opts, (
             self._x_target, self._lower, self._upper, self._far_lower, self._far_upper, self._D,
             self._cost_r, self._H, self._probe_R, opts.margin * opts.tol, opts.tol,
             opts.affine_tol, self.n_rows, self.horizon, nat.address, nat.settings,  # type: ignore[union-attr]
-            self._Hs, opts.grad_step, opts.hess_step, offsets,
-            np.array(pairs, dtype=np.int64).reshape(-1, 2), opts.max_iter, opts.margin,
+            self._Hs, opts.grad_step, opts.hess_step, offsets, pairs, opts.max_iter, opts.margin,
         )  # fmt: skip
 
     # -- state ------------------------------------------------------------------------------

@@ -41,7 +41,6 @@ from .numerics import (
     stencil_jacobian,
 )
 from .rows_abi import rows_ok as _rows
-from .solvers.daqp_native import BIG, quadprog
 from .solvers.sqp_compiled import RAISED, _difference_jacobian, _solve, sqp_kernel
 
 __all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "load"]
@@ -151,10 +150,9 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     prediction is written to."""
     nz = D.shape[0]
     nrows = G.shape[1]
-    (z0, _, fs, zc, excess, g0, curvature, scales, _, _, norms, affine_f, _, J, _,
+    (z0, _, fs, zc, excess, g0, curvature, scales, _, _, norms, affine_f, _, J, xs,
      _) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
     Z1 = np.empty((1, nz))
-    xs = _views(out, nz, nrows, horizon, nx)[14]
     for r in range(nrows):
         g0[r] = G[0, r]
         if not abs(g0[r]) < np.inf:
@@ -176,19 +174,12 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     if curved:
         return _CURVED, Z1, xs
     # the exact QP, rows tightened by the margin (solve_qp)
-    m = A.shape[0]
-    bupper = np.empty(nz + m)
-    blower = np.empty(nz + m)
+    lbs = np.empty(nz)
+    ubs = np.empty(nz)
     for i in range(nz):
-        bupper[i] = min(upper[i] / D[i], BIG)
-        blower[i] = max(lower[i] / D[i], -BIG)
-    for j in range(m):
-        bupper[nz + j] = BIG
-        blower[nz + j] = max(b[j] + margin, -BIG)
-    zeta = np.empty(nz)
-    lam = np.empty(nz + m)
-    flag, _ = quadprog(qp, settings, H, fs, A, bupper, blower, np.zeros(nz + m, np.int32),
-                       zeta, lam)  # fmt: skip
+        lbs[i] = lower[i] / D[i]
+        ubs[i] = upper[i] / D[i]
+    flag, zeta, _ = _solve(qp, settings, H, fs, A, b + margin, lbs, ubs)
     if flag != 1 and flag != 2:
         return PROBED, Z1, xs
     # the check's first half (verify): the candidate clipped into the box
