@@ -282,3 +282,71 @@ def test_an_interrupt_swallowed_by_a_callback_is_delivered_again(tmp_path, capsy
     assert cli.main(["reproduce", "hocbf", "--out", str(tmp_path)]) == 130
     err = capsys.readouterr().err
     assert message_lines(err) == ["dtcbf: interrupted"], err
+
+
+# -- an interrupt inside Numba's compiler ---------------------------------------------------
+# llvmlite destroys a module in ``LLVMPY_LinkModules`` and detaches its ``ModuleRef`` on the
+# next line: a KeyboardInterrupt raised in between makes the ``ModuleRef`` free the module a
+# second time when it is collected (a double free or a segmentation fault at exit, seen once in
+# CI). The script sends the signal from inside that C call's wrapper, so that its handler runs
+# exactly there, in every run.
+_IN_THE_LINKER = r"""
+import os, signal, sys
+import numba
+from llvmlite.binding import ffi
+from dtcbf import cli
+
+original = ffi.lib.LLVMPY_LinkModules
+sent = []
+
+class SignalAfterTheCall:
+    argtypes, restype = original.argtypes, original.restype
+
+    def __call__(self, *args):
+        out = original(*args)
+        if not sent:
+            sent.append(1)
+            os.kill(os.getpid(), signal.SIG{sig})  # its handler runs before this returns
+        return out
+
+ffi.lib._fntab["LLVMPY_LinkModules"] = SignalAfterTheCall()
+
+def compile_something(argv):
+    numba.njit(lambda x: x + 1.0)(1.0)
+    import gc, time
+    gc.collect()  # a ModuleRef left attached would free its module again here
+    time.sleep(5.0)  # the interrupt arrives here, ms after the compiler's lock is released
+    print("not interrupted", file=sys.stderr)
+    return 0
+
+cli._main = compile_something
+code = cli.main([])
+import gc
+gc.collect()
+print("linker calls signalled:", len(sent), file=sys.stderr)
+sys.exit(code)
+"""
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.parametrize("sig", ["INT", "TERM"])
+def test_an_interrupt_inside_numbas_compiler_waits_for_its_end(tmp_path, sig):
+    """The interrupt is delivered once the compiler lock is released: one line, exit 130, and
+    the process does not crash on the module llvmlite had already destroyed."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run(
+        [sys.executable, "-c", _IN_THE_LINKER.replace("{sig}", sig)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert "linker calls signalled: 1" in proc.stderr, proc.stderr
+    assert proc.returncode == 130, (proc.returncode, proc.stderr)
+    assert message_lines(proc.stderr) == ["dtcbf: interrupted", "linker calls signalled: 1"]
+
+
+def test_compiling_is_numbas_compiler_lock():
+    import numba.core.compiler_lock as lock
+
+    assert not _interrupts.compiling()
+    with lock.global_compiler_lock:
+        assert _interrupts.compiling()
+    assert not _interrupts.compiling()

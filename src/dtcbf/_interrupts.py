@@ -1,17 +1,21 @@
 """Interrupt bookkeeping shared by the command line and the experiments (no heavy imports).
 
 The command line's SIGINT handler counts every interrupt and defers one that arrives inside a
-:func:`saving` section (results being written), so a Ctrl-C never leaves a half-saved folder.
+:func:`saving` section (results being written), so a Ctrl-C never leaves a half-saved folder,
+and one that arrives while Numba compiles (:func:`compiling`), so it never cuts LLVM's
+bookkeeping in half.
 """
 
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Iterator
 
 __all__ = [
     "saving",
     "is_saving",
+    "compiling",
     "defer_interrupt",
     "interrupts",
     "note_interrupt",
@@ -50,6 +54,26 @@ def saving() -> Iterator[None]:
 def is_saving() -> bool:
     """Whether a :func:`saving` section is running."""
     return _SAVING[0] > 0
+
+
+def compiling() -> bool:
+    """Whether this thread is inside Numba's compiler (it holds Numba's global compiler lock:
+    compiling, or loading a cached function).
+
+    An exception raised there by a signal handler can land between one of llvmlite's C calls
+    and the Python bookkeeping that follows it — e.g. after ``LLVMPY_LinkModules`` destroyed a
+    module and before its ``ModuleRef`` is detached — and the module is then freed a second time
+    (``free(): double free detected``, a segmentation fault at exit: seen once in CI, and made
+    to happen every time by raising right after that call, see the tests). The command line's
+    handler therefore delivers an interrupt only once the lock is released.
+    """
+    lock_module = sys.modules.get("numba.core.compiler_lock")
+    if lock_module is None:  # Numba not imported: nothing compiles
+        return False
+    try:
+        return bool(lock_module.global_compiler_lock.is_locked())
+    except Exception:  # another Numba's lock: do not stand in the interrupt's way
+        return False
 
 
 def defer_interrupt() -> None:

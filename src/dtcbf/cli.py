@@ -380,6 +380,9 @@ def _bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+_REDELIVER_S = 0.002  # how soon a postponed interrupt is tried again
+
+
 def _on_interrupt(signum: int, frame: object) -> None:
     """SIGINT (or SIGTERM): the first raises ``KeyboardInterrupt`` (deferred while results are written);
     the second is acknowledged, so the partial results it would cut short are saved; a third
@@ -390,7 +393,18 @@ def _on_interrupt(signum: int, frame: object) -> None:
         return
     if n == 2:
         return
+    if _io.compiling():
+        _later()
+        return
     raise KeyboardInterrupt
+
+
+def _later() -> None:
+    """Deliver the interrupt again shortly, by SIGALRM (:func:`_on_redeliver`): raised inside a
+    garbage-collection callback it would be lost, raised inside Numba's compiler it could make
+    LLVM free a module twice (:func:`dtcbf._interrupts.compiling`)."""
+    _io.swallowed()
+    signal.setitimer(signal.ITIMER_REAL, _REDELIVER_S)
 
 
 def _unraisable(previous: Any) -> Any:
@@ -400,9 +414,7 @@ def _unraisable(previous: Any) -> Any:
 
     def hook(unraisable: Any) -> None:
         if isinstance(unraisable.exc_value, KeyboardInterrupt):
-            _io.swallowed()
-            # delivered again by SIGALRM shortly after, outside the callback
-            signal.setitimer(signal.ITIMER_REAL, 0.002)
+            _later()  # delivered again shortly after, outside the callback
             return
         previous(unraisable)
 
@@ -410,11 +422,15 @@ def _unraisable(previous: Any) -> Any:
 
 
 def _on_redeliver(signum: int, frame: object) -> None:
-    """SIGALRM after a swallowed interrupt: raise it (deferred while results are written)."""
+    """SIGALRM after a swallowed or postponed interrupt: raise it (deferred while results are
+    written, postponed again while Numba compiles)."""
     if not _io.take_swallowed():
         return
     if _io.is_saving():
         _io.defer_interrupt()
+        return
+    if _io.compiling():
+        _later()
         return
     raise KeyboardInterrupt
 
@@ -455,6 +471,8 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
     try:
         try:
             code = _main(argv)
+            if _io.take_swallowed():  # postponed, and the command ended before its delivery
+                raise KeyboardInterrupt
         except KeyboardInterrupt:
             print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)
             code = EXIT_INTERRUPTED
