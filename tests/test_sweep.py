@@ -27,7 +27,7 @@ def _deterministic(rows):
 
 
 def test_rows_are_the_runs_summaries(tmp_path):
-    res = sweeps.sweep("example1", grid=GRID, settings=FAST, out=tmp_path, workers=1)
+    res = sweeps.sweep("example1", grid=GRID, settings=FAST, out=tmp_path, workers=1, batch=False)
     assert res.computed == 4 and len(res.rows) == 8  # 4 points x (hocbf, unfiltered)
     assert [r["point"] for r in res.rows] == [0, 0, 1, 1, 2, 2, 3, 3]
     # the third point, run directly
@@ -46,6 +46,27 @@ def test_rows_are_the_runs_summaries(tmp_path):
     assert len(table) == 8 and list(table["gamma1"]) == [r["gamma1"] for r in res.rows]
 
 
+def _close(a, b):
+    """Rows equal, their floats to 1e-9 relative (a batched step's plant is the compiled
+    prediction of the system's step: the same to rounding)."""
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], float) and isinstance(b[k], float):
+            assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), k
+        else:
+            assert a[k] == b[k], k
+
+
+@pytest.mark.parametrize("experiment", ["example1", "hocbf"])
+def test_batched_points_give_the_rows_of_points_run_alone(experiment):
+    grid = GRID if experiment == "example1" else {"gammas.h1": [[0.9, 0.1], [0.5, 0.5], [0.3, 0.9]]}
+    settings = FAST if experiment == "example1" else {"arm.steps": 400}
+    alone = sweeps.sweep(experiment, grid=grid, settings=settings, workers=1, batch=False)
+    together = sweeps.sweep(experiment, grid=grid, settings=settings, workers=1)
+    for a, b in zip(_deterministic(alone.rows), _deterministic(together.rows)):
+        _close(a, b)
+
+
 def test_a_process_pool_gives_the_same_rows(tmp_path):
     one = sweeps.sweep("example1", grid=GRID, settings=FAST, runs=["hocbf"], workers=1)
     pool = sweeps.sweep(
@@ -54,25 +75,30 @@ def test_a_process_pool_gives_the_same_rows(tmp_path):
     assert _deterministic(pool.rows) == _deterministic(one.rows)
 
 
-def test_an_interrupted_sweep_resumes_without_redoing_rows(tmp_path, monkeypatch):
-    real = sweeps._run_point
-    calls = []
+@pytest.mark.parametrize("batch", [False, True])
+def test_an_interrupted_sweep_resumes_without_redoing_rows(tmp_path, monkeypatch, batch):
+    real = sweeps._run_points
+    calls: list[int] = []
 
-    def interrupted(experiment, overrides, runs):
-        if len(calls) == 2:
+    stop_at = 1 if batch else 2  # batched: two tasks of two points
+
+    def interrupted(experiment, overrides, runs, batch):
+        if len(calls) == stop_at:
             raise KeyboardInterrupt
-        calls.append(overrides)
-        return real(experiment, overrides, runs)
+        calls.append(len(overrides))
+        return real(experiment, overrides, runs, batch)
 
-    monkeypatch.setattr(sweeps, "_run_point", interrupted)
+    monkeypatch.setattr(sweeps, "_run_points", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        sweeps.sweep("example1", grid=GRID, settings=FAST, out=tmp_path, workers=1)
-    assert len(list((tmp_path / "rows").glob("*.json"))) == 2  # the finished rows are kept
+        sweeps.sweep("example1", grid=GRID, settings=FAST, out=tmp_path, workers=1, batch=batch)
+    kept = sum(calls)  # the points of the two tasks that finished
+    assert kept == 2
+    assert len(list((tmp_path / "rows").glob("*.json"))) == kept  # the finished rows are kept
     with pytest.raises(ConfigError, match="resume"):
         sweeps.sweep("example1", grid=GRID, settings=FAST, out=tmp_path, workers=1)
-    monkeypatch.setattr(sweeps, "_run_point", real)
+    monkeypatch.setattr(sweeps, "_run_points", real)
     res = sweeps.sweep("example1", grid=GRID, settings=FAST, out=tmp_path, workers=1, resume=True)
-    assert res.computed == 2
+    assert res.computed == 4 - kept
     fresh = sweeps.sweep("example1", grid=GRID, settings=FAST, workers=1)
     assert _deterministic(res.rows) == _deterministic(fresh.rows)
 

@@ -46,6 +46,8 @@ _WHERE: dict[str, str] = {
     "SimulationInterrupted": "simulation",
     "Trajectory": "simulation",
     "simulate": "simulation",
+    "simulate_batch": "batch",
+    "BatchInterrupted": "batch",
     "check_picklable": "portable",
     "sweep": "sweeps",
     "SweepResult": "sweeps",
@@ -58,6 +60,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from .adaptive import AdaptiveCBF, GainCLF
     from .barriers import Barrier, box, half_space, joint_limits, lower_limit, upper_limit
+    from .batch import BatchInterrupted, simulate_batch
     from .blocks import ConstraintBlock
     from .cbf import HighOrderCBF, detect_relative_degree, psi_table
     from .classk import ClassK, Linear
@@ -128,6 +131,8 @@ __all__ = [
     "Status",
     "StepProblem",
     "simulate",
+    "simulate_batch",
+    "BatchInterrupted",
     "check_picklable",
     "sweep",
     "SweepResult",

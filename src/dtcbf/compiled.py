@@ -69,6 +69,9 @@ class _Part:
     fn: Any
     params: np.ndarray
     data: bool = True
+    # a system's step split into the part without u and the rest (kernels.make_manipulator_step):
+    # (prepare(x, k, p, scratch), finish(x, u, k, p, scratch, out), scratch size), or None
+    split: tuple[Any, Any, int] | None = None
 
 
 _LOCK = threading.Lock()
@@ -205,7 +208,10 @@ def system_part(system: Any) -> _Part:
 
     label = f"the step of system {system.name!r}"
     if type(system) is LinearSystem:
-        return _Part(kernels.linear_step, np.concatenate([system.A.ravel(), system.B.ravel()]))
+        return _Part(
+            kernels.linear_step, np.concatenate([system.A.ravel(), system.B.ravel()]),
+            split=(kernels.linear_prepare, kernels.linear_finish, system.nx),
+        )  # fmt: skip
     if type(system) is DiscreteManipulator:
         if system.policy != "unit":
             raise NotCompilable(
@@ -233,10 +239,14 @@ def _manipulator_part(system: Any, label: str) -> _Part:
         pm = _EMPTY
     with _LOCK:
         key = ("manipulator", inertia, force)
-        step = _KERNELS.get(key)
-        if step is None:
-            step = _KERNELS[key] = kernels.make_manipulator_step(inertia, force)
-    return _Part(step, np.concatenate([[system.T], np.asarray(pm, dtype=float)]))
+        fns = _KERNELS.get(key)
+        if fns is None:
+            fns = _KERNELS[key] = kernels.make_manipulator_step(inertia, force)
+    step, prepare, finish = fns
+    return _Part(
+        step, np.concatenate([[system.T], np.asarray(pm, dtype=float)]),
+        split=(prepare, finish, kernels.manipulator_scratch(system.nu)),
+    )  # fmt: skip
 
 
 def barrier_part(barrier: Any) -> _Part:
@@ -429,6 +439,44 @@ class RowsKernel:
         return out, xs
 
 
+def _rollout(
+    code: _Code, part: _Part, fn: str, data: str, horizon: int, nx: int, nu: int
+) -> list[str]:
+    """The candidates' loop and each one's rollout ``xs[0..horizon]`` under its input held.
+    A step split into the part without ``u`` and the rest (:attr:`_Part.split`) prepares its
+    first step once for every candidate (they share ``x_k``) and writes into ``xs`` without
+    allocating; any other step is called as it is and its state copied."""
+    head = [
+        "    for b in range(Z.shape[0]):",
+        f"        for c in range({nu}):",
+        "            u[c] = Z[b, c]",
+        f"        for c in range({nx}):",
+        "            xs[0, c] = x[c]",
+    ]
+    if part.split is None or horizon == 0:
+        return head + [
+            f"        for i in range({horizon}):",
+            f"            y = {fn}(xs[i], u, k + i{data})",
+            f"            if y.shape[0] != {nx}:",
+            "                raise ValueError('the step returned a state of another size')",
+            f"            for c in range({nx}):",
+            "                xs[i + 1, c] = y[c]",
+        ]
+    prepare, finish, size = part.split
+    pre, _ = code.bind(_Part(prepare, _EMPTY, data=False))  # the step's own data: ``data``
+    fin, _ = code.bind(_Part(finish, _EMPTY, data=False))
+    return [
+        f"    first = np.empty({size})",
+        f"    later = np.empty({size})",
+        f"    {pre}(x, k{data}, first)",
+        *head,
+        f"        {fin}(x, u, k{data}, first, xs[1])",
+        f"        for i in range(1, {horizon}):",
+        f"            {pre}(xs[i], k + i{data}, later)",
+        f"            {fin}(xs[i], u, k + i{data}, later, xs[i + 1])",
+    ]
+
+
 def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     """The filter's rows as one kernel (module docstring); raises :class:`NotCompilable`."""
     from .adaptive import AdaptiveCBF
@@ -436,7 +484,8 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     from .clf import CLF
 
     code = _Code()
-    sys_fn, sys_data = code.bind(system_part(system))
+    sys_part = system_part(system)
+    sys_fn, sys_data = code.bind(sys_part)
     nu, nx = system.nu, system.nx
     horizon = max([b.horizon for b in blocks], default=0)
     row, extra, aux = 0, nu, 0
@@ -463,16 +512,8 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         f"    w = np.empty({width})",
         f"    S = np.empty({width})",
         f"    pth = np.empty(({width}, {width}))",
-        "    for b in range(Z.shape[0]):",
-        f"        u = Z[b, :{nu}].copy()",
-        f"        for c in range({nx}):",
-        "            xs[0, c] = x[c]",
-        f"        for i in range({horizon}):",
-        f"            y = {sys_fn}(xs[i], u, k + i{sys_data})",
-        f"            if y.shape[0] != {nx}:",
-        "                raise ValueError('the step returned a state of another size')",
-        f"            for c in range({nx}):",
-        "                xs[i + 1, c] = y[c]",
+        f"    u = np.empty({nu})",
+        *_rollout(code, sys_part, sys_fn, sys_data, horizon, nx, nu),
         *code.lines,
         f"    for i in range({horizon + 1}):",
         f"        for c in range({nx}):",

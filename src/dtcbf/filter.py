@@ -513,6 +513,39 @@ class SafetyFilter:
             self._Hs, opts.grad_step, opts.hess_step, offsets, pairs, opts.max_iter, opts.margin,
         )  # fmt: skip
 
+    def _batch_spec(self) -> tuple[tuple[Any, ...], dict[str, Any]] | str:
+        """What :mod:`dtcbf.batch` needs to advance this filter with others in one compiled
+        call: ``(key, data)`` -- scenarios with equal ``key`` share a rows kernel, its C entry
+        and every number but the stacked ``data`` -- or why it cannot be batched. Call after
+        :meth:`prepare`."""
+        ev = self._ev
+        if ev is None or not getattr(ev, "kernel_ready", False):
+            return f"its engine is {self.engine!r}, not the compiled engine"
+        if self._stateful:
+            return "its blocks have auxiliary states that move (adaptive gains)"
+        if native() is None:
+            return "DAQP's C entry is not available to compiled code"
+        if self._fp is None and not self._fp_off:
+            self._compile_first_pass()
+        if self._fp is None or self._fp_off:
+            return "its compiled first pass is off"
+        if self._fp_data[0] is not self.options:
+            self._fp_data = self._first_pass_data()
+        cev: Any = ev
+        d = self._fp_data[1]
+        shared = d[9:12] + d[12:16] + d[17:23]  # the options' numbers, sizes, the QP, stencils
+        key = (
+            cev.entry.address, cev.kernel.fn, self._nx, self._nu, self.nz, cev.kernel.P.shape,
+            self._probe_R.shape, self._x_target.shape,
+            tuple(a.tobytes() if isinstance(a, np.ndarray) else a for a in shared),
+        )  # fmt: skip
+        data = dict(
+            rows=cev.entry.address, AUX=cev._flat(self.aux), P=cev.kernel.P, XT=d[0], LO=d[1],
+            UP=d[2], FLO=d[3], FUP=d[4], D=d[5], CR=d[6], H=d[7], R=d[8], Hs=d[16],
+            shared=shared,
+        )  # fmt: skip
+        return key, data
+
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
         """Restore every block's auxiliary state (adaptive gains) to its initial value."""

@@ -43,7 +43,7 @@ from .numerics import (
 from .rows_abi import rows_ok as _rows
 from .solvers.sqp_compiled import RAISED, _difference_jacobian, _solve, sqp_kernel
 
-__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "load"]
+__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "batch_step", "load"]
 
 SOLVED, PROBED, REDO = 0, 1, 2
 
@@ -368,6 +368,34 @@ def first_pass(  # type: ignore[no-untyped-def]
     if not _rows(rows, x, k, Z1, aux, P, G1, xs_out):
         return REDO, out
     return _check(out, G1, D.shape[0], u_nom.shape[0], horizon, nx, tol), out
+
+
+@numba.njit(error_model="numpy", cache=True)
+def batch_step(  # type: ignore[no-untyped-def]
+    rows, X, k, AUX, P, UN, XT, LO, UP, FLO, FUP, D, CR, H, R, margin, tol, affine_tol, nrows,
+    horizon, qp, settings, Hs, grad_step, hess_step, offsets, pairs, max_iter, sqp_margin, OUT,
+    outcome, XN,
+):  # fmt: skip
+    """:func:`first_pass` for each scenario ``s`` of a batch (:mod:`dtcbf.batch`): its state
+    ``X[s]``, its data in row ``s`` of every stacked argument, the numbers the scenarios share
+    as they are; the outcome in ``outcome[s]``, the outputs in ``OUT[s]`` (:class:`Layout`),
+    and, when :data:`SOLVED`, the next state (the step's prediction at the returned input, the
+    second row of ``xs``) in ``XN[s]``. The scenarios' arithmetic is each one's own: a
+    scenario's results do not depend on the others in the batch."""
+    nx = X.shape[1]
+    base = OUT.shape[1] - 4 - (horizon + 1) * nx + nx  # xs[1] in the Layout
+    for s in range(X.shape[0]):
+        o, out = first_pass(
+            rows, X[s], k, AUX[s], P[s], UN[s], XT[s], LO[s], UP[s], FLO[s], FUP[s], D[s], CR[s],
+            H[s], R[s], margin, tol, affine_tol, nrows, horizon, qp, settings, Hs[s], grad_step,
+            hess_step, offsets, pairs, max_iter, sqp_margin,
+        )  # fmt: skip
+        outcome[s] = o
+        for i in range(out.shape[0]):
+            OUT[s, i] = out[i]
+        if o == SOLVED:
+            for c in range(nx):
+                XN[s, c] = out[base + c]
 
 
 def load() -> None:

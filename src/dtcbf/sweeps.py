@@ -20,6 +20,12 @@ worker) loses nothing, and ``resume=True`` skips the rows already there. The tab
 ``DIR/sweep.parquet`` (pyarrow) or, without pyarrow, ``DIR/sweep.csv``; both load with pandas.
 Rows are deterministic except the step times: whichever way a sweep ran, the same points give
 the same rows.
+
+The filtered runs of up to :data:`CHUNK` consecutive points are advanced together
+(:func:`dtcbf.simulate_batch`: one compiled call per step for all of them, each point's
+numbers its own); a scenario's results do not depend on which others share its batch, so the
+chunking (local pool or Dask) does not change a row. ``batch=False`` runs every point alone
+(the same rows to rounding: the plant of a batched step is the compiled prediction).
 """
 
 from __future__ import annotations
@@ -40,7 +46,9 @@ import numpy as np
 from .errors import ConfigError, DTCBFError
 from .io import atomic_write
 
-__all__ = ["sweep", "SweepResult", "points"]
+__all__ = ["sweep", "SweepResult", "points", "CHUNK"]
+
+CHUNK = 32  # points advanced together in one task (batch=True)
 
 
 @dataclass(frozen=True)
@@ -121,39 +129,72 @@ def _label(value: Any) -> Any:
     return json.dumps(value)
 
 
-def _run_point(experiment: str, overrides: dict[str, Any], runs: list[str] | None) -> list[dict]:
-    """The rows of one point: its runs simulated and summarised (in a worker process)."""
-    from .experiments.common import run_summary
+def _run_points(
+    experiment: str, overrides: list[dict[str, Any]], runs: list[str] | None, batch: bool = True
+) -> list[list[dict]]:
+    """The rows of each point: its runs simulated and summarised (in a worker process). With
+    ``batch``, the points' filtered runs are advanced together (:func:`dtcbf.simulate_batch`:
+    the same results to rounding, one compiled call per step for all of them)."""
+    from .batch import simulate_batch
     from .simulation import simulate
 
     module = __import__(f"dtcbf.experiments.{experiment}", fromlist=["run_specs"])
-    cfg = _config(experiment, overrides)
-    out = []
-    for spec in module.run_specs(cfg):
-        if runs is not None and spec.name not in runs:
-            continue
-        tr = simulate(
-            spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
-            barriers=spec.barriers,
+    specs = []
+    for p, ov in enumerate(overrides):
+        for spec in module.run_specs(_config(experiment, ov)):
+            if runs is None or spec.name in runs:
+                specs.append((p, spec))
+    trajs: dict[int, Any] = {}
+    together: dict[int, list[int]] = {}  # steps -> the specs batched together
+    for j, (_, spec) in enumerate(specs):
+        if batch and spec.filter is not None and spec.barriers is None:
+            together.setdefault(spec.steps, []).append(j)
+        else:
+            trajs[j] = simulate(
+                spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
+                barriers=spec.barriers,
+            )  # fmt: skip
+    for steps, js in together.items():
+        batched = simulate_batch(
+            [specs[j][1].filter for j in js], [specs[j][1].x0 for j in js], steps=steps,
+            nominal=[specs[j][1].nominal for j in js],
         )  # fmt: skip
-        s = run_summary(spec.name, tr, u_min=spec.u_min, u_max=spec.u_max, adaptive=spec.adaptive)
-        du = np.linalg.norm(tr.u - tr.u_nom, axis=1) if tr.steps else np.zeros(0)
-        row = {
-            "run": spec.name,
-            "adaptive": s["adaptive"],
-            "steps": s["steps"],
-            "infeasible_steps": s["infeasible_steps"],
-            "first_infeasible_step": s["first_infeasible_step"],
-            "max_violation": s["max_violation"],
-            "max_input_violation": s["max_input_violation"],
-            "mean_intervention": float(np.mean(du)) if du.size else 0.0,
-            "max_intervention": float(np.max(du)) if du.size else 0.0,
-            "solve_time_us.median": s["solve_time_us"]["median"],
-            "solve_time_us.p99": s["solve_time_us"]["p99"],
-        }
-        row.update({f"min_barrier.{k}": v for k, v in s["min_barrier"].items()})
-        out.append(row)
+        trajs.update(zip(js, batched))
+    out: list[list[dict]] = [[] for _ in overrides]
+    for j, (p, spec) in enumerate(specs):
+        out[p].append(_row(spec, trajs[j]))
     return out
+
+
+def _row(spec: Any, tr: Any) -> dict[str, Any]:
+    from .experiments.common import run_summary
+
+    s = run_summary(spec.name, tr, u_min=spec.u_min, u_max=spec.u_max, adaptive=spec.adaptive)
+    du = np.linalg.norm(tr.u - tr.u_nom, axis=1) if tr.steps else np.zeros(0)
+    row = {
+        "run": spec.name,
+        "adaptive": s["adaptive"],
+        "steps": s["steps"],
+        "infeasible_steps": s["infeasible_steps"],
+        "first_infeasible_step": s["first_infeasible_step"],
+        "max_violation": s["max_violation"],
+        "max_input_violation": s["max_input_violation"],
+        "mean_intervention": float(np.mean(du)) if du.size else 0.0,
+        "max_intervention": float(np.max(du)) if du.size else 0.0,
+        "solve_time_us.median": s["solve_time_us"]["median"],
+        "solve_time_us.p99": s["solve_time_us"]["p99"],
+    }
+    row.update({f"min_barrier.{k}": v for k, v in s["min_barrier"].items()})
+    return row
+
+
+def _chunks(todo: list[int], n_workers: int, batch: bool) -> list[list[int]]:
+    """The points in tasks: one each without batching, else up to :data:`CHUNK` consecutive
+    points, at least two tasks per worker when there are enough points."""
+    if not batch:
+        return [[i] for i in todo]
+    size = max(1, min(CHUNK, -(-len(todo) // (2 * max(n_workers, 1)))))
+    return [todo[a : a + size] for a in range(0, len(todo), size)]
 
 
 def _row_path(out: Path, index: int) -> Path:
@@ -174,6 +215,7 @@ def sweep(
     resume: bool = False,
     progress: bool = True,
     client: Any = None,
+    batch: bool = True,
 ) -> SweepResult:
     """Run ``experiment`` at every point of ``grid`` or ``sample`` (module docstring).
 
@@ -191,6 +233,9 @@ def sweep(
             sweeps longer than a second).
         client: a ``dask.distributed.Client``: the points run on its cluster instead of a
             local pool (the same rows; ``workers`` is then not used).
+        batch: advance the filtered runs of up to :data:`CHUNK` points together
+            (:func:`dtcbf.simulate_batch`; the same rows to rounding, one compiled call per step
+            for all of them); ``False`` runs each point alone.
 
     Raises:
         ConfigError: a bad spec or point, before any run starts (names it).
@@ -277,9 +322,9 @@ def sweep(
 
     try:
         if client is not None:
-            _execute_dask(client, experiment, overrides, runs, todo, folder, record)
+            _execute_dask(client, experiment, overrides, runs, todo, folder, record, batch)
         else:
-            _execute(experiment, overrides, runs, todo, workers, folder, record)
+            _execute(experiment, overrides, runs, todo, workers, folder, record, batch)
     finally:
         if bar is not None:
             bar(len(pts), len(pts))
@@ -296,18 +341,24 @@ def _execute_dask(
     todo: list[int],
     folder: Path | None,
     record: Any,
+    batch: bool,
 ) -> None:
     """Run the points ``todo`` on a Dask cluster; ``record(i, rows)`` as each ends."""
     try:
         from distributed import as_completed as dask_completed
     except ImportError as exc:
         raise ConfigError("client= needs dask.distributed: pip install 'dtcbf[dask]'") from exc
+    n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
     futures = {
-        client.submit(_run_point, experiment, overrides[i], runs, pure=False): i for i in todo
+        client.submit(
+            _run_points, experiment, [overrides[i] for i in c], runs, batch, pure=False
+        ): c
+        for c in _chunks(todo, n_workers, batch)
     }
     try:
         for fut in dask_completed(list(futures)):
-            record(futures[fut], fut.result())
+            for i, rows in zip(futures[fut], fut.result()):
+                record(i, rows)
     except DTCBFError:
         raise
     except Exception as exc:  # a killed worker, a lost scheduler
@@ -328,21 +379,30 @@ def _execute(
     workers: int | None,
     folder: Path | None,
     record: Any,
+    batch: bool,
 ) -> None:
     """Run the points ``todo``, here or in a process pool; ``record(i, rows)`` as each ends."""
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
-    if n_workers <= 1 or len(todo) <= 1:
-        for i in todo:
-            record(i, _run_point(experiment, overrides[i], runs))
+    chunks = _chunks(todo, n_workers if n_workers > 1 else 1, batch)
+    if n_workers <= 1 or len(chunks) <= 1:
+        for chunk in chunks:
+            for i, rows in zip(
+                chunk, _run_points(experiment, [overrides[i] for i in chunk], runs, batch)
+            ):
+                record(i, rows)
     else:
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads
-        with ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), mp_context=ctx) as pool:
-            futures = {pool.submit(_run_point, experiment, overrides[i], runs): i for i in todo}
+        with ProcessPoolExecutor(max_workers=min(n_workers, len(chunks)), mp_context=ctx) as pool:
+            futures = {
+                pool.submit(_run_points, experiment, [overrides[i] for i in c], runs, batch): c
+                for c in chunks
+            }
             try:
                 for fut in as_completed(futures):
-                    record(futures[fut], fut.result())
+                    for i, rows in zip(futures[fut], fut.result()):
+                        record(i, rows)
             except BrokenProcessPool as exc:
                 kept = f"; the finished rows are in {folder / 'rows'}" if folder else ""
                 raise DTCBFError(

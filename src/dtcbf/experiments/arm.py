@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import pi
+from typing import Any
 
 import numpy as np
 
@@ -96,17 +97,40 @@ def initial_state() -> np.ndarray:
     return np.concatenate([reference(0.0), reference_velocity(0.0)])
 
 
-def pd_nominal(setup: ArmSetup):
+class PDNominal:
+    """``u_nom = Kp (r(t_k) - q_k) + Kd (dr(t_k) - qd_k)``, ``t_k = k T`` (a picklable
+    callable ``(k, x) -> u_nom``); :meth:`stack` makes one call of many for
+    :func:`dtcbf.simulate_batch`."""
+
+    def __init__(self, kp: Any, kd: Any, T: float) -> None:
+        self.kp = np.asarray(kp, dtype=float)
+        self.kd = np.asarray(kd, dtype=float)
+        self.T = float(T)
+
+    def __call__(self, k: int, x: np.ndarray) -> np.ndarray:
+        t = k * self.T
+        return self.kp * (reference(t) - x[:3]) + self.kd * (reference_velocity(t) - x[3:])
+
+    @classmethod
+    def stack(cls, nominals: list[PDNominal]) -> Any:
+        """``fn(k, X) -> U`` for the scenarios' nominals, ``X`` ``(S, 6)``: the same numbers
+        as each one's call (one time step ``T`` for all, else ``None``: called one by one)."""
+        if len({n.T for n in nominals}) != 1:
+            return None
+        T = nominals[0].T
+        kp = np.stack([n.kp for n in nominals])
+        kd = np.stack([n.kd for n in nominals])
+
+        def batched(k: int, X: np.ndarray) -> np.ndarray:
+            t = k * T
+            return kp * (reference(t) - X[:, :3]) + kd * (reference_velocity(t) - X[:, 3:])
+
+        return batched
+
+
+def pd_nominal(setup: ArmSetup) -> PDNominal:
     """``u_nom = Kp (r(t_k) - q_k) + Kd (dr(t_k) - qd_k)``."""
-    kp = np.asarray(setup.kp)
-    kd = np.asarray(setup.kd)
-    T = setup.T
-
-    def nominal(k: int, x: np.ndarray) -> np.ndarray:
-        t = k * T
-        return kp * (reference(t) - x[:3]) + kd * (reference_velocity(t) - x[3:])
-
-    return nominal
+    return PDNominal(setup.kp, setup.kd, setup.T)
 
 
 def limit_barrier(name: str, setup: ArmSetup) -> Barrier:
