@@ -13,7 +13,9 @@ from dtcbf.bench import CASES, format_bench, run_bench
 
 
 def test_bench_writes_its_schema(tmp_path):
-    doc = run_bench(tmp_path, cases=["example1", "unicycle"], states=3, reps=1, reproduce=False)
+    doc = run_bench(
+        tmp_path, cases=["example1", "unicycle"], states=3, reps=1, reproduce=False, batch=False
+    )
     on_disk = json.loads((tmp_path / "bench.json").read_text())
     assert on_disk == json.loads(json.dumps(doc))
     assert set(doc) >= {
@@ -44,3 +46,21 @@ def test_bench_bad_arguments_exit_2(tmp_path, capsys, args, fragment):
     assert cli.main(["bench", "--out", str(tmp_path), *args]) == 2
     err = capsys.readouterr().err
     assert fragment in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_batch_throughput_entry(engine):
+    """Two processes, a few scenarios: the schema, and the batched runs' inputs those of the
+    same scenarios run one at a time."""
+    from dtcbf.throughput import measure_batch
+
+    b = measure_batch(scenarios_per_process=3, processes=2, steps=120, check=2)
+    assert b["scenarios"] == 6 and b["processes"] == 2 and b["steps"] == 120
+    assert b["steps_per_s"] > 0 and b["wall_s"] > 0
+    if engine == "compiled":  # the host engine's scenarios run one at a time
+        assert b["batched_scenarios"] == 6 and b["first_pass_us"] > 0
+    else:
+        assert b["batched_scenarios"] == 0 and b["first_pass_us"] is None
+    assert 0 <= b["python_path_share"] <= 1
+    assert b["checked"] == 2 and b["max_du_vs_single"] <= 1e-9
+    table = format_bench({"cases": {}, "targets_median_us": {}, "batch": {"hocbf": b}})
+    assert "batched hocbf" in table

@@ -356,9 +356,11 @@ def run_bench(
     states: int = 200,
     reps: int = 3,
     reproduce: bool = True,
+    batch: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the benchmark cases and write ``out/bench.json`` (schema in the README)."""
+    """Run the benchmark cases and write ``out/bench.json`` (schema in the README); with
+    ``batch``, also the throughput of batched closed loops (:mod:`dtcbf.throughput`)."""
     names = list(CASES) if cases is None else list(cases)
     doc: dict[str, Any] = {
         "machine": _machine(),
@@ -386,6 +388,12 @@ def run_bench(
         assert compiled is not None
         entry["host"]["ratio"] = entry["host"]["median_us"] / entry["compiled"]["median_us"]
         doc["cases"][name] = entry | _baselines(compiled[0], compiled[1], states, reps)
+    if batch:
+        if progress is not None:
+            progress("batch")
+        from .throughput import measure_batch
+
+        doc["batch"] = {"hocbf": measure_batch()}
     if reproduce:
         if progress is not None:
             progress("reproduce all")
@@ -443,6 +451,15 @@ def format_bench(doc: dict[str, Any]) -> str:
         lines.append(
             "compilation (once per structure): "
             + ", ".join(f"{n} {t:.2f} s" for n, t in doc["compile_s"].items())
+        )
+    for name, b in doc.get("batch", {}).items():
+        lines.append(
+            f"batched {name}: {b['steps_per_s']:,.0f} filter steps/s with {b['scenarios']} "
+            f"scenarios on {b['processes']} processes (target 300,000; "
+            f"{b['batched_scenarios']} batched); first pass "
+            + ("-" if b["first_pass_us"] is None else f"{b['first_pass_us']:.1f}")
+            + f" us per scenario-step; max |du| vs single runs {b['max_du_vs_single']:.1e} "
+            "of max |u|"
         )
     if "reproduce_all_s" in doc:
         lines.append(

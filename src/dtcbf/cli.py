@@ -123,6 +123,10 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--no-reproduce", action="store_true", help="skip timing 'dtcbf reproduce all'"
     )
+    bench.add_argument(
+        "--no-batch", action="store_true",
+        help="skip the throughput of batched closed loops (one process per CPU)",
+    )  # fmt: skip
     sw = sub.add_parser(
         "sweep",
         help="run an experiment over a grid or a random sample of its settings; writes "
@@ -373,7 +377,7 @@ def _bench(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     doc = run_bench(
         args.out, cases=cases, states=args.states, reproduce=not args.no_reproduce,
-        progress=lambda name: print(f"dtcbf bench: {name} ...", file=sys.stderr, flush=True),
+        batch=not args.no_batch, progress=lambda name: print(f"dtcbf bench: {name} ...", file=sys.stderr, flush=True),
     )  # fmt: skip
     print(format_bench(doc))
     print(f"-> {args.out / 'bench.json'}")
