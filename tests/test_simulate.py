@@ -286,3 +286,54 @@ def test_written_files_get_the_umask_mode(traj, tmp_path, umask):
         os.umask(old)
     for path in (npz, js):
         assert stat.S_IMODE(path.stat().st_mode) == expected, (path.name, oct(expected))
+
+
+# -- a plant that is not the filter's model ---------------------------------------------------
+def _lti_model_and_filter(b=0.1):
+    model = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [b]]), dt=0.1)
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.4, 0.4))
+    return model, dtcbf.SafetyFilter(model, [cbf], u_min=[-1.0], u_max=[1.0])
+
+
+def _pd(k, x):
+    return np.array([4.0 * (1.5 - x[0]) - 2.0 * x[1]])
+
+
+def test_a_copy_of_the_model_as_plant_is_the_models_run():
+    import copy
+
+    model, flt = _lti_model_and_filter()
+    same = dtcbf.simulate(model, flt, np.zeros(2), steps=80, nominal=_pd)
+    plant = copy.deepcopy(model)
+    other = dtcbf.simulate(plant, flt, np.zeros(2), steps=80, nominal=_pd)
+    assert_array_equal(other.x, same.x)
+    assert_array_equal(other.u, same.u)
+    assert other.meta["model_mismatch"] is True and "model_mismatch" not in same.meta
+    assert other.meta["plant"] == other.meta["model"] == model.name
+    assert_array_equal(other.values["model_error"], np.zeros(80))
+
+
+def test_a_mismatched_plant_records_the_models_error():
+    """The filter believes the input is 20 % weaker than it is: the plant leaves the model's
+    predictions (recorded per step); the verdicts are the model's."""
+    model, flt = _lti_model_and_filter(b=0.1)
+    plant = dtcbf.LinearSystem(model.A, 1.2 * model.B, dt=0.1, name="stronger plant")
+    tr = dtcbf.simulate(plant, flt, np.zeros(2), steps=80, nominal=_pd)
+    assert tr.meta == {**tr.meta, "plant": "stronger plant", "model": model.name,
+                       "model_mismatch": True}  # fmt: skip
+    err = tr.values["model_error"]
+    predicted = np.array([model.step(tr.x[k], tr.u[k], k) for k in range(80)])
+    assert_allclose(err, np.linalg.norm(tr.x[1:] - predicted, axis=1), rtol=0, atol=1e-15)
+    assert err.max() > 0
+    # the verdicts are the model's problem at the plant's states (some steps are infeasible
+    # here, as they are on the exact model: the input bound is tight)
+    assert not tr.feasible.all()
+    for k in range(80):
+        assert flt.solve(tr.x[k], tr.u_nom[k], k).feasible == tr.feasible[k]
+
+
+def test_a_plant_of_other_sizes_is_refused():
+    model, flt = _lti_model_and_filter()
+    plant = dtcbf.LinearSystem(np.eye(3), np.zeros((3, 1)), dt=0.1, name="three states")
+    with pytest.raises(dtcbf.ShapeError, match=r"'three states' has nx = 3.*same state and input"):
+        dtcbf.simulate(plant, flt, np.zeros(3), steps=5, nominal=_pd)

@@ -381,7 +381,11 @@ def simulate(
     """Run the closed loop ``x_{k+1} = f(x_k, u_k)`` with ``u_k`` from ``filter``.
 
     Args:
-        system: the plant.
+        system: the plant. It may differ from the filter's model ``filter.system`` (model
+            mismatch: same ``nx`` and ``nu``); the trajectory's ``meta`` then names both
+            (``plant``, ``model``, ``model_mismatch``) and ``values["model_error"]`` holds
+            ``||x_{k+1} - f_model(x_k, u_k)||``, the model's one-step prediction error. The
+            verdicts are the model's: a DT-CBF guarantees nothing for the plant.
         filter: the safety filter, or ``None`` to apply the nominal input unfiltered.
         x0: the initial state ``(nx,)``.
         steps: number of steps ``N``.
@@ -399,8 +403,14 @@ def simulate(
         raise ValidationError(f"system must be a DiscreteSystem, got {type(system).__name__}")
     if filter is not None and not isinstance(filter, SafetyFilter):
         raise ValidationError(f"filter must be a SafetyFilter or None, got {type(filter).__name__}")
-    if filter is not None and filter.system is not system:
-        raise ValidationError("filter was built for a different system than the one simulated")
+    model = filter.system if filter is not None else system
+    mismatch = model is not system
+    if mismatch and (model.nx, model.nu) != (system.nx, system.nu):
+        raise ShapeError(
+            f"the plant {system.name!r} has nx = {system.nx}, nu = {system.nu} but the filter's "
+            f"model {model.name!r} has nx = {model.nx}, nu = {model.nu}; a plant that differs "
+            "from the filter's model must have the same state and input sizes"
+        )
     if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 0:
         raise ValidationError(f"steps = {_short(steps)}; it must be a non-negative integer")
     if int(steps) > _MAX_STEPS:  # compared as Python ints: no float conversion can overflow
@@ -458,6 +468,7 @@ def simulate(
             store[name][k] = v
 
     done = 0
+    names = {"plant": system.name, "model": model.name, "model_mismatch": True} if mismatch else {}
 
     def build(partial: bool) -> Trajectory:
         n = done
@@ -470,7 +481,7 @@ def simulate(
             values={k_: v[:n] for k_, v in values.items()},
             constraints={k_: v[:n] for k_, v in rows.items()},
             extras={k_: v[:n] for k_, v in extras.items()},
-            partial=partial, meta=dict(meta or {}, steps_requested=N),
+            partial=partial, meta=dict(meta or {}, steps_requested=N, **names),
         )  # fmt: skip
 
     if filter is not None:
@@ -504,6 +515,12 @@ def simulate(
                 record(extras, k, res.extras)
             U[k] = u
             X[k + 1] = system.step(x, u, k)
+            if mismatch:
+                record(
+                    values,
+                    k,
+                    {"model_error": float(np.linalg.norm(X[k + 1] - model.step(x, u, k)))},
+                )
             done = k + 1
             if progress is not None:
                 call_user(progress, (done, N), _progress_failed, done, N)
