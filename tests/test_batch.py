@@ -104,23 +104,28 @@ def test_random_lti_scenarios_batched_are_the_scenarios_alone(seed, S, bound, sc
     rng = np.random.default_rng(seed)
     A = np.array([[1.0, 0.1], [0.0, 1.0]])
     B = np.array([[0.0], [0.1]])
-    filters, x0 = [], []
+    filters, x0, gamma1 = [], [], []
     for _ in range(S):
         g = (float(rng.uniform(0.05, 1.0)), float(rng.uniform(0.05, 1.0)))
         filters.append(_lti_filter(A, B, [scale, 0.0], scale * 1.0, g, bound))
         x0.append([float(rng.uniform(-1.0, 0.9)), float(rng.uniform(-1, 1))])
+        gamma1.append(g[0])
 
     def nominal(k, x):
         return np.array([4.0 * (1.5 - x[0]) - 2.0 * x[1]])
 
     runs = simulate_batch(filters, x0, steps=60, nominal=nominal)
-    for f, x, batched in zip(filters, x0, runs):
+    for f, x, g1, batched in zip(filters, x0, gamma1, runs):
         assert batched.meta["batched"]
         single = simulate(f.system, f, x, steps=60, nominal=nominal)
         _same_runs(batched, single)
-        # forward invariance (Theorem): feasible at every step from a safe start keeps h >= 0
-        if batched.feasible.all() and batched.barriers["h"][0] >= 0:
-            assert batched.barriers["h"].min() >= -1e-9 * scale
+        # forward invariance (the theorem): every step feasible from a start inside both sets
+        # of the chain (h >= 0 and psi_1 >= 0; h(x_1) does not depend on u_0) keeps h >= 0
+        h = batched.barriers["h"]
+        h1 = scale * (1.0 - f.system.step(np.asarray(x), np.zeros(1), 0)[0])
+        psi1 = h1 - h[0] + g1 * h[0]
+        if batched.feasible.all() and h[0] >= 0 and psi1 >= 0:
+            assert h.min() >= -1e-9 * scale
 
 
 def test_scenarios_that_cannot_be_batched_run_alone():

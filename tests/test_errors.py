@@ -412,8 +412,9 @@ def test_simulate_argument_errors():
         dtcbf.simulate("plant", flt, np.zeros(2), steps=3, nominal=nominal)
     with pytest.raises(dtcbf.ValidationError, match=r"^filter must be a SafetyFilter or None"):
         dtcbf.simulate(sys_, "filter", np.zeros(2), steps=3, nominal=nominal)
-    with pytest.raises(dtcbf.ValidationError, match=r"^filter was built for a different system"):
-        dtcbf.simulate(lti(), flt, np.zeros(2), steps=3, nominal=nominal)
+    three = dtcbf.LinearSystem(np.eye(3), np.zeros((3, 1)), name="three states")
+    with pytest.raises(dtcbf.ShapeError, match=r"^the plant 'three states' has nx = 3"):
+        dtcbf.simulate(three, flt, np.zeros(3), steps=3, nominal=nominal)
     for bad in (-1, 2.5, True, "3"):
         with pytest.raises(dtcbf.ValidationError, match=r"^steps = .*non-negative integer"):
             dtcbf.simulate(sys_, flt, np.zeros(2), steps=bad, nominal=nominal)
