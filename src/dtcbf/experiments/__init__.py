@@ -16,7 +16,10 @@ REGISTRY: dict[str, str] = {
     "adaptive": "dtcbf.experiments.adaptive",
 }
 #: Experiments beyond the paper's, run by name only (not by ``reproduce all``).
-EXTRA: dict[str, str] = {"maps": "dtcbf.experiments.maps"}
+EXTRA: dict[str, str] = {
+    "maps": "dtcbf.experiments.maps",
+    "robustness": "dtcbf.experiments.robustness",
+}
 
 
 def get(name: str) -> ModuleType:
