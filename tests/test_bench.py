@@ -14,8 +14,9 @@ from dtcbf.bench import CASES, format_bench, run_bench
 
 def test_bench_writes_its_schema(tmp_path):
     doc = run_bench(
-        tmp_path, cases=["example1", "unicycle"], states=3, reps=1, reproduce=False, batch=False
-    )
+        tmp_path, cases=["example1", "unicycle"], states=3, reps=1, reproduce=False, batch=False,
+        robots=False,
+    )  # fmt: skip
     on_disk = json.loads((tmp_path / "bench.json").read_text())
     assert on_disk == json.loads(json.dumps(doc))
     assert set(doc) >= {
@@ -64,3 +65,18 @@ def test_the_batch_throughput_entry(engine):
     assert b["checked"] == 2 and b["max_du_vs_single"] <= 1e-9
     table = format_bench({"cases": {}, "targets_median_us": {}, "batch": {"hocbf": b}})
     assert "batched hocbf" in table
+
+
+def test_the_panda_entry(monkeypatch):
+    """The Panda's step along its closed loop (shortened here), or why it is missing."""
+    pytest.importorskip("pinocchio")
+    from dtcbf import bench
+    from dtcbf.experiments import panda
+
+    real = panda.Config
+    monkeypatch.setattr(panda, "Config", lambda: real(steps=60))
+    r = bench._panda()
+    assert r["engine"] == "host" and r["steps"] == 60 and r["infeasible_steps"] == 0
+    assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"] and r["target_median_us"] == 1000
+    line = format_bench({"cases": {}, "targets_median_us": {}, "robots": {"panda": r}})
+    assert "panda (host engine)" in line

@@ -345,15 +345,7 @@ def box(
                 f"indices = {_short(indices)}; give a sequence of state indices, one per limit"
             )
         idx = [_index(i, f"indices[{j}]") for j, i in enumerate(items)]
-    if (
-        not isinstance(names, (tuple, list))
-        or len(names) != 2
-        or not all(isinstance(n, str) for n in names)
-    ):
-        raise ValidationError(
-            f"names = {_short(names)}; give two format strings (lower, upper), e.g. "
-            "('x{i}_min', 'x{i}_max')"
-        )
+    check_name_pair(names, "('x{i}_min', 'x{i}_max')")
     if len(idx) != lo.shape[0]:
         raise ShapeError(f"indices has {len(idx)} entries, expected {lo.shape[0]} (one per limit)")
     bad = lo > hi
@@ -376,6 +368,19 @@ def box(
         if np.isfinite(hi[j]):
             out.append(upper_limit(i, hi[j], name=hi_name))
     return out
+
+
+def check_name_pair(names: Any, example: str) -> None:
+    """``names`` of a box's faces: two format strings (lower, upper); else a ValidationError
+    with ``example``."""
+    if (
+        not isinstance(names, (tuple, list))
+        or len(names) != 2
+        or not all(isinstance(n, str) for n in names)
+    ):
+        raise ValidationError(
+            f"names = {_short(names)}; give two format strings (lower, upper), e.g. {example}"
+        )
 
 
 def joint_limits(q_min: Any, q_max: Any, *, indices: Sequence[int] | None = None) -> list[Barrier]:

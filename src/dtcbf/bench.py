@@ -339,6 +339,30 @@ def _cvxpy(case: BenchCase, visited, idx, f_med: float, reps: int) -> dict[str, 
     }
 
 
+def _panda() -> dict[str, Any]:
+    """The Panda experiment's filter step (host engine, Pinocchio) along its closed loop;
+    ``{"missing": why}`` without the [robots] extra."""
+    try:
+        import pinocchio  # noqa: F401
+    except ImportError:
+        return {"missing": "pinocchio is not installed (pip install 'dtcbf[robots]')"}
+    from .experiments import panda
+    from .simulation import simulate
+
+    spec = panda.run_specs(panda.Config())[0]
+    spec.filter.prepare(spec.x0)
+    gc.collect()
+    gc.freeze()
+    try:
+        tr = simulate(spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal)
+    finally:
+        gc.unfreeze()
+    out = _stats(tr.solve_time * 1e6)
+    out.update(engine=spec.filter.engine, steps=tr.steps, target_median_us=1000.0,
+               infeasible_steps=int((~tr.feasible).sum()))  # fmt: skip
+    return out
+
+
 def _machine() -> dict[str, Any]:
     return {
         "platform": platform.platform(),
@@ -357,6 +381,7 @@ def run_bench(
     reps: int = 3,
     reproduce: bool = True,
     batch: bool = True,
+    robots: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark cases and write ``out/bench.json`` (schema in the README); with
@@ -388,6 +413,10 @@ def run_bench(
         assert compiled is not None
         entry["host"]["ratio"] = entry["host"]["median_us"] / entry["compiled"]["median_us"]
         doc["cases"][name] = entry | _baselines(compiled[0], compiled[1], states, reps)
+    if robots:
+        if progress is not None:
+            progress("panda")
+        doc["robots"] = {"panda": _panda()}
     if batch:
         if progress is not None:
             progress("batch")
@@ -452,6 +481,15 @@ def format_bench(doc: dict[str, Any]) -> str:
             "compilation (once per structure): "
             + ", ".join(f"{n} {t:.2f} s" for n, t in doc["compile_s"].items())
         )
+    for name, r in doc.get("robots", {}).items():
+        if "missing" in r:
+            lines.append(f"{name}: missing ({r['missing']})")
+        else:
+            lines.append(
+                f"{name} ({r['engine']} engine): median {r['median_us']:.0f} us, p99 "
+                f"{r['p99_us']:.0f} us, max {r['max_us']:.0f} us per step (target median "
+                f"{r['target_median_us']:.0f} us); {r['infeasible_steps']} infeasible steps"
+            )
     for name, b in doc.get("batch", {}).items():
         lines.append(
             f"batched {name}: {b['steps_per_s']:,.0f} filter steps/s with {b['scenarios']} "

@@ -127,6 +127,9 @@ def _parser() -> argparse.ArgumentParser:
         "--no-batch", action="store_true",
         help="skip the throughput of batched closed loops (one process per CPU)",
     )  # fmt: skip
+    bench.add_argument(
+        "--no-robots", action="store_true", help="skip the Panda's step (the [robots] extra)"
+    )
     sw = sub.add_parser(
         "sweep",
         help="run an experiment over a grid or a random sample of its settings; writes "
@@ -377,7 +380,7 @@ def _bench(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     doc = run_bench(
         args.out, cases=cases, states=args.states, reproduce=not args.no_reproduce,
-        batch=not args.no_batch, progress=lambda name: print(f"dtcbf bench: {name} ...", file=sys.stderr, flush=True),
+        batch=not args.no_batch, robots=not args.no_robots, progress=lambda name: print(f"dtcbf bench: {name} ...", file=sys.stderr, flush=True),
     )  # fmt: skip
     print(format_bench(doc))
     print(f"-> {args.out / 'bench.json'}")

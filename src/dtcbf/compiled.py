@@ -18,7 +18,10 @@ What compiles:
   :class:`~dtcbf.cbf.HighOrderCBF`, :class:`~dtcbf.adaptive.AdaptiveCBF`, :class:`~dtcbf.clf.CLF`.
 
 When a part does not compile, :func:`compile_rows` raises :class:`NotCompilable` naming it, and
-the filter falls back to the host engine with one :class:`~dtcbf.errors.EngineWarning`.
+the filter falls back to the host engine with one :class:`~dtcbf.errors.EngineWarning`. A
+function with a string attribute ``dtcbf_host_only`` is not tried: that string is the reason
+(the functions of :func:`dtcbf.models.pinocchio_model` and :mod:`dtcbf.cartesian` call
+Pinocchio's C++ library and carry it).
 
 Numba freezes the globals and closure variables a user's function reads when it compiles it:
 a function that reads a global which later changes must run on the host (``engine="host"``).
@@ -127,6 +130,9 @@ def _first_line(exc: Exception) -> str:
 def _user(fn: Any, kind: str, label: str) -> Any:
     """``fn`` compiled by Numba for arguments of ``kind``, checked to return what the engine
     reads (a float vector for a step, a real number for a barrier); raises NotCompilable."""
+    host_only = getattr(fn, "dtcbf_host_only", None)
+    if isinstance(host_only, str):  # a function that says why it runs on the host (Pinocchio)
+        raise NotCompilable(label, host_only)
     numba = _numba()
     if isinstance(fn, numba.core.registry.CPUDispatcher):
         jf = fn

@@ -19,6 +19,7 @@ REGISTRY: dict[str, str] = {
 EXTRA: dict[str, str] = {
     "maps": "dtcbf.experiments.maps",
     "robustness": "dtcbf.experiments.robustness",
+    "panda": "dtcbf.experiments.panda",
 }
 
 

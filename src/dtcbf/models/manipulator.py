@@ -331,11 +331,15 @@ class DiscreteManipulator(DiscreteSystem):
     def _inertia_many(self, Q: np.ndarray) -> np.ndarray:
         if self.model.inertia_batch is not None:
             return np.asarray(self.model.inertia_batch(Q), dtype=float)
+        if _same_rows(Q):  # a rollout's candidates share q_k (and q_{k+1}): one call
+            return np.broadcast_to(self._inertia(Q[0]), (Q.shape[0], self.n, self.n))
         return np.array([self._inertia(q) for q in Q], dtype=float).reshape(-1, self.n, self.n)
 
     def _force_many(self, Q: np.ndarray, QD: np.ndarray) -> np.ndarray:
         if self.model.force_batch is not None:
             return np.asarray(self.model.force_batch(Q, QD), dtype=float)
+        if _same_rows(Q) and _same_rows(QD):
+            return np.broadcast_to(self._force(Q[0], QD[0]), (Q.shape[0], self.n))
         return np.array([self._force(q, qd) for q, qd in zip(Q, QD)], dtype=float).reshape(
             -1, self.n
         )
@@ -369,6 +373,12 @@ class DiscreteManipulator(DiscreteSystem):
 
     def __repr__(self) -> str:
         return f"DiscreteManipulator(name={self.name!r}, n={self.n}, T={self.T}, a={self.policy!r})"
+
+
+def _same_rows(A: np.ndarray) -> bool:
+    """Whether every row of ``A`` equals its first (a batch of candidates at one state: the
+    model's per-row functions are then called once; the same numbers, fewer calls)."""
+    return A.shape[0] > 1 and bool((A == A[0]).all())
 
 
 @known_kwargs
