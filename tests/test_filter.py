@@ -423,3 +423,24 @@ def test_never_feasible_when_rows_conflict():
         assert res.feasible is False, policy
         assert res.violation > 0.5, policy
         assert res.diagnosis, policy
+
+
+def test_a_clf_that_u_does_not_move_in_one_step_is_an_error():
+    """A CLF on the position of a double integrator: V(x_{k+1}) does not depend on u_k, so its
+    row would hold by its slack alone and the robot would not move (every step "solved")."""
+    system = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
+    flt = dtcbf.SafetyFilter(
+        system, clf=dtcbf.CLF(lambda x: (x[0] - 1.0) ** 2, c3=0.1, name="goal"),
+        u_min=[-1.0], u_max=[1.0],
+    )  # fmt: skip
+    with pytest.raises(
+        dtcbf.RelativeDegreeError,
+        match=r"CLF 'goal'.*u_k first appears in V\(x_\(k\+2\)\).*velocity",
+    ) as info:
+        flt.solve(np.zeros(2), np.zeros(1))
+    assert info.value.declared == 1 and info.value.detected == 2
+    moving = dtcbf.SafetyFilter(
+        system, clf=dtcbf.CLF(lambda x: (x[0] - 1.0) ** 2 + x[1] ** 2, c3=0.1, name="goal"),
+        u_min=[-1.0], u_max=[1.0],
+    )  # fmt: skip
+    assert moving.solve(np.zeros(2), np.zeros(1)).feasible

@@ -167,6 +167,36 @@ class CLF(ConstraintBlock):
         delta = extras[:, 0] if self.relaxed else 0.0
         return (delta - dec)[:, None]
 
+    def check_relative_degree(
+        self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0
+    ) -> None:
+        """Raise :class:`~dtcbf.errors.RelativeDegreeError` unless ``V(x_{k+1})`` depends on
+        ``u_k`` at ``x``: the CLF's row (3) is then a row in its slack alone, which the filter
+        satisfies by the slack while ``u`` does nothing for the CLF (every step "solved")."""
+        from .barriers import Barrier
+        from .cbf import detect_relative_degree
+        from .errors import RelativeDegreeError
+
+        self._values(np.asarray(x, dtype=float).reshape(1, -1))  # V's own checks first
+        d = detect_relative_degree(
+            system, Barrier(self.V, name=self.name), x, k, input_scale=input_scale
+        )
+        if d == 1:
+            return
+        seen = (
+            f"u_k first appears in V(x_(k+{d}))"
+            if d is not None
+            else f"u_k does not appear in V(x_(k+i)) for i <= {system.nx + 1}"
+        )
+        raise RelativeDegreeError(
+            f"CLF {self.name!r}: V(x_(k+1)) does not depend on u_k for {system.name} at x = "
+            f"{np.asarray(x).tolist()} ({seen}), so the CLF's row holds by its slack alone and "
+            "the filter would do nothing for it. Fix: make V depend on the states u_k moves in "
+            "one step, e.g. add the velocity error to V (V = |p - p_goal|^2 + |v - v_ref|^2), or "
+            "build a filter without this CLF (check_relative_degree=False skips this check)",
+            declared=1, detected=d, barrier=self.name,
+        )  # fmt: skip
+
     def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
         return {self.name: float(self._values(xs[0, :1])[0])}
 
