@@ -39,7 +39,7 @@ import numpy as np
 
 from .barriers import Barrier
 from .blocks import ConstraintBlock
-from .cbf import psi_table, require_relative_degree
+from .cbf import _times, psi_table, require_relative_degree
 from .classk import ClassK, _Gain, as_class_k
 from .errors import (
     ClassKError,
@@ -436,13 +436,13 @@ class AdaptiveCBF(ConstraintBlock):
         return paths
 
     # -- rows -------------------------------------------------------------------------------
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
         m = self.m
         B = extras.shape[0]
         V = extras[:, : m - 1]
         gm = extras[:, m - 1]
         paths = self._gain_paths(aux, V)
-        hs = self.barrier.batch(xs[: m + 1])
+        hs = self.barrier.batch(xs[: m + 1], k=_times(k, m))
         gains = [p for p in paths] + [gm[None, :]]
         out = [psi_table(hs, self.alphas, gains)[-1][0]]
         b_lo, b_hi = self.betas
@@ -464,8 +464,8 @@ class AdaptiveCBF(ConstraintBlock):
                 out.append(deltas[:, i - 1] - ((g_next - tgt) ** 2 - v_now + self.clf.c3 * rho))
         return np.array(out).T.reshape(B, -1)
 
-    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
-        hs = self.barrier.batch(xs[:1])
+    def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
+        hs = self.barrier.batch(xs[:1], k=k)
         out = {self.name: float(hs[0, 0])}
         for i in range(1, self.m):
             out[f"gamma{i}[{self.name}]"] = float(aux[i - 1][0])

@@ -6,6 +6,7 @@ half-spaces, upper/lower limits on one coordinate, boxes and joint limits.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -30,15 +31,31 @@ from .errors import (
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
 
 
+def _takes_time(fn: Any) -> bool:
+    """Whether ``fn`` has two required positional parameters, ``(x, k)``."""
+    try:
+        sig = inspect.signature(getattr(fn, "py_func", fn))
+    except (TypeError, ValueError):  # a builtin without a signature: a function of x
+        return False
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    required = [p for p in sig.parameters.values() if p.kind in kinds and p.default is p.empty]
+    return len(required) == 2
+
+
 class Barrier:
-    """A scalar barrier function ``h(x)``, safe where ``h(x) >= 0``.
+    """A scalar barrier function ``h(x)`` or ``h(x, k)``, safe where ``h >= 0``.
 
     Args:
-        fn: ``x (nx,) -> float``.
+        fn: ``x (nx,) -> float``, or ``(x (nx,), k) -> float`` for a **time-varying** barrier
+            (a moving obstacle, a schedule): a function with two required positional
+            parameters is one (or say so with ``time_varying``). The ψ chain (16) then
+            evaluates ``h(x_{k+i}, k + i)`` along the prediction, never a frozen ``k``.
         name: label used in results and messages (e.g. ``"h1"``).
         fn_batch: optional vectorised form ``X (B, nx) -> (B,)``; it must compute the same
             function as ``fn`` (row ``b`` equal to ``fn(X[b])``). The first :meth:`batch` call
             that uses it compares it with ``fn`` on up to 3 of the rows.
+        time_varying: whether ``fn`` takes the time step ``k`` (default: read from its
+            signature). ``fn_batch`` of a time-varying barrier takes ``(X (B, nx), K (B,))``.
         affine: a claim that ``h`` is affine in ``x``. It is checked, not trusted: the first
             :meth:`batch` evaluation with at least 2 distinct states verifies the midpoint
             identity ``h((xa + xb) / 2) == (h(xa) + h(xb)) / 2`` to rounding level on one or two
@@ -58,8 +75,9 @@ class Barrier:
         fn: Callable[[np.ndarray], Any],
         *,
         name: str = "h",
-        fn_batch: Callable[[np.ndarray], Any] | None = None,
+        fn_batch: Callable[..., Any] | None = None,
         affine: bool = False,
+        time_varying: bool | None = None,
     ) -> None:
         name = as_name(name)
         if not callable(fn):
@@ -70,6 +88,9 @@ class Barrier:
         self.fn_batch = fn_batch
         self.name = name
         self.affine = as_flag(affine, "affine")
+        self.time_varying = (
+            _takes_time(fn) if time_varying is None else as_flag(time_varying, "time_varying")
+        )
         # one-time checks of fn_batch against fn and of the affine claim (see batch)
         self._batch_checked = fn_batch is None
         self._affine_checked = not self.affine
@@ -107,14 +128,17 @@ class Barrier:
         hint = ""
         if isinstance(exc, IndexError) and self._needs_nx is not None:
             hint = f" (it reads x[{self._needs_nx - 1}])"
+        takes = " and the time step k" if self.time_varying else ""
         return ValidationError(
             f"barrier {self.name!r} failed at {what} of shape {shape}{hint}: "
             f"{type(exc).__name__}: {exc}; h must accept a state vector with the system's nx "
-            "entries and return one real number"
+            f"entries{takes} and return one real number"
         )
 
-    def __call__(self, x: np.ndarray) -> float:
-        raw = call_user(self.fn, (x,), self._failed, x, "a state")
+    def __call__(self, x: np.ndarray, k: int = 0) -> float:
+        """``h(x)``, or ``h(x, k)`` for a time-varying barrier (``k`` is ignored otherwise)."""
+        args = (x, int(k)) if self.time_varying else (x,)
+        raw = call_user(self.fn, args, self._failed, x, "a state")
         if isinstance(raw, float):  # the common case (np.float64 is a float): nothing to check
             return float(raw)
         value = returned_array(raw, f"barrier {self.name!r}", "one real number h(x)")
@@ -125,8 +149,10 @@ class Barrier:
             )
         return float(value.reshape(()))
 
-    def batch(self, X: np.ndarray) -> np.ndarray:
-        """Evaluate on the rows of ``X`` (any leading shape, last axis ``nx``)."""
+    def batch(self, X: np.ndarray, k: Any = 0) -> np.ndarray:
+        """Evaluate on the rows of ``X`` (any leading shape, last axis ``nx``); ``k``: the time
+        step of every row, or an integer array broadcast to ``X.shape[:-1]`` (read by a
+        time-varying barrier only)."""
         X = real_array(X, "X", what="an array of states")
         if X.ndim < 1:
             raise ShapeError(
@@ -135,9 +161,11 @@ class Barrier:
             )
         lead = X.shape[:-1]
         flat = X.reshape(-1, X.shape[-1])
+        K = np.broadcast_to(np.asarray(k, dtype=np.int64), lead).reshape(-1)
         if self.fn_batch is not None:
+            args = (flat, K) if self.time_varying else (flat,)
             raw = call_user(
-                self.fn_batch, (flat,), self._failed, flat, "the batch (fn_batch) of states"
+                self.fn_batch, args, self._failed, flat, "the batch (fn_batch) of states"
             )
             out = (
                 raw
@@ -148,6 +176,8 @@ class Barrier:
                     f"one real number per state, shape ({flat.shape[0]},)",
                 )
             )
+        elif self.time_varying:
+            out = np.array([self(x, kk) for x, kk in zip(flat, K.tolist())])
         else:
             out = np.array([self(x) for x in flat])
         if out.shape != (flat.shape[0],):
@@ -156,17 +186,17 @@ class Barrier:
                 "a barrier must return one number per state"
             )
         if not self._batch_checked and flat.shape[0] > 0:
-            self._check_batch(flat, out)
+            self._check_batch(flat, out, K)
             self._batch_checked = True
         if not self._affine_checked:
-            self._affine_checked = self._check_affine(flat, out)
+            self._affine_checked = self._check_affine(flat, out, K)
         return out.reshape(lead)
 
-    def _check_batch(self, flat: np.ndarray, out: np.ndarray) -> None:
+    def _check_batch(self, flat: np.ndarray, out: np.ndarray, K: np.ndarray) -> None:
         """Compare ``fn_batch``'s values ``out`` with ``fn`` on (up to) 3 rows of ``flat``."""
         n = flat.shape[0]
         rows = sorted({0, n // 2, n - 1})
-        ref = np.array([self(flat[b]) for b in rows])
+        ref = np.array([self(flat[b], int(K[b])) for b in rows])
         got = out[rows]
         finite = np.isfinite(ref) & np.isfinite(got)
         scale = max(np.abs(ref[finite]).max(initial=0.0), np.abs(got[finite]).max(initial=0.0))
@@ -184,16 +214,20 @@ class Barrier:
                     "the same function as fn (row b of fn_batch(X) equal to fn(X[b]))"
                 )
 
-    def _check_affine(self, flat: np.ndarray, out: np.ndarray) -> bool:
+    def _check_affine(self, flat: np.ndarray, out: np.ndarray, K: np.ndarray) -> bool:
         """Midpoint test of the ``affine=True`` claim on one or two pairs of rows of ``flat``.
 
         Returns ``False`` (check again later) when the batch has fewer than 2 distinct states
         with finite values. The tolerance is scale-free: rounding of the three values plus
         ``1e-9`` of the difference between the pair's values.
         """
-        idx = np.flatnonzero(np.isfinite(out) & np.isfinite(flat).all(axis=1))
+        keep = np.isfinite(out) & np.isfinite(flat).all(axis=1)
+        if self.time_varying:  # affine in x at one time: the rows of the first time only
+            keep &= K == K[0] if K.size else keep
+        idx = np.flatnonzero(keep)
         if idx.size < 2:
             return False
+        t = int(K[idx[0]])
         vals = out[idx]
         lo, hi = int(idx[np.argmin(vals)]), int(idx[np.argmax(vals)])
         if out[lo] == out[hi]:  # h constant over the batch: any two distinct states
@@ -214,7 +248,7 @@ class Barrier:
         for a, b in pairs:
             xa, xb = flat[a], flat[b]
             xm = 0.5 * (xa + xb)
-            ha, hb, hm = self(xa), self(xb), self(xm)
+            ha, hb, hm = self(xa, t), self(xb, t), self(xm, t)
             tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm)) + 1e-9 * abs(ha - hb)
             err = hm - 0.5 * (ha + hb)
             if not abs(err) <= tol:  # also catches a non-finite h at the midpoint

@@ -358,7 +358,7 @@ class _Group:
                     policy=policy.astype(str),
                     solve_time=T[:n, s].copy(),
                     diagnosis=diag.astype(str),
-                    barriers={b.name: b.batch(xs) for b in self.bars[s]},
+                    barriers={b.name: b.batch(xs, k=np.arange(n + 1)) for b in self.bars[s]},
                     values={"input_violation": VIN[:n, s].copy()},
                     constraints={r: G[:n, s, i].copy() for i, r in enumerate(f.row_names)},
                     extras={e: EX[:n, s, i].copy() for i, e in enumerate(names)},

@@ -32,7 +32,7 @@ class ConstraintBlock(abc.ABC):
         """One name per row returned by :meth:`rows`."""
 
     @abc.abstractmethod
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
         """Constraint values for a batch of candidates.
 
         Args:
@@ -40,13 +40,14 @@ class ConstraintBlock(abc.ABC):
                 candidate ``b``'s input.
             extras: the block's extra decision variables per candidate, ``(B, n_extra)``.
             aux: the block's auxiliary state at step ``k`` (``None`` for stateless blocks).
+            k: the time step of ``xs[0]`` (time-varying barriers read ``k + i`` at ``xs[i]``).
 
         Returns:
             ``(B, len(row_names))`` values; the constraint is ``rows >= 0``.
         """
 
     @abc.abstractmethod
-    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+    def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         """Named values (barrier, ψ's, V, gains) to record along a trajectory."""
 
     @property

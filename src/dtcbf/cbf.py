@@ -39,6 +39,11 @@ from .systems import DiscreteSystem
 __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
 
 
+def _times(k: int, m: int) -> np.ndarray:
+    """The time steps ``k + i`` of a rollout's rows ``i = 0..m``, shape ``(m + 1, 1)``."""
+    return (int(k) + np.arange(m + 1))[:, None]
+
+
 def psi_table(
     hs: np.ndarray, alphas: Sequence[ClassK], gains: Sequence[np.ndarray] | None = None
 ) -> list[np.ndarray]:
@@ -108,7 +113,7 @@ def detect_relative_degree(
     U = np.vstack([np.zeros(nu), np.eye(nu) * scale, rng.standard_normal((3, nu)) * scale])
     xs = system.rollout(x, U, k, horizon)
     with np.errstate(invalid="ignore"):
-        hs = barrier.batch(xs)  # (horizon + 1, B)
+        hs = barrier.batch(xs, k=_times(k, horizon))  # (horizon + 1, B)
     for i in range(1, horizon + 1):
         row = hs[i]
         if not np.isfinite(row).all():
@@ -236,19 +241,20 @@ class HighOrderCBF(ConstraintBlock):
         return [f"psi{self.relative_degree}[{self.name}]"]
 
     # -- evaluation -------------------------------------------------------------------------
-    def chain(self, xs: np.ndarray) -> list[np.ndarray]:
-        """The ψ table (see :func:`psi_table`) from a rollout ``xs`` of shape ``(>= m+1, B, nx)``."""
+    def chain(self, xs: np.ndarray, k: int = 0) -> list[np.ndarray]:
+        """The ψ table (see :func:`psi_table`) from a rollout ``xs`` of shape ``(>= m+1, B, nx)``
+        starting at time step ``k`` (a time-varying barrier is read at ``(x_{k+i}, k + i)``)."""
         m = self.relative_degree
-        hs = self.barrier.batch(xs[: m + 1])
+        hs = self.barrier.batch(xs[: m + 1], k=_times(k, m))
         return psi_table(hs, self.alphas)
 
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
         """Constraint values ``psi_m(x_k)`` for each candidate, shape ``(B, 1)``."""
-        return self.chain(xs)[-1][0][:, None]
+        return self.chain(xs, k)[-1][0][:, None]
 
-    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+    def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         """Barrier and ψ values at ``x_k`` (``xs`` is a rollout under the applied input)."""
-        table = self.chain(xs)
+        table = self.chain(xs, k)
         out = {self.name: float(table[0][0, 0])}
         for j in range(1, self.relative_degree + 1):
             out[f"psi{j}[{self.name}]"] = float(table[j][0, 0])

@@ -159,7 +159,7 @@ class CLF(ConstraintBlock):
     def _rate_term(self, x: np.ndarray, v_now: float) -> float:
         return float(x @ x) if self.rate == "norm" else v_now
 
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any) -> np.ndarray:
+    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
         """``delta - (V(x_{k+1}) - V(x_k) + c3 rho(x_k)) >= 0`` for each candidate."""
         x = xs[0, 0]
         v_now = float(self._values(xs[0, :1])[0])
@@ -197,7 +197,7 @@ class CLF(ConstraintBlock):
             declared=1, detected=d, barrier=self.name,
         )  # fmt: skip
 
-    def report(self, xs: np.ndarray, aux: Any) -> dict[str, float]:
+    def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         return {self.name: float(self._values(xs[0, :1])[0])}
 
     def __repr__(self) -> str:

@@ -116,6 +116,7 @@ def _describe(fn: Any) -> str:
 _KINDS = {
     "step": (("vec", "vec", "int"), 1),  # (x, u, k) -> x_next
     "state": (("vec",), 0),  # h(x), V(x)
+    "state_time": (("vec", "int"), 0),  # h(x, k): a time-varying barrier
     "scalar": (("float",), 0),  # alpha(r)
     "matrix": (("vec",), 2),  # B(q)
     "pair": (("vec", "vec"), 1),  # f(q, qd)
@@ -267,7 +268,16 @@ def barrier_part(barrier: Any) -> _Part:
     if spec is not None:
         name, params = spec
         return _Part(getattr(kernels, name), np.asarray(params, dtype=float))
-    return _Part(_user(barrier.fn, "state", label), _EMPTY, data=False)
+    kind = "state_time" if barrier.time_varying else "state"
+    return _Part(_user(barrier.fn, kind, label), _EMPTY, data=False)
+
+
+def _h_call(h: tuple[str, str], barrier: Any) -> str:
+    """The generated call of a barrier at the rollout's row ``t``: ``h(x_{k+t}, k + t)`` for a
+    time-varying one, ``h(x_{k+t})`` (with its data) otherwise."""
+    if barrier.time_varying:
+        return f"{h[0]}(xs[t], k + t)"
+    return f"{h[0]}(xs[t]{h[1]})"
 
 
 def alpha_part(alpha: Any, label: str) -> _Part:
@@ -343,7 +353,7 @@ def _hocbf(code: _Code, block: Any, row: int) -> None:
     h = code.bind(barrier_part(block.barrier))
     alphas = _bind_alphas(code, block)
     code.emit(2, f"for t in range({m + 1}):")
-    code.emit(3, f"hv[t] = {h[0]}(xs[t]{h[1]})")
+    code.emit(3, f"hv[t] = {_h_call(h, block.barrier)}")
     _chain(code, "hv", m, alphas, lambda j: None)
     code.emit(2, f"out[b, {row}] = hv[0]")
 
@@ -368,7 +378,7 @@ def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
         code.emit(3, f"pth[{i - 1}, t] = S[0]")
         off += n
     code.emit(2, f"for t in range({m + 1}):")
-    code.emit(3, f"hv[t] = {h[0]}(xs[t]{h[1]})")
+    code.emit(3, f"hv[t] = {_h_call(h, block.barrier)}")
     gm = f"Z[b, {extra + m - 1}]"
     _chain(code, "hv", m, alphas, lambda j: f"pth[{j - 1}, t]" if j < m else gm)
     code.emit(2, f"out[b, {row}] = hv[0]")

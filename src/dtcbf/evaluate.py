@@ -55,11 +55,13 @@ class HostEvaluator:
         self._batch_checked = False
         self._stencils: dict[float, tuple[np.ndarray, list[tuple[int, int]]]] = {}
 
-    def _block_rows(self, xs: np.ndarray, Z: np.ndarray, aux: tuple[Any, ...]) -> np.ndarray:
+    def _block_rows(
+        self, xs: np.ndarray, Z: np.ndarray, aux: tuple[Any, ...], k: int
+    ) -> np.ndarray:
         out = np.empty((Z.shape[0], self.n_rows))
         for b, sl, rs, a in zip(self.blocks, self.slices, self.row_slices, aux):
             with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-                out[:, rs] = b.rows(xs[: b.horizon + 1], Z[:, sl], a)
+                out[:, rs] = b.rows(xs[: b.horizon + 1], Z[:, sl], a, k)
         return out
 
     def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:
@@ -67,7 +69,7 @@ class HostEvaluator:
         nu = self.system.nu
         U, inverse = np.unique(Z[:, :nu], axis=0, return_inverse=True)
         xs = self.system.rollout(ctx.x, U, ctx.k, self.horizon)
-        g = self._block_rows(xs[:, inverse.reshape(-1)], Z, ctx.aux)
+        g = self._block_rows(xs[:, inverse.reshape(-1)], Z, ctx.aux, ctx.k)
         if not self._batch_checked and np.isfinite(g[0]).all():
             self._check_batch_agrees(ctx, Z[0], g[0])
         return g
@@ -80,7 +82,7 @@ class HostEvaluator:
         xs[0, 0] = ctx.x
         for i in range(self.horizon):
             xs[i + 1, 0] = self.system.step(xs[i, 0], u, ctx.k + i)
-        return self._block_rows(xs, z[None, :], ctx.aux)[0], xs
+        return self._block_rows(xs, z[None, :], ctx.aux, ctx.k)[0], xs
 
     def tangent(
         self, ctx: StepContext, z: np.ndarray, step: float

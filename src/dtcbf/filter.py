@@ -736,9 +736,9 @@ class SafetyFilter:
         if first is None or first[0] == REDO:
             if plain:
                 x, u_nom = self._inputs(x, u_nom)
-            result = self._finish(self._solve(self._context(x, k, aux, u_nom), t0), aux, t0)
+            result = self._finish(self._solve(self._context(x, k, aux, u_nom), t0), aux, t0, k)
         elif first[0] == SOLVED and not self._stateful:
-            result = self._solved_first(first[1], aux, t0)
+            result = self._solved_first(first[1], aux, t0, k)
         else:
             out, L = first[1], self._layout
             ctx = StepContext(
@@ -756,7 +756,7 @@ class SafetyFilter:
                 outcome = _Outcome(v, Status.SOLVED, "optimal", int(qps), None, starts=int(starts))
             else:
                 outcome = self._solve(ctx, t0, L.probe(out))
-            result = self._finish(outcome, aux, t0)
+            result = self._finish(outcome, aux, t0, k)
         if not result.feasible and self.policy == "raise":
             if result.status is Status.SOLVER_FAILURE:
                 raise SolverError(result.message)
@@ -1060,7 +1060,9 @@ class SafetyFilter:
         return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)
 
     # -- result -----------------------------------------------------------------------------
-    def _solved_first(self, out: np.ndarray, aux: tuple[Any, ...], t0: float) -> FilterResult:
+    def _solved_first(
+        self, out: np.ndarray, aux: tuple[Any, ...], t0: float, k: int
+    ) -> FilterResult:
         """The result of a step the first pass decided (stateless blocks): what
         :meth:`_finish` makes of its verdict, read from the pass's buffer."""
         L, nu, blocks = self._layout, self._nu, self.blocks
@@ -1073,7 +1075,7 @@ class SafetyFilter:
             rep: dict[str, float] = {}
             xs_u = xs.reshape(shape)
             for b, a in zip(blocks, aux):
-                rep.update(b.report(xs_u, a))
+                rep.update(b.report(xs_u, a, k))
             return rep
 
         violation, input_violation, qps, starts = out[L.summary].tolist()
@@ -1086,7 +1088,7 @@ class SafetyFilter:
             aux_next=aux, _report=report, starts=int(starts),
         )  # fmt: skip
 
-    def _finish(self, out: _Outcome, aux: tuple[Any, ...], t0: float) -> FilterResult:
+    def _finish(self, out: _Outcome, aux: tuple[Any, ...], t0: float, k: int) -> FilterResult:
         nu = self.system.nu
         v = out.verdict
         z = v.z
@@ -1104,7 +1106,7 @@ class SafetyFilter:
         def report() -> dict[str, float]:
             out: dict[str, float] = {}
             for b, a in zip(blocks, aux):
-                out.update(b.report(xs_u, a))
+                out.update(b.report(xs_u, a, k))
             return out
 
         aux_next = list(aux)

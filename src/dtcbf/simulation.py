@@ -477,7 +477,7 @@ def simulate(
             t=np.arange(n + 1) * dt, x=xs, u=U[:n], u_nom=Un[:n], feasible=feas[:n],
             status=status[:n].astype(str), policy=policy[:n].astype(str), solve_time=times[:n],
             diagnosis=notes[:n].astype(str),
-            barriers={b.name: b.batch(xs) for b in bars},
+            barriers={b.name: b.batch(xs, k=np.arange(n + 1)) for b in bars},
             values={k_: v[:n] for k_, v in values.items()},
             constraints={k_: v[:n] for k_, v in rows.items()},
             extras={k_: v[:n] for k_, v in extras.items()},
