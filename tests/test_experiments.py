@@ -337,3 +337,19 @@ def test_fig3_one_colour_per_u1_min(tmp_path, monkeypatch):
         assert len(lines["fixed, u1_min=-400"].get_xdata()) <= 14
     u_nom = {ln.get_label(): ln for ln in ax_u.get_lines()}["u_nom"]
     assert mcolors.same_color(u_nom.get_color(), "tab:red") and u_nom.get_linestyle() == "--"
+
+
+def test_a_run_without_a_filter_has_no_infeasible_count_in_the_table():
+    from dtcbf.experiments import example1
+    from dtcbf.experiments.common import format_table, run_summary
+
+    cfg = example1.Config(steps=20)
+    filtered, free = example1.run_specs(cfg)
+    rows = []
+    for spec in (filtered, free):
+        tr = dtcbf.simulate(spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal,
+                      barriers=spec.barriers)  # fmt: skip
+        rows.append(run_summary(spec.name, tr, u_min=spec.u_min, u_max=spec.u_max, adaptive=False))
+    assert [r["filtered"] for r in rows] == [True, False]
+    lines = format_table(rows).splitlines()
+    assert lines[2].split()[2] == "0" and lines[3].split()[2] == "-"

@@ -444,3 +444,40 @@ def test_a_clf_that_u_does_not_move_in_one_step_is_an_error():
         u_min=[-1.0], u_max=[1.0],
     )  # fmt: skip
     assert moving.solve(np.zeros(2), np.zeros(1)).feasible
+
+
+def _tight_filter(**kw):
+    system = dtcbf.LinearSystem(np.array([[1.0]]), np.array([[0.1]]))
+    cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.5,))
+    return dtcbf.SafetyFilter(system, [cbf], u_min=[0.5], u_max=[2.0], **kw)
+
+
+def test_a_message_keeps_the_row_names_case():
+    res = _tight_filter().solve([0.99], [1.0])
+    assert not res.feasible and res.diagnosis.startswith("psi1[h]")
+    assert "psi1[h] needs u1 <= 0.05" in res.message and "Psi1" not in res.message
+
+
+def test_the_raise_policy_says_no_input_was_applied():
+    with pytest.raises(dtcbf.InfeasibleError) as info:
+        _tight_filter(infeasible="raise").solve([0.99], [1.0])
+    text = str(info.value)
+    assert "raised under infeasible='raise'" in text and "not applied" in text
+    assert "u from policy" not in text and "psi1[h] needs u1 <= 0.05" in text
+
+
+def test_the_plotting_helpers_are_public_names():
+    assert dtcbf.plot_states.__module__ == "dtcbf.plotting"
+    assert dtcbf.plot_inputs.__module__ == "dtcbf.plotting"
+
+
+def test_a_joint_conflict_names_each_rows_own_limit():
+    """Two rows each satisfiable within the bounds but not together: the diagnosis says what
+    each one needs of the input (u <= 0.5 and u >= 3.6 here, from the rows' own formulas:
+    u <= 10 gamma_h (1 - x) and u >= 10 gamma_l (0.9 - x) at x = 0.5)."""
+    system = dtcbf.LinearSystem(np.array([[1.0]]), np.array([[0.1]]))
+    hi = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="hi1"), gammas=(0.1,))
+    lo = dtcbf.HighOrderCBF(dtcbf.lower_limit(0, 0.9, name="lo2"), gammas=(0.9,))
+    res = dtcbf.SafetyFilter(system, [hi, lo], u_min=[-5.0], u_max=[5.0]).solve([0.5], [0.0])
+    assert res.status is dtcbf.Status.INFEASIBLE
+    assert "conflict jointly (psi1[hi1] needs u1 <= 0.5; psi1[lo2] needs u1 >= 3.6)" in res.message

@@ -47,6 +47,8 @@ _WHERE: dict[str, str] = {
     "Trajectory": "simulation",
     "simulate": "simulation",
     "simulate_batch": "batch",
+    "plot_states": "plotting",
+    "plot_inputs": "plotting",
     "BatchInterrupted": "batch",
     "check_picklable": "portable",
     "sweep": "sweeps",
@@ -79,6 +81,7 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from .filter import FilterResult, SafetyFilter, Status, StepProblem
     from .options import FilterOptions
+    from .plotting import plot_inputs, plot_states
     from .portable import check_picklable
     from .simulation import SimulationInterrupted, Trajectory, simulate
     from .sweeps import SweepResult, sweep
@@ -133,6 +136,8 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "BatchInterrupted",
+    "plot_states",
+    "plot_inputs",
     "check_picklable",
     "sweep",
     "SweepResult",

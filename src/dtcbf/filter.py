@@ -165,9 +165,24 @@ class FilterResult:
     @property
     def message(self) -> str:
         text = self.status.message + f" (u from policy {self.policy!r})"
-        if not self.diagnosis:
-            return text
-        return f"{text}. {self.diagnosis[0].upper()}{self.diagnosis[1:]}"
+        return _with_diagnosis(text, self.diagnosis)
+
+
+def _with_diagnosis(text: str, diagnosis: str | None) -> str:
+    """``text`` and the diagnosis after it, the diagnosis as written (a row name such as
+    ``psi2[obstacle]`` keeps its case)."""
+    return f"{text}: {diagnosis}" if diagnosis else text
+
+
+def _raised(result: FilterResult) -> str:
+    """The message of a step raised under ``infeasible="raise"``: no input is applied; the
+    result's ``u`` (the policy's, for inspection) is named as such."""
+    text = (
+        result.status.message
+        + f" (raised under infeasible='raise'; result.u is the {result.policy!r} input, "
+        "for inspection, not applied)"
+    )
+    return _with_diagnosis(text, result.diagnosis)
 
 
 _RESULT_DEFAULTS = {
@@ -758,9 +773,10 @@ class SafetyFilter:
                 outcome = self._solve(ctx, t0, L.probe(out))
             result = self._finish(outcome, aux, t0, k)
         if not result.feasible and self.policy == "raise":
+            text = _raised(result)
             if result.status is Status.SOLVER_FAILURE:
-                raise SolverError(result.message)
-            raise InfeasibleError(result.message, result)
+                raise SolverError(text)
+            raise InfeasibleError(text, result)
         if commit:
             self.aux = result.aux_next
         if (self._fp_wanted and self._fp is None) or getattr(self._ev, "entry_wanted", False):

@@ -137,5 +137,34 @@ def diagnose(
                 f"{best:.6g} < 0"
             )
     if not parts:
-        parts.append("no row alone is unsatisfiable within the bounds: they conflict jointly")
+        limits = _row_limits(c, J, affine, soft, lower, upper, D, nu, row_names)
+        parts.append(
+            "no row alone is unsatisfiable within the bounds: they conflict jointly"
+            + (f" ({'; '.join(limits)})" if limits else "")
+        )
     return "; ".join(parts)
+
+
+def _row_limits(c, J, affine, soft, lower, upper, D, nu, row_names) -> list[str]:  # type: ignore[no-untyped-def]
+    """Each affine row's own limit on the inputs, for the rows that cut into the box (their
+    smallest value over it is negative): ``hi1 needs u1 <= -1.76`` for a row of one input,
+    its half-space ``0.5 u1 + 2 u2 >= 1`` for a row of several."""
+    out = []
+    with np.errstate(invalid="ignore", over="ignore"):
+        worst = c + np.sum(np.where(J > 0, J * lower, np.where(J < 0, J * upper, 0.0)), axis=1)
+    for j, name in enumerate(row_names):
+        if not (affine[j] and soft[j]) or not worst[j] < 0:
+            continue
+        a = J[j]
+        scaled = np.abs(a * D)
+        if not np.any(scaled[:nu] > 0) or np.any(scaled[nu:] > 1e-9 * np.max(scaled)):
+            continue  # no input in it, or an extra variable of its block
+        nzc = [i for i in range(nu) if scaled[i] > 1e-9 * np.max(scaled)]
+        if len(nzc) == 1:
+            i = nzc[0]
+            rel = ">=" if a[i] > 0 else "<="
+            out.append(f"{name} needs u{i + 1} {rel} {-c[j] / a[i]:.6g}")
+        else:
+            terms = " + ".join(f"{a[i]:.6g} u{i + 1}" for i in nzc).replace("+ -", "- ")
+            out.append(f"{name} needs {terms} >= {-c[j]:.6g}")
+    return out

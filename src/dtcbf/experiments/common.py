@@ -93,6 +93,8 @@ def run_summary(
     out: dict[str, Any] = {
         "name": name,
         "adaptive": bool(adaptive),
+        # a run without a filter (the nominal applied): it has no verdicts to count
+        "filtered": not (traj.steps > 0 and bool(np.all(traj.status == "unfiltered"))),
         "steps": traj.steps,
         "partial": bool(traj.partial),
         "u_min": finite_or_none(lo),
@@ -197,8 +199,9 @@ def format_table(runs: list[dict[str, Any]]) -> str:
     for r in runs:
         med = r["solve_time_us"]["median"]
         first = r["first_infeasible_step"]
+        infeasible = r["infeasible_steps"] if r.get("filtered", True) else "-"
         lines.append(
-            f"{r['name']:<14} {r['steps']:>6} {r['infeasible_steps']:>10} "
+            f"{r['name']:<14} {r['steps']:>6} {infeasible:>10} "
             f"{'-' if first is None else first:>6} {r['max_violation']:>10.3g} "
             f"{r['max_input_violation']:>10.3g} {'-' if med is None else f'{med:.0f}':>10}"
         )
