@@ -350,3 +350,45 @@ def test_compiling_is_numbas_compiler_lock():
     with lock.global_compiler_lock:
         assert _interrupts.compiling()
     assert not _interrupts.compiling()
+
+
+# -- an interrupt that C code turned into another exception -----------------------------------
+def _interrupt_reported_as(kind):
+    def call(*args, **kwargs):
+        try:
+            raise KeyboardInterrupt  # a signal handler's, inside Python code C code called
+        except KeyboardInterrupt as ki:
+            raise kind("<built-in function> returned a result with an exception set") from ki
+
+    return call
+
+
+def test_an_interrupt_inside_the_compiled_first_pass_is_not_a_failure():
+    """Numba's compiled code calls Python to unpickle its constants; an interrupt raised there
+    comes out as another exception. The filter's fallback for a first pass that failed must not
+    take it for one (it did: a Sec. V-D run finished with exit 0 after its Ctrl-C)."""
+    spec = hocbf.run_specs(hocbf.Config())[0]
+    f = spec.filter  # on the compiled engine, whichever the test runs on
+    flt = dtcbf.SafetyFilter(f.system, f.blocks, u_min=f.u_min, u_max=f.u_max, engine="compiled")
+    flt.prepare(spec.x0)
+    assert flt._fp is not None
+    flt._fp = _interrupt_reported_as(SystemError)
+    with pytest.raises(KeyboardInterrupt):
+        flt.solve(spec.x0, np.zeros(3))
+
+
+def test_an_interrupt_inside_a_users_function_is_not_its_error():
+    bar = dtcbf.Barrier(_interrupt_reported_as(RuntimeError), name="h")
+    with pytest.raises(KeyboardInterrupt):
+        bar(np.zeros(2))
+
+
+def test_an_interrupt_counted_during_a_call_is_raised_again():
+    before = _interrupts.interrupts()
+    _interrupts.reraise_interrupt(ValueError("ordinary"), before)  # nothing: an ordinary error
+    _interrupts.note_interrupt()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _interrupts.reraise_interrupt(ValueError("after a Ctrl-C"), before)
+    finally:
+        _interrupts._INTERRUPTS[0] = before

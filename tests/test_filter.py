@@ -481,3 +481,80 @@ def test_a_joint_conflict_names_each_rows_own_limit():
     res = dtcbf.SafetyFilter(system, [hi, lo], u_min=[-5.0], u_max=[5.0]).solve([0.5], [0.0])
     assert res.status is dtcbf.Status.INFEASIBLE
     assert "conflict jointly (psi1[hi1] needs u1 <= 0.5; psi1[lo2] needs u1 >= 3.6)" in res.message
+
+
+def test_a_clf_with_a_goal_drives_there_on_both_engines():
+    """V and the rate of the error x - goal: the double integrator reaches the goal (1, 0);
+    both engines give the same inputs. Without the goal the same V (written of x - goal by
+    hand) with rate="norm" asks for a decrease of c3 ||x||^2 from the origin, nothing at the
+    start x = 0, and the double integrator never leaves it."""
+    system = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
+    goal = np.array([1.0, 0.0])
+
+    def V(e):
+        return 2.0 * e[0] ** 2 + 2.0 * e[0] * e[1] + 2.0 * e[1] ** 2
+
+    def zero(k, x):
+        return np.zeros(1)
+
+    runs = []
+    for engine in ("compiled", "host"):
+        clf = dtcbf.CLF(V, c3=0.05, goal=goal, weight=1e3)
+        flt = dtcbf.SafetyFilter(system, clf=clf, u_min=[-2.0], u_max=[2.0], engine=engine)
+        runs.append(dtcbf.simulate(system, flt, np.zeros(2), steps=400, nominal=zero))
+        assert flt.engine == engine
+    np.testing.assert_allclose(runs[0].u, runs[1].u, rtol=1e-6, atol=1e-9)
+    assert np.abs(runs[1].x[-1] - goal).max() < 1e-2
+    assert runs[1].values["V"][0] == pytest.approx(V(-goal))
+
+    def V_by_hand(x):
+        return V(x - goal)
+
+    stalls = dtcbf.SafetyFilter(system, clf=dtcbf.CLF(V_by_hand, c3=0.05, weight=1e3),
+                                u_min=[-2.0], u_max=[2.0], engine="host")  # fmt: skip
+    tr = dtcbf.simulate(system, stalls, np.zeros(2), steps=400, nominal=zero)
+    assert np.abs(tr.x[-1] - goal).max() > 0.05
+
+
+def test_a_clf_goal_of_another_size_is_refused():
+    system = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
+    clf = dtcbf.CLF(lambda e: e @ e, c3=0.1, goal=[1.0, 0.0, 0.0], name="g")
+    with pytest.raises(dtcbf.ValidationError, match=r"CLF 'g': goal has 3 entries .* nx = 2"):
+        dtcbf.SafetyFilter(system, clf=clf)
+
+
+@pytest.mark.parametrize("engine_name", ["compiled", "host"])
+def test_a_soft_cbf_gives_way_by_the_least_it_must(engine_name):
+    """The joint conflict above with lo2 soft: hi1 (hard) holds, lo2 gives way by exactly its
+    shortfall at the best input for it (0.31 at u = 0.5); where both can hold the slack is 0
+    and u is the hard filter's (an exact penalty)."""
+    system = dtcbf.LinearSystem(np.array([[1.0]]), np.array([[0.1]]))
+    hi = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="hi1"), gammas=(0.1,))
+
+    def lo(**kw):
+        return dtcbf.HighOrderCBF(dtcbf.lower_limit(0, 0.9, name="lo2"), gammas=(0.9,), **kw)
+
+    soft = dtcbf.SafetyFilter(system, [hi, lo(soft=1e3)], u_min=[-5.0], u_max=[5.0],
+                              engine=engine_name)  # fmt: skip
+    res = soft.solve([0.5], [0.0])
+    assert res.feasible and res.u[0] == pytest.approx(0.5, abs=1e-8)
+    assert res.extras["slack[lo2]"] == pytest.approx(0.31, abs=1e-8)
+    assert res.constraints["psi1[hi1]"] >= -1e-9
+    assert res.report["psi1[lo2]"] == pytest.approx(-0.31, abs=1e-8)  # the true psi, given way
+    hard = dtcbf.SafetyFilter(system, [hi, lo()], u_min=[-5.0], u_max=[5.0], engine=engine_name)
+    for x, un in (([0.95], [0.0]), ([0.92], [-2.0]), ([0.99], [3.0])):
+        a, b = soft.solve(x, un), hard.solve(x, un)
+        assert b.feasible and a.extras["slack[lo2]"] == pytest.approx(0.0, abs=1e-9)
+        assert a.u[0] == pytest.approx(b.u[0], abs=1e-7)
+
+
+def test_a_soft_cbfs_slack_is_recorded_and_bad_penalties_are_refused():
+    system = dtcbf.LinearSystem(np.array([[1.0]]), np.array([[0.1]]))
+    cbf = dtcbf.HighOrderCBF(dtcbf.lower_limit(0, 0.9, name="lo"), gammas=(0.9,), soft=100.0)
+    flt = dtcbf.SafetyFilter(system, [cbf], u_min=[-1.0], u_max=[1.0])
+    tr = dtcbf.simulate(system, flt, [0.5], steps=20, nominal=lambda k, x: np.zeros(1))
+    assert tr.feasible.all() and tr.extras["slack[lo]"][0] > 0  # the bound forces a slack
+    assert tr.extras["slack[lo]"][-1] == pytest.approx(0.0, abs=1e-9)  # it recovered
+    for bad in (0.0, -1.0, float("inf"), "high"):
+        with pytest.raises(dtcbf.ValidationError, match="soft"):
+            dtcbf.HighOrderCBF(dtcbf.lower_limit(0, 0.9), gammas=(0.9,), soft=bad)

@@ -16,6 +16,7 @@ __all__ = [
     "saving",
     "is_saving",
     "compiling",
+    "reraise_interrupt",
     "defer_interrupt",
     "interrupts",
     "note_interrupt",
@@ -74,6 +75,26 @@ def compiling() -> bool:
         return bool(lock_module.global_compiler_lock.is_locked())
     except Exception:  # another Numba's lock: do not stand in the interrupt's way
         return False
+
+
+def reraise_interrupt(exc: BaseException, before: int) -> None:
+    """Raise the interrupt hidden in ``exc``, if there is one: a ``KeyboardInterrupt`` raised
+    by a signal handler inside Python code that C code called (Numba's compiled code unpickles
+    its constants through ``numba.core.serialize._numba_unpickle``) comes back out of that C
+    code as another exception, which a handler of ``Exception`` would take for an ordinary
+    failure and so lose the Ctrl-C (seen: a Sec. V-D run finished with exit 0 after its
+    interrupt). ``before`` is :func:`interrupts` when the call began: an interrupt counted by
+    the command line's handler since then, or a ``KeyboardInterrupt`` in ``exc``'s chain
+    (``__cause__`` / ``__context__``), is raised again."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            raise e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    if _INTERRUPTS[0] > before:
+        raise KeyboardInterrupt from exc
 
 
 def defer_interrupt() -> None:

@@ -31,6 +31,7 @@ from .errors import (
     _short,
     as_items,
     as_name,
+    as_real,
     as_vector,
     known_kwargs,
 )
@@ -179,6 +180,13 @@ class HighOrderCBF(ConstraintBlock):
             relative degree is ``m = len(gammas)``.
         alphas: general class-K functions instead of ``gammas`` (each a :class:`ClassK`, a
             callable checked for ``alpha(r) < r``, or a number).
+        soft: ``None`` (the default: a hard constraint) or a penalty ``rho > 0``: the row
+            becomes ``psi_m(x_k) + s >= 0`` with a slack ``s >= 0`` of cost
+            ``rho (s + 1/2)^2 = rho s^2 + rho s + rho / 4`` -- an exact l1 penalty (slope
+            ``rho`` at ``s = 0``), so the CBF holds whenever it can at a multiplier below
+            ``rho`` and gives way, by the least it must, when it cannot. The slack is recorded
+            as the extra ``slack[<name>]`` (``result.extras``, ``Trajectory.extras``). ``rho``
+            is per unit of ``psi`` (of ``h``'s units).
         name: label (default: the barrier's name).
 
     The constraint is ``psi_m(x_k) >= 0``; see the module docstring.
@@ -191,10 +199,19 @@ class HighOrderCBF(ConstraintBlock):
         gammas: Sequence[float] | None = None,
         *,
         alphas: Sequence[Any] | None = None,
+        soft: float | None = None,
         name: str | None = None,
     ) -> None:
         if name is not None:
             name = as_name(name)
+        if soft is not None:
+            rho = as_real(soft, "soft")
+            if not (np.isfinite(rho) and rho > 0):
+                raise ValidationError(
+                    f"soft = {soft!r}; give a penalty > 0 (e.g. soft=1e3) for a soft CBF, or "
+                    "None for a hard one"
+                )
+            soft = rho
         if not isinstance(barrier, Barrier):
             if not callable(barrier):
                 raise ValidationError(f"barrier must be a Barrier or a callable, got {barrier!r}")
@@ -216,6 +233,7 @@ class HighOrderCBF(ConstraintBlock):
                 "gammas/alphas is empty; the relative degree m = len(gammas) must be >= 1"
             )
         self.barrier = barrier
+        self.soft = soft
         self.name = name or barrier.name
         self.alphas: tuple[ClassK, ...] = tuple(
             as_class_k(a, f"{'gamma' if gammas is not None else 'alpha'}_{i + 1} of {self.name}")
@@ -249,8 +267,31 @@ class HighOrderCBF(ConstraintBlock):
         return psi_table(hs, self.alphas)
 
     def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
-        """Constraint values ``psi_m(x_k)`` for each candidate, shape ``(B, 1)``."""
-        return self.chain(xs, k)[-1][0][:, None]
+        """Constraint values ``psi_m(x_k)`` (plus the slack of a soft CBF) for each
+        candidate, shape ``(B, 1)``."""
+        psi = self.chain(xs, k)[-1][0]
+        return (psi + extras[:, 0] if self.soft is not None else psi)[:, None]
+
+    # -- the slack of a soft CBF ------------------------------------------------------------
+    @property
+    def n_extra(self) -> int:
+        return 0 if self.soft is None else 1
+
+    @property
+    def extra_names(self) -> list[str]:
+        return [] if self.soft is None else [f"slack[{self.name}]"]
+
+    def extra_spec(self) -> dict[str, np.ndarray]:
+        if self.soft is None:
+            return super().extra_spec()
+        return {
+            "lower": np.zeros(1), "upper": np.full(1, np.inf), "weight": np.full(1, self.soft),
+            "target": np.full(1, -0.5), "scale": np.ones(1),
+        }  # fmt: skip
+
+    @property
+    def soft_rows(self) -> list[bool]:
+        return [self.soft is None]  # a soft CBF's slack always satisfies its row
 
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         """Barrier and ψ values at ``x_k`` (``xs`` is a rollout under the applied input)."""

@@ -23,6 +23,7 @@ from .errors import (
     as_flag,
     as_name,
     as_real,
+    as_vector,
     call_user,
     known_kwargs,
     returned_array,
@@ -34,6 +35,16 @@ __all__ = ["CLF", "clf_decrease"]
 def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) -> np.ndarray:
     """``V(x_{k+1}) - V(x_k) + c3 * rho(x_k)``, the left side of eq. (3)."""
     return v_next - v_now + c3 * rate_term
+
+
+class _Shifted:
+    """``x -> V(x - goal)`` (picklable)."""
+
+    def __init__(self, V: Any, goal: np.ndarray) -> None:
+        self.V, self.goal = V, goal
+
+    def __call__(self, x: np.ndarray) -> Any:
+        return self.V(x - self.goal)
 
 
 def _positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
@@ -51,10 +62,15 @@ class CLF(ConstraintBlock):
         V: ``x (nx,) -> float``, the Lyapunov function.
         c3: decrease rate ``c3 > 0`` of eq. (3).
         weight: ``p`` in the cost term ``p * delta**2``.
-        rate: ``"norm"`` for ``c3 ||x_k||^2`` (eq. (3) literally) or ``"value"`` for
-            ``c3 V(x_k)``.
+        rate: ``"norm"`` for ``c3 ||x_k - goal||^2`` (eq. (3) literally, of the error) or
+            ``"value"`` for ``c3 V(x_k - goal)``. ``"norm"`` asks for a decrease even where
+            ``V`` is already flat (a ``V`` of some states only): its slack then grows and
+            the CLF stalls; ``"value"`` asks for none where ``V = 0``.
         relaxed: when ``False`` there is no slack and the condition is a hard constraint.
-        V_batch: optional vectorised ``X (B, nx) -> (B,)``.
+        V_batch: optional vectorised ``X (B, nx) -> (B,)`` (of the error states, with ``goal``).
+        goal: the state ``(nx,)`` the CLF drives to: ``V`` and the rate are taken of
+            ``x - goal`` (default: the origin). Without it, ``rate="norm"`` measures the
+            distance from the origin, and a CLF meant for another goal stalls.
         name: label.
     """
 
@@ -72,6 +88,7 @@ class CLF(ConstraintBlock):
         rate: str = "norm",
         relaxed: bool = True,
         V_batch: Callable[[np.ndarray], Any] | None = None,
+        goal: Any = None,
         name: str = "V",
     ) -> None:
         name = as_name(name)
@@ -90,6 +107,8 @@ class CLF(ConstraintBlock):
         self.rate = rate
         self.relaxed = as_flag(relaxed, "relaxed")
         self.name = name
+        # V and the rate are taken of the error x - goal (the origin by default)
+        self.goal = None if goal is None else as_vector(goal, "goal")
 
     # -- block protocol ---------------------------------------------------------------------
     @property
@@ -156,14 +175,27 @@ class CLF(ConstraintBlock):
             vals.append(float(v.reshape(())))
         return np.array(vals)
 
+    def _error(self, X: np.ndarray) -> np.ndarray:
+        """The states' error from the goal, ``X - goal`` (``X`` itself without a goal)."""
+        return X if self.goal is None else X - self.goal
+
+    def check_system(self, system: Any) -> None:
+        """Raise :class:`ValidationError` if ``goal`` is not a state of ``system``."""
+        if self.goal is not None and self.goal.shape != (system.nx,):
+            raise ValidationError(
+                f"CLF {self.name!r}: goal has {self.goal.shape[0]} entries but the system has "
+                f"nx = {system.nx}; give the goal state, one entry per state"
+            )
+
     def _rate_term(self, x: np.ndarray, v_now: float) -> float:
         return float(x @ x) if self.rate == "norm" else v_now
 
     def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
         """``delta - (V(x_{k+1}) - V(x_k) + c3 rho(x_k)) >= 0`` for each candidate."""
-        x = xs[0, 0]
-        v_now = float(self._values(xs[0, :1])[0])
-        dec = clf_decrease(self._values(xs[1]), v_now, self._rate_term(x, v_now), self.c3)
+        e = self._error(xs[:2])
+        x = e[0, 0]
+        v_now = float(self._values(e[0, :1])[0])
+        dec = clf_decrease(self._values(e[1]), v_now, self._rate_term(x, v_now), self.c3)
         delta = extras[:, 0] if self.relaxed else 0.0
         return (delta - dec)[:, None]
 
@@ -177,9 +209,10 @@ class CLF(ConstraintBlock):
         from .cbf import detect_relative_degree
         from .errors import RelativeDegreeError
 
-        self._values(np.asarray(x, dtype=float).reshape(1, -1))  # V's own checks first
+        self._values(self._error(np.asarray(x, dtype=float).reshape(1, -1)))  # V's checks
+        V = self.V if self.goal is None else _Shifted(self.V, self.goal)
         d = detect_relative_degree(
-            system, Barrier(self.V, name=self.name), x, k, input_scale=input_scale
+            system, Barrier(V, name=self.name), x, k, input_scale=input_scale
         )
         if d == 1:
             return
@@ -198,7 +231,7 @@ class CLF(ConstraintBlock):
         )  # fmt: skip
 
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
-        return {self.name: float(self._values(xs[0, :1])[0])}
+        return {self.name: float(self._values(self._error(xs[0, :1]))[0])}
 
     def __repr__(self) -> str:
         return f"CLF({self.name!r}, c3={self.c3}, weight={self.weight}, rate={self.rate!r})"

@@ -429,14 +429,12 @@ def _unraisable(previous: Any) -> Any:
 
 
 def _on_redeliver(signum: int, frame: object) -> None:
-    """SIGALRM after a swallowed or postponed interrupt: raise it (deferred while results are
-    written, postponed again while Numba compiles)."""
+    """SIGALRM after a swallowed or postponed interrupt: raise it, or postpone it again while
+    results are written or Numba compiles. (Not deferred to the end of the save: a save
+    entered after the interrupt was counted would take it for an extra one and drop it.)"""
     if not _io.take_swallowed():
         return
-    if _io.is_saving():
-        _io.defer_interrupt()
-        return
-    if _io.compiling():
+    if _io.is_saving() or _io.compiling():
         _later()
         return
     raise KeyboardInterrupt

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from ._interrupts import interrupts, reraise_interrupt
 from .blocks import ConstraintBlock
 from .errors import DTCBFError, EngineWarning
 from .evaluate import HostEvaluator
@@ -348,14 +349,15 @@ def _bind_alphas(code: _Code, block: Any) -> list[tuple[str, str]]:
     ]
 
 
-def _hocbf(code: _Code, block: Any, row: int) -> None:
+def _hocbf(code: _Code, block: Any, row: int, extra: int) -> None:
     m = block.relative_degree
     h = code.bind(barrier_part(block.barrier))
     alphas = _bind_alphas(code, block)
     code.emit(2, f"for t in range({m + 1}):")
     code.emit(3, f"hv[t] = {_h_call(h, block.barrier)}")
     _chain(code, "hv", m, alphas, lambda j: None)
-    code.emit(2, f"out[b, {row}] = hv[0]")
+    slack = f" + Z[b, {extra}]" if block.soft is not None else ""  # a soft CBF's slack
+    code.emit(2, f"out[b, {row}] = hv[0]{slack}")
 
 
 def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
@@ -415,12 +417,19 @@ def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
 def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
     V = code.bind(function_part(block.V, f"the Lyapunov function of CLF {block.name!r}"))
     c3i = code.data([block.c3])
-    code.emit(2, f"v_now = {V[0]}(xs[0]{V[1]})")
-    code.emit(2, f"v_next = {V[0]}(xs[1]{V[1]})")
+    now, nxt = "xs[0]", "xs[1]"
+    if block.goal is not None:  # V and the rate of the error x - goal
+        g = code.data(block.goal)
+        code.emit(2, "for q in range(xs.shape[1]):")
+        code.emit(3, f"e0[q] = xs[0, q] - P[{g} + q]")
+        code.emit(3, f"e1[q] = xs[1, q] - P[{g} + q]")
+        now, nxt = "e0", "e1"
+    code.emit(2, f"v_now = {V[0]}({now}{V[1]})")
+    code.emit(2, f"v_next = {V[0]}({nxt}{V[1]})")
     if block.rate == "norm":
         code.emit(2, "rate = 0.0")
         code.emit(2, "for q in range(xs.shape[1]):")
-        code.emit(3, "rate += xs[0, q] * xs[0, q]")
+        code.emit(3, f"rate += {now}[q] * {now}[q]")
     else:
         code.emit(2, "rate = v_now")
     delta = f"Z[b, {extra}]" if block.relaxed else "0.0"
@@ -507,7 +516,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     row, extra, aux = 0, nu, 0
     for b in blocks:
         if type(b) is HighOrderCBF:
-            _hocbf(code, b, row)
+            _hocbf(code, b, row, extra)
         elif type(b) is AdaptiveCBF:
             _adaptive(code, b, row, extra, aux)
             aux += sum(b.m - i for i in range(1, b.m))
@@ -529,6 +538,8 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         f"    S = np.empty({width})",
         f"    pth = np.empty(({width}, {width}))",
         f"    u = np.empty({nu})",
+        f"    e0 = np.empty({nx})",  # a CLF's error states x - goal
+        f"    e1 = np.empty({nx})",
         *_rollout(code, sys_part, sys_fn, sys_data, horizon, nx, nu),
         *code.lines,
         f"    for i in range({horizon + 1}):",
@@ -665,9 +676,11 @@ class CompiledEvaluator(HostEvaluator):
         if self.fallback is not None:
             return super().rows(ctx, Z)
         Zc = np.ascontiguousarray(Z, dtype=float)
+        before = interrupts()
         try:
             g, _ = self.kernel(ctx, Zc, self._flat(ctx.aux))
-        except Exception:  # noqa: BLE001 - the host call raises the library's error for it
+        except Exception as exc:  # noqa: BLE001 - the host call raises the library's error
+            reraise_interrupt(exc, before)  # for it (an interrupt is not such a failure)
             return super().rows(ctx, Z)
         if not self._agreed:
             self._agree(ctx, Zc, g)
@@ -679,9 +692,11 @@ class CompiledEvaluator(HostEvaluator):
         if self.fallback is not None:
             return super().rows_exact(ctx, z)
         zc = np.ascontiguousarray(z, dtype=float)
+        before = interrupts()
         try:
             g, xs = self.kernel(ctx, zc[None, :], self._flat(ctx.aux))
-        except Exception:  # noqa: BLE001 - the host call raises the library's error for it
+        except Exception as exc:  # noqa: BLE001 - the host call raises the library's error
+            reraise_interrupt(exc, before)  # for it (an interrupt is not such a failure)
             return super().rows_exact(ctx, z)
         if not np.isfinite(xs).all():  # the host's step names a non-finite prediction
             return super().rows_exact(ctx, z)

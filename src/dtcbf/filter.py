@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from ._interrupts import saving
+from ._interrupts import interrupts, reraise_interrupt, saving
 from .blocks import ConstraintBlock
 from .engine import check_engine, default_engine, make_evaluator
 from .errors import (
@@ -506,6 +506,7 @@ class SafetyFilter:
         if self._fp_data[0] is not self.options:
             self._fp_data = self._first_pass_data()
         cev: Any = ev  # a CompiledEvaluator (kernel_ready)
+        before = interrupts()
         try:
             return fp(
                 cev.entry.address, x if x.flags.c_contiguous else np.ascontiguousarray(x), k,
@@ -513,7 +514,8 @@ class SafetyFilter:
                 u_nom if u_nom.flags.c_contiguous else np.ascontiguousarray(u_nom),
                 *self._fp_data[1],
             )  # fmt: skip
-        except Exception:  # noqa: BLE001 - decided again on the Python path, which reports it
+        except Exception as exc:  # noqa: BLE001 - decided again on the Python path, which
+            reraise_interrupt(exc, before)  # reports it; an interrupt is not such a failure
             return None
 
     def _first_pass_data(self) -> tuple[FilterOptions, tuple[Any, ...]]:
