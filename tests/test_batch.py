@@ -216,3 +216,20 @@ def test_bad_arguments_are_named(call, error, match):
 
     with pytest.raises(error, match=match):
         call(f, np.zeros((2, 2)), nominal)
+
+
+def test_a_failing_nominal_is_the_librarys_error():
+    """Nominals called one by one are checked as simulate checks them (the error names the
+    nominal, the user's exception is its cause)."""
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.0], [0.1]])
+    f = [_lti_filter(A, B, [1.0, 0.0], 1.0, (0.5, 0.5), 1.0) for _ in range(2)]
+
+    def broken(k, x):
+        raise ZeroDivisionError("no")
+
+    with pytest.raises(ValidationError, match=r"^nominal failed at k=0") as info:
+        simulate_batch(f, np.zeros((2, 2)), steps=3, nominal=broken)
+    assert isinstance(info.value.__cause__, ZeroDivisionError)
+    with pytest.raises(ShapeError, match=r"nominal returned shape \(2,\) at k=0"):
+        simulate_batch(f, np.zeros((2, 2)), steps=3, nominal=lambda k, x: np.zeros(2))

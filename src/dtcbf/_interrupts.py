@@ -77,15 +77,15 @@ def compiling() -> bool:
         return False
 
 
-def reraise_interrupt(exc: BaseException, before: int) -> None:
+def reraise_interrupt(exc: BaseException, before: int | None = None) -> None:
     """Raise the interrupt hidden in ``exc``, if there is one: a ``KeyboardInterrupt`` raised
     by a signal handler inside Python code that C code called (Numba's compiled code unpickles
     its constants through ``numba.core.serialize._numba_unpickle``) comes back out of that C
     code as another exception, which a handler of ``Exception`` would take for an ordinary
     failure and so lose the Ctrl-C (seen: a Sec. V-D run finished with exit 0 after its
-    interrupt). ``before`` is :func:`interrupts` when the call began: an interrupt counted by
-    the command line's handler since then, or a ``KeyboardInterrupt`` in ``exc``'s chain
-    (``__cause__`` / ``__context__``), is raised again."""
+    interrupt). A ``KeyboardInterrupt`` in ``exc``'s chain (``__cause__`` / ``__context__``) is
+    raised again, and so is, given ``before`` (:func:`interrupts` when the call began), an
+    interrupt the command line's handler counted since then."""
     seen: set[int] = set()
     e: BaseException | None = exc
     while e is not None and id(e) not in seen:
@@ -93,7 +93,7 @@ def reraise_interrupt(exc: BaseException, before: int) -> None:
             raise e
         seen.add(id(e))
         e = e.__cause__ or e.__context__
-    if _INTERRUPTS[0] > before:
+    if before is not None and _INTERRUPTS[0] > before:
         raise KeyboardInterrupt from exc
 
 

@@ -222,8 +222,8 @@ class Barrier:
         ``1e-9`` of the difference between the pair's values.
         """
         keep = np.isfinite(out) & np.isfinite(flat).all(axis=1)
-        if self.time_varying:  # affine in x at one time: the rows of the first time only
-            keep &= K == K[0] if K.size else keep
+        if self.time_varying and K.size:  # affine in x at one time: the first time's rows
+            keep &= K == K[0]
         idx = np.flatnonzero(keep)
         if idx.size < 2:
             return False

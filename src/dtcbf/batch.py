@@ -47,6 +47,7 @@ from .simulation import (
     _barriers_of,
     _check_memory,
     _recorded_barriers,
+    nominal_input,
     simulate,
 )
 
@@ -181,18 +182,18 @@ def simulate_batch(
                 [filters[s] for s in idx], X0[idx], [d for _, d in members],
                 [nominals[s] for s in idx], N, bars,
             )  # fmt: skip
+            cause: BaseException | None = None
             try:
                 runs = group.run()
             except _GroupStopped as stop:
-                for s, tr in zip(idx, stop.runs):
-                    tr.meta.update(base, batched=True, scenario=s)
-                    out[s] = tr
-                if isinstance(stop.cause, KeyboardInterrupt):
-                    raise BatchInterrupted(partial_runs()) from stop.cause
-                raise stop.cause from None
+                runs, cause = stop.runs, stop.cause
             for s, tr in zip(idx, runs):
                 tr.meta.update(base, batched=True, scenario=s)
                 out[s] = tr
+            if isinstance(cause, KeyboardInterrupt):
+                raise BatchInterrupted(partial_runs()) from cause
+            if cause is not None:  # raised as it was, with its own cause (outside the handler)
+                raise cause
         for s in single:
             f = filters[s]
             try:
@@ -264,10 +265,7 @@ class _Group:
             return np.ascontiguousarray(U)
         U = np.empty((S, nu))
         for s, n in enumerate(self.nominals):
-            u = np.asarray(n(k, X[s].copy()), dtype=float)
-            if u.shape != (nu,):
-                raise ShapeError(f"nominal returned shape {u.shape} at k={k}, expected ({nu},)")
-            U[s] = u
+            U[s] = nominal_input(n, k, X[s], nu)
         return U
 
     def run(self) -> list[Trajectory]:

@@ -347,20 +347,10 @@ def _panda() -> dict[str, Any]:
     except ImportError:
         return {"missing": "pinocchio is not installed (pip install 'dtcbf[robots]')"}
     from .experiments import panda
-    from .simulation import simulate
 
     spec = panda.run_specs(panda.Config())[0]
-    spec.filter.prepare(spec.x0)
-    gc.collect()
-    gc.freeze()
-    try:
-        tr = simulate(spec.system, spec.filter, spec.x0, steps=spec.steps, nominal=spec.nominal)
-    finally:
-        gc.unfreeze()
-    out = _stats(tr.solve_time * 1e6)
-    out.update(engine=spec.filter.engine, steps=tr.steps, target_median_us=1000.0,
-               infeasible_steps=int((~tr.feasible).sum()))  # fmt: skip
-    return out
+    case = BenchCase("panda", spec.system, spec.filter, spec.x0, spec.steps, spec.nominal)
+    return _closed_loop(case)[0] | {"target_median_us": 1000.0}
 
 
 def _machine() -> dict[str, Any]:

@@ -303,6 +303,7 @@ class _Code:
 
     def __init__(self) -> None:
         self.lines: list[str] = []
+        self.buffers: dict[str, str] = {}  # work arrays a block needs: name -> allocation
         self.names: dict[str, Any] = {"np": np}
         self.params: list[np.ndarray] = []
         self.size = 0
@@ -420,6 +421,7 @@ def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
     now, nxt = "xs[0]", "xs[1]"
     if block.goal is not None:  # V and the rate of the error x - goal
         g = code.data(block.goal)
+        code.buffers.update(e0="np.empty(xs.shape[1])", e1="np.empty(xs.shape[1])")
         code.emit(2, "for q in range(xs.shape[1]):")
         code.emit(3, f"e0[q] = xs[0, q] - P[{g} + q]")
         code.emit(3, f"e1[q] = xs[1, q] - P[{g} + q]")
@@ -538,8 +540,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         f"    S = np.empty({width})",
         f"    pth = np.empty(({width}, {width}))",
         f"    u = np.empty({nu})",
-        f"    e0 = np.empty({nx})",  # a CLF's error states x - goal
-        f"    e1 = np.empty({nx})",
+        *(f"    {name} = {alloc}" for name, alloc in code.buffers.items()),
         *_rollout(code, sys_part, sys_fn, sys_data, horizon, nx, nu),
         *code.lines,
         f"    for i in range({horizon + 1}):",

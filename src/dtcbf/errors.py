@@ -137,7 +137,7 @@ def call_user(
     except Exception as exc:  # noqa: BLE001 - whatever the user's function raises
         from ._interrupts import reraise_interrupt
 
-        reraise_interrupt(exc, 1 << 62)  # an interrupt in its chain is the interrupt
+        reraise_interrupt(exc)  # an interrupt in its chain is the interrupt
         raise failed(exc, *context) from exc
 
 

@@ -285,6 +285,19 @@ def _nominal_failed(exc: Exception, k: int, x: np.ndarray) -> ValidationError:
     )
 
 
+def nominal_input(nominal: NominalFn, k: int, x: np.ndarray, nu: int) -> np.ndarray:
+    """``nominal(k, x)`` checked: a vector of ``nu`` real numbers (else the library's error
+    naming the nominal, with the user's exception as its cause)."""
+    un = returned_array(
+        call_user(nominal, (k, x.copy()), _nominal_failed, k, x),
+        "nominal",
+        f"the nominal input as a vector of nu = {nu} numbers",
+    )
+    if un.shape != (nu,):
+        raise ShapeError(f"nominal returned shape {un.shape} at k={k}, expected ({nu},)")
+    return un
+
+
 def _progress_failed(exc: Exception, done: int, N: int) -> ValidationError:
     return ValidationError(
         f"progress failed at k_done={done} of N={N}: {type(exc).__name__}: {exc}; progress "
@@ -491,13 +504,7 @@ def simulate(
     try:
         for k in range(N):
             x = X[k]
-            un = returned_array(
-                call_user(nominal, (k, x.copy()), _nominal_failed, k, x),
-                "nominal",
-                f"the nominal input as a vector of nu = {nu} numbers",
-            )
-            if un.shape != (nu,):
-                raise ShapeError(f"nominal returned shape {un.shape} at k={k}, expected ({nu},)")
+            un = nominal_input(nominal, k, x, nu)
             Un[k] = un
             if filter is None:
                 u = un
