@@ -32,3 +32,25 @@ def test_moving_obstacle_example():
 def test_example1_example():
     out = _run("example1.py")
     assert "first order:" in out and "all steps feasible: True" in out
+
+
+def test_cart_pole_example():
+    """Hard limits conflict and the myopic least violation runs away; a priority decides which
+    limit gives way; a soft cart limit keeps every step feasible and the pole within its limit."""
+    out = _run("cart_pole.py")
+    rows = {}
+    for line in out.splitlines():
+        m = re.match(
+            r"(.+?) +infeasible +(\d+) +max p +(-?[\d.]+) +max \|theta\| +(-?[\d.]+) +final p "
+            r"+(-?[\d.]+) +gave way (.*)",
+            line,
+        )
+        assert m, line
+        rows[m.group(1)] = (int(m.group(2)), float(m.group(3)), float(m.group(4)), m.group(6))
+    assert rows["unfiltered"][1] > 1.0 and rows["unfiltered"][2] > 0.2  # both limits broken
+    n, p, th, gave = rows["both hard, one priority"]
+    assert n > 0 and "psi2[cart]" in gave
+    n, p, th, gave = rows["cart first (priority)"]
+    assert n > 0 and th > 0.2 and "psi2[angle_max]" in gave  # the angle gave way
+    n, p, th, gave = rows["soft cart (rho=1e3), hard angle"]
+    assert n == 0 and th <= 0.2 + 1e-9 and p > 1.0 and gave == "-"

@@ -155,3 +155,95 @@ def test_an_adaptive_cbf_reads_the_time_too():
     np.testing.assert_allclose(runs[0].u, runs[1].u, rtol=1e-6, atol=1e-8)
     h = runs[1].barriers["obs"]
     np.testing.assert_allclose(h, [moving_obstacle(x, k) for k, x in enumerate(runs[1].x)])
+
+
+# -- time-varying CLFs and references -----------------------------------------------------------
+
+LINE = LinearSystem(np.array([[1.0, T], [0.0, 1.0]]), np.array([[0.0], [T]]), dt=T,
+                    name="double integrator")  # fmt: skip
+
+
+def _ref(k):  # p_ref(t) = sin t, v_ref = cos t at t = k T
+    return np.array([math.sin(T * k), math.cos(T * k)])
+
+
+def _V(e):
+    return e[0] ** 2 + 0.5 * e[0] * e[1] + 0.5 * e[1] ** 2
+
+
+def _V_of_time(x, k):  # the same CLF written as a function of the state and time
+    e0, e1 = x[0] - math.sin(T * k), x[1] - math.cos(T * k)
+    return e0**2 + 0.5 * e0 * e1 + 0.5 * e1**2
+
+
+def _clf_filter(clf):
+    return SafetyFilter(LINE, [clf], u_min=[-5.0], u_max=[5.0])
+
+
+def test_a_clf_of_x_and_k_is_time_varying():
+    assert dtcbf.CLF(_V_of_time, c3=0.2).time_varying
+    assert not dtcbf.CLF(_V, c3=0.2).time_varying
+    assert dtcbf.CLF(lambda x, k=0: x @ x, c3=0.2, time_varying=True).time_varying
+
+
+def test_the_row_reads_v_at_k_plus_1_and_the_reference_at_its_own_time():
+    clf = dtcbf.CLF(_V, c3=0.2, rate="value", goal=_ref, name="track")
+    tv = dtcbf.CLF(_V_of_time, c3=0.2, rate="value", name="track")
+    for c in (clf, tv):
+        c.check_system(LINE)
+    rng = np.random.default_rng(3)
+    xs = rng.normal(size=(2, 5, 2))
+    Z = rng.normal(size=(5, 1))
+    for k in (0, 7, 40):
+        want = Z[:, 0] - (
+            np.array([_V_of_time(x, k + 1) for x in xs[1]]) - 0.8 * _V_of_time(xs[0, 0], k)
+        )
+        np.testing.assert_allclose(clf.rows(xs, Z, None, k)[:, 0], want, rtol=1e-12)
+        np.testing.assert_allclose(tv.rows(xs, Z, None, k)[:, 0], want, rtol=1e-12)
+        assert clf.report(xs, None, k)["track"] == pytest.approx(_V_of_time(xs[0, 0], k))
+
+
+def test_a_reference_clf_tracks_and_a_fixed_goal_does_not():
+    runs = {}
+    for label, clf in {
+        "reference": dtcbf.CLF(_V, c3=0.2, rate="value", goal=_ref, weight=1e4),
+        "time-varying V": dtcbf.CLF(_V_of_time, c3=0.2, rate="value", weight=1e4),
+        "fixed goal": dtcbf.CLF(_V, c3=0.2, rate="value", goal=[0.5, 0.0], weight=1e4),
+    }.items():
+        tr = simulate(LINE, _clf_filter(clf), np.zeros(2), steps=200,
+                      nominal=lambda k, x: np.zeros(1))  # fmt: skip
+        assert tr.feasible.all()
+        err = np.array([x[0] - math.sin(T * k) for k, x in enumerate(tr.x)])
+        runs[label] = (tr, float(np.abs(err[-50:]).max()))
+    assert runs["reference"][1] < 0.3 and runs["fixed goal"][1] > 1.0
+    np.testing.assert_allclose(runs["reference"][0].u, runs["time-varying V"][0].u, atol=1e-9)
+
+
+def test_a_time_varying_clf_the_input_cannot_move_is_refused():
+    clf = dtcbf.CLF(lambda x, k: (x[0] - math.sin(T * k)) ** 2, c3=0.2)  # position only
+    flt = _clf_filter(clf)
+    with pytest.raises(dtcbf.RelativeDegreeError, match="does not depend on u_k.*velocity"):
+        flt.solve(np.zeros(2), np.zeros(1))
+
+
+def test_a_bad_reference_is_refused_when_the_filter_is_built():
+    with pytest.raises(dtcbf.ValidationError, match=r"goal\(0\) returned .*2 finite numbers"):
+        _clf_filter(dtcbf.CLF(_V, c3=0.2, goal=lambda k: np.zeros(3)))
+
+    def broken(k):
+        raise KeyError(k)
+
+    with pytest.raises(dtcbf.ValidationError, match=r"goal\(k\) failed at k = 0: KeyError"):
+        _clf_filter(dtcbf.CLF(_V, c3=0.2, goal=broken))
+
+
+def test_v_batch_of_a_time_varying_clf_takes_the_times():
+    def batched(X, K):
+        e0, e1 = X[:, 0] - np.sin(T * K), X[:, 1] - np.cos(T * K)
+        return e0**2 + 0.5 * e0 * e1 + 0.5 * e1**2
+
+    one = dtcbf.CLF(_V_of_time, c3=0.2, rate="value")
+    many = dtcbf.CLF(_V_of_time, c3=0.2, rate="value", V_batch=batched)
+    xs = np.random.default_rng(4).normal(size=(2, 6, 2))
+    Z = np.zeros((6, 1))
+    np.testing.assert_allclose(many.rows(xs, Z, None, 9), one.rows(xs, Z, None, 9), rtol=1e-12)

@@ -50,6 +50,7 @@ from .errors import (
     _short,
     as_items,
     as_name,
+    as_priority,
     as_real,
     known_kwargs,
     real_array,
@@ -188,6 +189,9 @@ class AdaptiveCBF(ConstraintBlock):
         clf: optional :class:`GainCLF` (31d).
         v_weight: ``P2``.
         gamma_m_weight: ``P4``.
+        priority: an integer (default 0): when hard rows conflict, the least-violation policy
+            lets lower priorities give way first (as for :class:`~dtcbf.cbf.HighOrderCBF`);
+            the gain limits stay hard.
         name: label.
 
     The defaults are neutral (mid-range gains); the paper's values (``gamma0=0.8``,
@@ -210,10 +214,12 @@ class AdaptiveCBF(ConstraintBlock):
         clf: GainCLF | None = None,
         v_weight: float = 1.0,
         gamma_m_weight: float = 1.0,
+        priority: int = 0,
         name: str | None = None,
     ) -> None:
         if not isinstance(barrier, Barrier):
             raise ValidationError(f"barrier must be a Barrier, got {barrier!r}")
+        self.priority = as_priority(priority)
         m = relative_degree
         if not isinstance(m, (int, np.integer)) or isinstance(m, bool) or m < 1:
             raise ValidationError(f"relative_degree = {m!r}; it must be an integer >= 1")

@@ -72,7 +72,7 @@ class Barrier:
     @known_kwargs
     def __init__(
         self,
-        fn: Callable[[np.ndarray], Any],
+        fn: Callable[..., Any],
         *,
         name: str = "h",
         fn_batch: Callable[..., Any] | None = None,

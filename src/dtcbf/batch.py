@@ -285,7 +285,7 @@ class _Group:
         VIN = np.zeros((N, S))
         T = np.zeros((N, S))
         feas = np.ones((N, S), dtype=bool)
-        notes: dict[tuple[int, int], tuple[str, str, str]] = {}  # (k, s): status, policy, why
+        notes: dict[tuple[int, int], tuple[str, ...]] = {}  # (k, s): status, policy, why, gave way
         OUT = np.empty((S, L.size))
         outcome = np.empty(S, dtype=np.int64)
         zc, g, summ = L.zc, L.g, L.summary
@@ -327,7 +327,7 @@ class _Group:
         VIN[k, s] = res.input_violation
         G[k, s] = [res.constraints.get(n, np.nan) for n in f.row_names]
         EX[k, s] = [res.extras.get(n, np.nan) for n in f._extra_names] if f._extra_names else []
-        notes[(k, s)] = (res.status.value, res.policy, res.diagnosis or "")
+        notes[(k, s)] = (res.status.value, res.policy, res.diagnosis or "", ", ".join(res.gave_way))
         self.X[k + 1, s] = f.system.step(x, res.u, k)
 
     def _trajectories(self, n, U, UN, G, EX, VIN, T, feas, notes, partial) -> list[Trajectory]:  # type: ignore[no-untyped-def]
@@ -340,9 +340,10 @@ class _Group:
             status = np.full(n, Status.SOLVED.value, dtype=object)
             policy = np.full(n, "optimal", dtype=object)
             diag = np.full(n, "", dtype=object)
-            for (k, s2), (st, po, di) in notes.items():
+            gave = np.full(n, "", dtype=object)
+            for (k, s2), (st, po, di, gw) in notes.items():
                 if s2 == s and k < n:
-                    status[k], policy[k], diag[k] = st, po, di
+                    status[k], policy[k], diag[k], gave[k] = st, po, di, gw
             xs = self.X[: n + 1, s]
             names = f._extra_names or []
             out.append(
@@ -356,6 +357,7 @@ class _Group:
                     policy=policy.astype(str),
                     solve_time=T[:n, s].copy(),
                     diagnosis=diag.astype(str),
+                    gave_way=gave.astype(str),
                     barriers={b.name: b.batch(xs, k=np.arange(n + 1)) for b in self.bars[s]},
                     values={"input_violation": VIN[:n, s].copy()},
                     constraints={r: G[:n, s, i].copy() for i, r in enumerate(f.row_names)},

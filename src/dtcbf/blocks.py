@@ -20,6 +20,7 @@ class ConstraintBlock(abc.ABC):
     """Abstract base of :class:`HighOrderCBF`, :class:`CLF` and :class:`AdaptiveCBF`."""
 
     name: str
+    priority: int = 0
 
     @property
     @abc.abstractmethod
@@ -58,6 +59,12 @@ class ConstraintBlock(abc.ABC):
         limits of an adaptive CBF) stay hard, so an infeasible step never corrupts them.
         """
         return [True] * len(self.row_names)
+
+    @property
+    def row_priorities(self) -> list[int]:
+        """Each row's priority under the least-violation policy (higher: given way last;
+        read for the rows of :attr:`soft_rows` only). Default: the block's ``priority``."""
+        return [self.priority] * len(self.row_names)
 
     # -- extras and auxiliary state: none by default ----------------------------------------
     @property

@@ -31,6 +31,7 @@ from .errors import (
     _short,
     as_items,
     as_name,
+    as_priority,
     as_real,
     as_vector,
     known_kwargs,
@@ -187,6 +188,12 @@ class HighOrderCBF(ConstraintBlock):
             ``rho`` and gives way, by the least it must, when it cannot. The slack is recorded
             as the extra ``slack[<name>]`` (``result.extras``, ``Trajectory.extras``). ``rho``
             is per unit of ``psi`` (of ``h``'s units).
+        priority: an integer (default 0) for a hard CBF: when the hard rows cannot all hold,
+            the least-violation policy keeps the higher priorities first and lets the lower
+            ones give way (lexicographically: the largest violation of the highest priority
+            is minimised, then the next with that one held, ...); ``result.gave_way`` names
+            the rows violated at the returned input. A soft CBF has no priority (its slack
+            always satisfies its row: its ``rho`` says how readily it gives way).
         name: label (default: the barrier's name).
 
     The constraint is ``psi_m(x_k) >= 0``; see the module docstring.
@@ -200,10 +207,12 @@ class HighOrderCBF(ConstraintBlock):
         *,
         alphas: Sequence[Any] | None = None,
         soft: float | None = None,
+        priority: int = 0,
         name: str | None = None,
     ) -> None:
         if name is not None:
             name = as_name(name)
+        priority = as_priority(priority)
         if soft is not None:
             rho = as_real(soft, "soft")
             if not (np.isfinite(rho) and rho > 0):
@@ -212,6 +221,12 @@ class HighOrderCBF(ConstraintBlock):
                     "None for a hard one"
                 )
             soft = rho
+            if priority != 0:
+                raise ValidationError(
+                    f"soft = {soft!r} with priority = {priority}: a soft CBF's slack always "
+                    "satisfies its row, so it never gives way by priority; give soft=rho (a "
+                    "larger rho gives way less readily) or priority=p for a hard CBF, not both"
+                )
         if not isinstance(barrier, Barrier):
             if not callable(barrier):
                 raise ValidationError(f"barrier must be a Barrier or a callable, got {barrier!r}")
@@ -234,6 +249,7 @@ class HighOrderCBF(ConstraintBlock):
             )
         self.barrier = barrier
         self.soft = soft
+        self.priority = priority
         self.name = name or barrier.name
         self.alphas: tuple[ClassK, ...] = tuple(
             as_class_k(a, f"{'gamma' if gammas is not None else 'alpha'}_{i + 1} of {self.name}")

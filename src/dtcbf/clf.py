@@ -37,14 +37,17 @@ def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) 
     return v_next - v_now + c3 * rate_term
 
 
-class _Shifted:
-    """``x -> V(x - goal)`` (picklable)."""
+class _OfError:
+    """``(x, k) -> V(x - x_ref(k), k)``: a CLF's ``V`` of the state and time (picklable)."""
 
-    def __init__(self, V: Any, goal: np.ndarray) -> None:
-        self.V, self.goal = V, goal
+    def __init__(self, clf: CLF) -> None:
+        self.clf = clf
 
-    def __call__(self, x: np.ndarray) -> Any:
-        return self.V(x - self.goal)
+    def __call__(self, x: np.ndarray, k: int) -> Any:
+        c = self.clf
+        e = c._error(np.asarray(x, dtype=float)[None, :], np.array([k]))[0]
+        V: Any = c.V
+        return V(e, int(k)) if c.time_varying else V(e)
 
 
 def _positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
@@ -59,7 +62,9 @@ class CLF(ConstraintBlock):
     """A relaxed DT-CLF constraint on the state.
 
     Args:
-        V: ``x (nx,) -> float``, the Lyapunov function.
+        V: ``x (nx,) -> float``, the Lyapunov function, or ``(x, k) -> float`` (a function of
+            two required parameters, or ``time_varying=True``): a time-varying CLF, whose row
+            reads ``V(x_{k+1}, k + 1) - V(x_k, k)``.
         c3: decrease rate ``c3 > 0`` of eq. (3).
         weight: ``p`` in the cost term ``p * delta**2``.
         rate: ``"norm"`` for ``c3 ||x_k - goal||^2`` (eq. (3) literally, of the error) or
@@ -67,10 +72,14 @@ class CLF(ConstraintBlock):
             ``V`` is already flat (a ``V`` of some states only): its slack then grows and
             the CLF stalls; ``"value"`` asks for none where ``V = 0``.
         relaxed: when ``False`` there is no slack and the condition is a hard constraint.
-        V_batch: optional vectorised ``X (B, nx) -> (B,)`` (of the error states, with ``goal``).
-        goal: the state ``(nx,)`` the CLF drives to: ``V`` and the rate are taken of
-            ``x - goal`` (default: the origin). Without it, ``rate="norm"`` measures the
-            distance from the origin, and a CLF meant for another goal stalls.
+        V_batch: optional vectorised ``X (B, nx) -> (B,)`` (of the error states, with
+            ``goal``; ``(X, K)`` for a time-varying ``V``).
+        goal: the state ``(nx,)`` the CLF drives to, or a reference ``k -> x_ref(k)`` (a
+            callable returning ``(nx,)``): ``V`` and the rate are taken of the error
+            ``x_k - x_ref(k)``, and the row compares ``V(x_{k+1} - x_ref(k+1))`` with
+            ``V(x_k - x_ref(k))`` (default: the origin). Without it, ``rate="norm"`` measures
+            the distance from the origin, and a CLF meant for another goal stalls.
+        time_varying: whether ``V`` takes the time step (default: read from its signature).
         name: label.
     """
 
@@ -81,19 +90,25 @@ class CLF(ConstraintBlock):
     @known_kwargs
     def __init__(
         self,
-        V: Callable[[np.ndarray], Any],
+        V: Callable[..., Any],
         *,
         c3: float,
         weight: float = 1.0,
         rate: str = "norm",
         relaxed: bool = True,
-        V_batch: Callable[[np.ndarray], Any] | None = None,
+        V_batch: Callable[..., Any] | None = None,
         goal: Any = None,
+        time_varying: bool | None = None,
         name: str = "V",
     ) -> None:
+        from .barriers import _takes_time
+
         name = as_name(name)
         if not callable(V):
-            raise ValidationError(f"V must be callable x -> V(x), got {V!r}")
+            raise ValidationError(f"V must be callable x -> V(x) or (x, k) -> V(x, k), got {V!r}")
+        self.time_varying = (
+            _takes_time(V) if time_varying is None else as_flag(time_varying, "time_varying")
+        )
         if V_batch is not None and not callable(V_batch):
             raise ValidationError(
                 f"V_batch must be callable X (B, nx) -> (B,) or None, got {_short(V_batch)}"
@@ -107,8 +122,9 @@ class CLF(ConstraintBlock):
         self.rate = rate
         self.relaxed = as_flag(relaxed, "relaxed")
         self.name = name
-        # V and the rate are taken of the error x - goal (the origin by default)
-        self.goal = None if goal is None else as_vector(goal, "goal")
+        # V and the rate are taken of the error x - goal, or x_k - x_ref(k) for a reference
+        self.reference = goal if callable(goal) else None
+        self.goal = None if goal is None or callable(goal) else as_vector(goal, "goal")
 
     # -- block protocol ---------------------------------------------------------------------
     @property
@@ -137,22 +153,31 @@ class CLF(ConstraintBlock):
     def soft_rows(self) -> list[bool]:
         return [not self.relaxed]  # the slack always satisfies a relaxed CLF
 
-    def _eval(self, fn: Any, arg: np.ndarray, label: str) -> Any:
-        return call_user(fn, (arg,), self._failed, arg, label)
+    def _eval(self, fn: Any, arg: np.ndarray, label: str, k: Any = None) -> Any:
+        args = (arg,) if k is None else (arg, k)
+        return call_user(fn, args, self._failed, arg, label)
 
     def _failed(self, exc: Exception, arg: np.ndarray, label: str) -> ValidationError:
         batch = label == "V_batch"
+        time = " and the time step k" if self.time_varying else ""
+        what = "an array of states (B, nx)" if batch else "a state vector (nx,)"
+        if batch and self.time_varying:
+            time = " and the times K (B,)"
         return ValidationError(
             f"CLF {self.name!r}: {label} failed at {'a batch of states' if batch else 'a state'} "
-            f"of shape {arg.shape}: {type(exc).__name__}: {exc}; {label} must accept "
-            + ("an array of states (B, nx)" if batch else "a state vector (nx,)")
+            f"of shape {arg.shape}: {type(exc).__name__}: {exc}; {label} must accept " + what + time
         )
 
-    def _values(self, X: np.ndarray) -> np.ndarray:
-        """``V`` on the rows of ``X (B, nx)``, checked: one real number per state."""
+    def _values(self, X: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+        """``V`` on the rows of ``X (B, nx)`` (at the times ``K (B,)`` of a time-varying
+        ``V``; default 0), checked: one real number per state."""
+        if self.time_varying and K is None:
+            K = np.zeros(X.shape[0], dtype=np.int64)
+        if not self.time_varying:
+            K = None
         if self.V_batch is not None:
             out = returned_array(
-                self._eval(self.V_batch, X, "V_batch"),
+                self._eval(self.V_batch, X, "V_batch", K),
                 f"CLF {self.name!r} (V_batch)",
                 f"one real number per state, shape ({X.shape[0]},)",
             )
@@ -163,9 +188,11 @@ class CLF(ConstraintBlock):
                 )
             return out.reshape(X.shape[0])
         vals = []
-        for x in X:
+        for i, x in enumerate(X):
             v = returned_array(
-                self._eval(self.V, x, "V"), f"CLF {self.name!r} (V)", "one real number V(x)"
+                self._eval(self.V, x, "V", None if K is None else int(K[i])),
+                f"CLF {self.name!r} (V)",
+                "one real number V(x)",
             )
             if v.size != 1:
                 raise ShapeError(
@@ -175,9 +202,42 @@ class CLF(ConstraintBlock):
             vals.append(float(v.reshape(())))
         return np.array(vals)
 
-    def _error(self, X: np.ndarray) -> np.ndarray:
-        """The states' error from the goal, ``X - goal`` (``X`` itself without a goal)."""
+    def _error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """The states' error from the goal, ``X[i] - x_ref(K[i])`` (``X - goal``; ``X`` itself
+        without a goal). ``X`` is ``(..., nx)`` with the time along its first axis."""
+        if self.reference is not None:
+            refs = np.stack([self._ref(int(k)) for k in np.asarray(K).reshape(-1)])
+            return X - refs.reshape(refs.shape[:1] + (1,) * (X.ndim - 2) + refs.shape[1:])
         return X if self.goal is None else X - self.goal
+
+    def _ref(self, k: int) -> np.ndarray:
+        """``x_ref(k)``, checked: a finite vector of the state's size."""
+        from .errors import _float_array, _NotReal
+
+        def failed(exc: Exception, k: int) -> ValidationError:
+            return ValidationError(
+                f"CLF {self.name!r}: goal(k) failed at k = {k}: {type(exc).__name__}: {exc}; a "
+                "reference goal must accept the time step k and return the state x_ref(k) (nx,)"
+            )
+
+        ref: Any = self.reference
+        out = call_user(ref, (k,), failed, k)
+        try:
+            r = _float_array(out)
+        except _NotReal:
+            r = np.full(1, np.nan)
+        if (
+            r.ndim != 1
+            or (self._nx is not None and r.shape != (self._nx,))
+            or not np.isfinite(r).all()
+        ):
+            raise ValidationError(
+                f"CLF {self.name!r}: goal({k}) returned {_short(out)}; a reference must return "
+                f"the state x_ref(k): {self._nx or 'nx'} finite numbers"
+            )
+        return r
+
+    _nx: int | None = None
 
     def check_system(self, system: Any) -> None:
         """Raise :class:`ValidationError` if ``goal`` is not a state of ``system``."""
@@ -186,16 +246,22 @@ class CLF(ConstraintBlock):
                 f"CLF {self.name!r}: goal has {self.goal.shape[0]} entries but the system has "
                 f"nx = {system.nx}; give the goal state, one entry per state"
             )
+        if self.reference is not None:
+            self._nx = int(system.nx)
+            self._ref(0)
 
     def _rate_term(self, x: np.ndarray, v_now: float) -> float:
         return float(x @ x) if self.rate == "norm" else v_now
 
     def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
-        """``delta - (V(x_{k+1}) - V(x_k) + c3 rho(x_k)) >= 0`` for each candidate."""
-        e = self._error(xs[:2])
+        """``delta - (V(x_{k+1}) - V(x_k) + c3 rho(x_k)) >= 0`` for each candidate (of the
+        errors ``x_{k+i} - x_ref(k+i)``, at times ``k + i`` for a time-varying ``V``)."""
+        e = self._error(xs[:2], np.array([k, k + 1]))
         x = e[0, 0]
-        v_now = float(self._values(e[0, :1])[0])
-        dec = clf_decrease(self._values(e[1]), v_now, self._rate_term(x, v_now), self.c3)
+        B = e.shape[1]
+        v_now = float(self._values(e[0, :1], np.full(1, k))[0])
+        v_next = self._values(e[1], np.full(B, k + 1))
+        dec = clf_decrease(v_next, v_now, self._rate_term(x, v_now), self.c3)
         delta = extras[:, 0] if self.relaxed else 0.0
         return (delta - dec)[:, None]
 
@@ -209,11 +275,12 @@ class CLF(ConstraintBlock):
         from .cbf import detect_relative_degree
         from .errors import RelativeDegreeError
 
-        self._values(self._error(np.asarray(x, dtype=float).reshape(1, -1)))  # V's checks
-        V = self.V if self.goal is None else _Shifted(self.V, self.goal)
+        x0 = np.asarray(x, dtype=float).reshape(1, -1)
+        self._values(self._error(x0, np.array([k])), np.array([k]))  # V's checks
         d = detect_relative_degree(
-            system, Barrier(V, name=self.name), x, k, input_scale=input_scale
-        )
+            system, Barrier(_OfError(self), name=self.name, time_varying=True), x, k,
+            input_scale=input_scale,
+        )  # fmt: skip
         if d == 1:
             return
         seen = (
@@ -231,7 +298,9 @@ class CLF(ConstraintBlock):
         )  # fmt: skip
 
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
-        return {self.name: float(self._values(self._error(xs[0, :1]))[0])}
+        return {
+            self.name: float(self._values(self._error(xs[0, :1], np.array([k])), np.array([k]))[0])
+        }
 
     def __repr__(self) -> str:
         return f"CLF({self.name!r}, c3={self.c3}, weight={self.weight}, rate={self.rate!r})"

@@ -118,6 +118,7 @@ _KINDS = {
     "step": (("vec", "vec", "int"), 1),  # (x, u, k) -> x_next
     "state": (("vec",), 0),  # h(x), V(x)
     "state_time": (("vec", "int"), 0),  # h(x, k): a time-varying barrier
+    "time": (("int",), 1),  # x_ref(k): a CLF's reference
     "scalar": (("float",), 0),  # alpha(r)
     "matrix": (("vec",), 2),  # B(q)
     "pair": (("vec", "vec"), 1),  # f(q, qd)
@@ -290,9 +291,10 @@ def alpha_part(alpha: Any, label: str) -> _Part:
     return _Part(_user(alpha.fn, "scalar", label), _EMPTY, data=False)
 
 
-def function_part(fn: Any, label: str) -> _Part:
-    """A user's scalar function of the state (a CLF's ``V``), compiled."""
-    return _Part(_user(fn, "state", label), _EMPTY, data=False)
+def function_part(fn: Any, label: str, kind: str = "state") -> _Part:
+    """A user's function (a CLF's ``V`` of the state, of the state and time; its reference
+    ``x_ref(k)``), compiled for ``kind``."""
+    return _Part(_user(fn, kind, label), _EMPTY, data=False)
 
 
 # -- code generation --------------------------------------------------------------------------
@@ -416,18 +418,33 @@ def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
 
 
 def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
-    V = code.bind(function_part(block.V, f"the Lyapunov function of CLF {block.name!r}"))
+    label = f"the Lyapunov function of CLF {block.name!r}"
+    kind = "state_time" if block.time_varying else "state"
+    V = code.bind(function_part(block.V, label, kind))
     c3i = code.data([block.c3])
     now, nxt = "xs[0]", "xs[1]"
-    if block.goal is not None:  # V and the rate of the error x - goal
-        g = code.data(block.goal)
+    if block.goal is not None or block.reference is not None:  # of the error x - goal
         code.buffers.update(e0="np.empty(xs.shape[1])", e1="np.empty(xs.shape[1])")
+        if block.reference is not None:  # x_ref(k), x_ref(k + 1)
+            ref = code.bind(
+                function_part(block.reference, f"the goal of CLF {block.name!r}", "time")
+            )
+            code.emit(2, f"r0 = {ref[0]}(k)")
+            code.emit(2, f"r1 = {ref[0]}(k + 1)")
+            g0, g1 = "r0[q]", "r1[q]"
+        else:
+            g = code.data(block.goal)
+            g0 = g1 = f"P[{g} + q]"
         code.emit(2, "for q in range(xs.shape[1]):")
-        code.emit(3, f"e0[q] = xs[0, q] - P[{g} + q]")
-        code.emit(3, f"e1[q] = xs[1, q] - P[{g} + q]")
+        code.emit(3, f"e0[q] = xs[0, q] - {g0}")
+        code.emit(3, f"e1[q] = xs[1, q] - {g1}")
         now, nxt = "e0", "e1"
-    code.emit(2, f"v_now = {V[0]}({now}{V[1]})")
-    code.emit(2, f"v_next = {V[0]}({nxt}{V[1]})")
+    if block.time_varying:
+        code.emit(2, f"v_now = {V[0]}({now}, k)")
+        code.emit(2, f"v_next = {V[0]}({nxt}, k + 1)")
+    else:
+        code.emit(2, f"v_now = {V[0]}({now}{V[1]})")
+        code.emit(2, f"v_next = {V[0]}({nxt}{V[1]})")
     if block.rate == "norm":
         code.emit(2, "rate = 0.0")
         code.emit(2, "for q in range(xs.shape[1]):")

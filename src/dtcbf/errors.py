@@ -330,6 +330,20 @@ def as_flag(value: Any, name: str) -> bool:
     )
 
 
+def as_priority(value: Any, name: str = "priority") -> int:
+    """A priority argument: an integer (a NumPy integer too; not a bool, not a float).
+
+    Raises:
+        ValidationError: naming ``name``, the value and the fix.
+    """
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return int(value)
+    raise ValidationError(
+        f"{name} = {_short(value)} ({type(value).__name__}); {name} must be an integer "
+        "(higher: kept longer when rows conflict; the default is 0), e.g. priority=1"
+    )
+
+
 def as_name(value: Any, name: str = "name", *, default: str | None = None) -> str:
     """A label argument ``name``: a ``str`` (``None`` or ``""`` give ``default`` when one is set).
 

@@ -122,6 +122,9 @@ class FilterResult:
         starts: SQP starts the search for nonlinear rows ran (0: decided by the exact QP).
         search_budget_hit: the search stopped at ``FilterOptions.search_time`` with starts
             left (the step's time bound was used).
+        gave_way: the rows violated at ``u`` (empty for a feasible step); with priorities
+            (``HighOrderCBF(priority=...)``) the least-violation policy lets the lowest give
+            way first.
     """
 
     u: np.ndarray
@@ -143,6 +146,7 @@ class FilterResult:
     _report: Any = field(default=None, repr=False, compare=False)
     starts: int = 0
     search_budget_hit: bool = False
+    gave_way: tuple[str, ...] = ()
 
     @classmethod
     def _of(cls, **fields: Any) -> FilterResult:
@@ -408,6 +412,10 @@ class SafetyFilter:
             r += len(b.row_names)
         self.n_rows = r
         self._soft = np.array([f for b in self.blocks for f in b.soft_rows], dtype=bool)
+        prio = [p for b in self.blocks for p in b.row_priorities]
+        self._priority = np.array(prio, dtype=np.int64).reshape(-1)
+        # the priorities of the rows that may give way, highest first (one level: no order)
+        self._levels = sorted({int(p) for p in self._priority[self._soft]}, reverse=True)
         self.horizon = max([b.horizon for b in self.blocks], default=0)
         self._delta_idx = np.array(
             [i for i, n in enumerate(self.var_names) if n.startswith("delta")], dtype=np.intp
@@ -1019,7 +1027,7 @@ class SafetyFilter:
             # rows are nonlinear: the QP's answer on the true rows, not on one linear model
             gl, Jl, zl = g0, J, ctx.z0
             conflict = False
-            for _ in range(1 if affine.all() else 4):
+            for _ in range(1 if affine.all() else 8):
                 norms_l, live_l, A_l, b_l = normalised_rows(gl, Jl, zl, ctx.D)
                 v_lv, hard_conflict, its = self._least_violation_point(
                     ctx, nominal, norms_l, live_l, A_l, b_l
@@ -1029,8 +1037,8 @@ class SafetyFilter:
                 if v_lv is None:
                     break
                 candidates.append(v_lv)
-                if np.all(v_lv.rows_ok[~soft]) and np.allclose(v_lv.z, zl, rtol=0, atol=0):
-                    break
+                if np.all(v_lv.rows_ok[~soft]) and np.all(np.abs(v_lv.z - zl) <= 1e-10 * ctx.D):
+                    break  # a fixed point of the re-linearisation (to the scaled resolution)
                 zl = v_lv.z
                 gl, Jl = ev.tangent(ctx, zl, opts.grad_step)
                 if not (np.isfinite(gl).all() and np.isfinite(Jl).all()):
@@ -1041,9 +1049,13 @@ class SafetyFilter:
                     + ", ".join(n for n, s_ in zip(self.row_names, soft) if not s_)
                     + ") conflict with each other here"
                 )
-            chosen = least_violation(candidates, nominal, soft, row_scale)
+            chosen = least_violation(
+                candidates, nominal, soft, row_scale, self._priority, self._levels
+            )
             policy = "least-violation"
             text += ". Least violation achievable: " + self._describe(chosen, ctx)
+            if len(self._levels) > 1:
+                text += ". " + self._by_priority(chosen)
         if notes:
             text += ". " + "; ".join(notes)
         if status is Status.SOLVER_FAILURE and self.policy != "nominal-clipped":
@@ -1053,26 +1065,61 @@ class SafetyFilter:
     def _least_violation_point(self, ctx, nominal, norms, live, A, b):
         """Minimise the largest (normalised, linearised) violation of the soft rows with the
         hard rows and bounds kept and no soft row worse than at the clipped nominal; then the
-        cost at that violation. Returns its verdict, whether the hard rows conflicted, and
-        the QPs solved."""
+        cost at that violation. With priorities, lexicographically: the highest priority's
+        largest violation first, then the next with that one held at its least, ... (a lower
+        priority may get worse than at the nominal for a higher one). Returns its verdict,
+        whether the hard rows conflicted, and the QPs solved."""
         opts = self.options
-        soft = self._soft
-        live_soft = soft[live]
+        live_soft = self._soft[live]
+        prio = self._priority[live]
         nom_norm = np.maximum(0.0, -nominal.g) / np.where(live, norms, 1.0)
         cap = nom_norm[live] + opts.tol
-        lz = ctx.z0 / ctx.D
-        mm = min_max_violation(A, b, live_soft, ctx.lbs, ctx.ubs, lz, cap=cap)
-        conflict = mm is None
-        if mm is None:  # the rows that must stay hard conflict with each other: soften all
-            mm = min_max_violation(A, b, np.ones_like(live_soft), ctx.lbs, ctx.ubs, lz)
-        if mm is None:
-            return None, conflict, 2
-        zeta, t = mm
-        hard_rhs = b + opts.margin * opts.tol
-        rhs = np.where(live_soft | conflict, b - t - 1e-12 * (1 + np.abs(b)), hard_rhs)
-        sol = solve_qp(self._H, ctx.fs, A, rhs, ctx.lbs, ctx.ubs)
+        lz, lbs, ubs = ctx.z0 / ctx.D, ctx.lbs, ctx.ubs
+        rhs = b.copy()  # a row of a level done: held at its level's least violation
+        done = np.zeros_like(live_soft)
+        conflict, solves, zeta = False, 0, None
+        for i, level in enumerate(self._levels):
+            cur = live_soft & (prio == level)
+            if not cur.any():
+                continue
+            keep = ~live_soft | done | cur  # the lower levels are left out of this one
+            solves += 1
+            mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz, cap=cap[keep])
+            if mm is None and i > 0:  # a higher level held: this one may pass the nominal's
+                solves += 1
+                mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz)
+            if mm is None:  # the rows that must stay hard conflict with each other: soften all
+                conflict = True
+                solves += 1
+                mm = min_max_violation(A, b, np.ones_like(live_soft), lbs, ubs, lz)
+                if mm is None:
+                    return None, conflict, solves
+                zeta, t = mm
+                rhs = b - t - 1e-12 * (1 + np.abs(b))
+                done[:] = True
+                break
+            zeta, t = mm
+            rhs = np.where(cur, b - t - 1e-12 * (1 + np.abs(b)), rhs)
+            done |= cur
+        if zeta is None:
+            return None, conflict, solves
+        rhs = np.where(done, rhs, b + opts.margin * opts.tol)
+        sol = solve_qp(self._H, ctx.fs, A, rhs, lbs, ubs)
         z = np.clip((sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper)
-        return verify(ctx, self._evaluator, z, opts), conflict, 2
+        return verify(ctx, self._evaluator, z, opts), conflict, solves + 1
+
+    def _by_priority(self, v: Verdict) -> str:
+        """Which rows gave way at ``v`` and which held, by priority (highest first)."""
+        names, prio, soft = self.row_names, self._priority, self._soft
+        part = []
+        for label, keep in (("gave way", ~v.rows_ok), ("held", v.rows_ok)):
+            rows = [j for j in np.flatnonzero(soft & keep)]
+            rows.sort(key=lambda j: -prio[j])
+            if rows:
+                part.append(
+                    label + ": " + ", ".join(f"{names[j]} (priority {prio[j]})" for j in rows)
+                )
+        return "By priority, " + "; ".join(part)
 
     def _describe(self, v: Verdict, ctx: StepContext) -> str:
         return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)
@@ -1168,6 +1215,9 @@ class SafetyFilter:
             _report=report,
             starts=out.starts,
             search_budget_hit=out.budget_hit,
+            gave_way=()
+            if v.feasible
+            else tuple(self.row_names[j] for j in np.flatnonzero(~v.rows_ok)),
         )
 
     def __repr__(self) -> str:

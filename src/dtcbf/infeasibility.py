@@ -21,24 +21,35 @@ __all__ = ["least_violation", "diagnose", "describe", "best_over_box"]
 
 
 def least_violation(
-    candidates: Sequence[Verdict], nominal: Verdict, soft: np.ndarray, row_scale: np.ndarray
+    candidates: Sequence[Verdict],
+    nominal: Verdict,
+    soft: np.ndarray,
+    row_scale: np.ndarray,
+    priority: np.ndarray | None = None,
+    levels: Sequence[int] = (0,),
 ) -> Verdict:
     """The candidate to return under the ``"least-violation"`` policy (module docstring).
 
     The score is the largest violation of a soft row divided by its ``row_scale`` (the
-    quantity the result reports as ``violation`` is the same maximum, in each row's units).
+    quantity the result reports as ``violation`` is the same maximum, in each row's units);
+    with ``priority`` (per row) and ``levels`` (the priorities present, highest first), one
+    score per level, compared lexicographically, and "no row worse than at the nominal"
+    applies to the highest level only (a lower one may give way for it).
     """
+    prio = np.zeros(soft.shape, dtype=np.int64) if priority is None else priority
+    groups = [soft & (prio == p) for p in levels] if len(levels) > 1 else [soft]
+    top = groups[0]
     nom_viol = np.maximum(0.0, -nominal.g)
     best, best_key = nominal, None
     for c in [nominal, *candidates]:
         hard_ok = bool(np.all(c.rows_ok[~soft]))
         viol = np.maximum(0.0, -c.g)
-        no_worse = bool(np.all(viol[soft] <= nom_viol[soft] + c.tol[soft]))
+        no_worse = bool(np.all(viol[top] <= nom_viol[top] + c.tol[top]))
         if not np.isfinite(c.g).all() or not (no_worse or c is nominal):
             continue
-        score = float(np.max(viol[soft] / row_scale[soft], initial=0.0))
-        total = float(np.sum(viol[soft] / row_scale[soft]))
-        key = (not hard_ok, score, total)
+        rel = viol / row_scale
+        scores = tuple(float(np.max(rel[g], initial=0.0)) for g in groups)
+        key = (not hard_ok, *scores, float(np.sum(rel[soft])))
         if best_key is None or key < best_key:
             best, best_key = c, key
     return best

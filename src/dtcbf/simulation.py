@@ -52,6 +52,8 @@ class Trajectory:
         policy: per-step policy that produced ``u`` ``(N,)``.
         solve_time: per-step filter time [s] ``(N,)`` (zeros without a filter).
         diagnosis: per-step diagnosis text of infeasible or failed steps (``""`` otherwise).
+        gave_way: per-step names of the rows violated at the applied input, comma-separated
+            (``""`` at a feasible step; :attr:`FilterResult.gave_way`).
         barriers: ``h(x_k)`` for each recorded barrier, ``(N + 1,)`` each.
         values: per-step named values from the filter's report (ψ's, V, adaptive gains) and
             ``input_violation``, the bound excess of the solver's own output ``(N,)``.
@@ -77,6 +79,11 @@ class Trajectory:
     extras: dict[str, np.ndarray] = field(default_factory=dict)
     partial: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
+    gave_way: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=str))
+
+    def __post_init__(self) -> None:
+        if len(self.gave_way) == 0 and self.u.shape[0] > 0:  # made without: none recorded
+            self.gave_way = np.full(self.u.shape[0], "")
 
     @property
     def steps(self) -> int:
@@ -108,7 +115,7 @@ class Trajectory:
             "t": self.t, "x": self.x, "u": self.u, "u_nom": self.u_nom,
             "feasible": self.feasible, "status": self.status.astype(str),
             "policy": self.policy.astype(str), "solve_time": self.solve_time,
-            "diagnosis": self.diagnosis.astype(str),
+            "diagnosis": self.diagnosis.astype(str), "gave_way": self.gave_way.astype(str),
         }  # fmt: skip
         for g in self._GROUPS:
             for name, arr in getattr(self, g).items():
@@ -197,7 +204,7 @@ class Trajectory:
                 "times and states for N inputs"
             )
         per_step = ["u_nom", "feasible", "status", "policy", "solve_time"]
-        per_step += ["diagnosis"] if "diagnosis" in files else []
+        per_step += [k for k in ("diagnosis", "gave_way") if k in files]
         for key in per_step:
             if data[key].shape[:1] != (n,):
                 raise _BadFile(f"{key} has shape {data[key].shape}, expected {n} steps")
@@ -211,6 +218,7 @@ class Trajectory:
             feasible=data["feasible"].astype(bool), status=data["status"],
             policy=data["policy"], solve_time=data["solve_time"],
             diagnosis=data["diagnosis"] if "diagnosis" in files else np.full(n, ""),
+            gave_way=data["gave_way"] if "gave_way" in files else np.full(n, ""),
             partial=bool(meta.pop("partial", False)), meta=meta, **groups,
         )  # fmt: skip
 
@@ -232,6 +240,7 @@ class Trajectory:
         cols["policy"] = self.policy
         cols["solve_time"] = self.solve_time
         cols["diagnosis"] = self.diagnosis
+        cols["gave_way"] = self.gave_way
         for g in self._GROUPS:
             for name, arr in getattr(self, g).items():
                 cols[name if g != "constraints" else f"row:{name}"] = arr[:n]
@@ -294,7 +303,11 @@ def nominal_input(nominal: NominalFn, k: int, x: np.ndarray, nu: int) -> np.ndar
         f"the nominal input as a vector of nu = {nu} numbers",
     )
     if un.shape != (nu,):
-        raise ShapeError(f"nominal returned shape {un.shape} at k={k}, expected ({nu},)")
+        raise ShapeError(
+            f"nominal returned shape {un.shape} at k={k}, expected ({nu},): return a vector of "
+            f"nu = {nu} input{'s' if nu > 1 else ''}"
+            + (" (a scalar too: np.atleast_1d(u))" if un.ndim == 0 and nu == 1 else "")
+        )
     return un
 
 
@@ -469,6 +482,7 @@ def simulate(
     status = np.full(N, "", dtype=object)
     policy = np.full(N, "", dtype=object)
     notes = np.full(N, "", dtype=object)
+    gave = np.full(N, "", dtype=object)
     times = np.zeros(N)
     values: dict[str, np.ndarray] = {}
     rows: dict[str, np.ndarray] = {}
@@ -489,7 +503,7 @@ def simulate(
         return Trajectory(
             t=np.arange(n + 1) * dt, x=xs, u=U[:n], u_nom=Un[:n], feasible=feas[:n],
             status=status[:n].astype(str), policy=policy[:n].astype(str), solve_time=times[:n],
-            diagnosis=notes[:n].astype(str),
+            diagnosis=notes[:n].astype(str), gave_way=gave[:n].astype(str),
             barriers={b.name: b.batch(xs, k=np.arange(n + 1)) for b in bars},
             values={k_: v[:n] for k_, v in values.items()},
             constraints={k_: v[:n] for k_, v in rows.items()},
@@ -516,6 +530,7 @@ def simulate(
                 status[k], policy[k] = res.status.value, res.policy
                 times[k] = res.solve_time
                 notes[k] = res.diagnosis or ""
+                gave[k] = ", ".join(res.gave_way)
                 record(values, k, res.report)
                 record(values, k, {"input_violation": res.input_violation})
                 record(rows, k, res.constraints)
