@@ -235,3 +235,21 @@ def test_sqp_stops_at_the_finite_difference_resolution(monkeypatch, engine):
         iterations.append(res.iterations)
         x = system.step(x, res.u, k)
     assert max(iterations) <= 10, (int(np.argmax(iterations)), max(iterations))
+
+
+def test_a_function_with_a_value_bound_as_a_default_compiles():
+    """``lambda x, s=scale: ...`` (the idiom that binds a loop's value) compiles with its
+    default (it did not: Numba was asked for a one-argument signature of a two-parameter
+    function, and the filter warned and ran on the host)."""
+    system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    for scale in (1e-6, 3.0):
+        cbfs = [dtcbf.HighOrderCBF(dtcbf.Barrier(lambda x, s=scale: s * (2.0 - x[0])),
+                                   gammas=(0.5,))]  # fmt: skip
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            fast = dtcbf.SafetyFilter(system, cbfs, u_min=[-1.0], u_max=[1.0], engine="compiled")
+            r = fast.solve(np.array([1.5]), np.ones(1))
+        host = dtcbf.SafetyFilter(system, cbfs, u_min=[-1.0], u_max=[1.0], engine="host")
+        h = host.solve(np.array([1.5]), np.ones(1))
+        assert fast.engine == "compiled" and r.feasible and h.feasible
+        np.testing.assert_allclose(r.u, h.u, rtol=1e-12)

@@ -109,3 +109,207 @@ def test_a_soft_cbf_has_no_priority():
     with pytest.raises(dtcbf.ValidationError, match="not both"):
         HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,), soft=10.0, priority=1)
     HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,), soft=10.0, priority=np.int64(0))
+
+
+# -- against an exact reference: a sequence of HiGHS LPs ----------------------------------------
+
+
+def _lexicographic(a, b, lo, hi, prio, u_nom):
+    """Per priority (highest first), the least largest normalised violation of its rows with
+    the higher ones held at theirs; within a priority no row worse than at the clipped nominal
+    unless the higher ones force it. Rows ``a u >= b``; normalised by ``||a_j * D||``."""
+    from scipy.optimize import linprog
+
+    D = 0.5 * (hi - lo)
+    n = np.linalg.norm(a * D, axis=1)
+    nom = np.maximum(0.0, b - a @ np.clip(u_nom, lo, hi)) / n
+    allow, out = {}, {}
+    for p in sorted(set(prio), reverse=True):
+        cur = [j for j in range(len(b)) if prio[j] == p]
+        for capped in (True, False):
+            A_ub, b_ub = [], []
+            for j in cur:
+                A_ub.append(np.r_[-a[j], -n[j]])
+                b_ub.append(-b[j])
+                if capped:
+                    A_ub.append(np.r_[-a[j], 0.0])
+                    b_ub.append(-(b[j] - n[j] * nom[j]))
+            for j, t in allow.items():
+                A_ub.append(np.r_[-a[j], 0.0])
+                b_ub.append(-(b[j] - n[j] * t) + 1e-12)
+            res = linprog(np.r_[np.zeros(len(lo)), 1.0], A_ub=np.array(A_ub), b_ub=b_ub,
+                          bounds=[*zip(lo, hi), (0, None)], method="highs")  # fmt: skip
+            if res.status == 0:
+                break
+        t = max(res.fun, 0.0)
+        out[p] = t
+        for j in cur:
+            allow[j] = min(t, nom[j]) if capped else t
+    return out, n
+
+
+def _levels_of(a, b, n, u, prio):
+    v = np.maximum(0.0, b - a @ u) / n
+    return {p: float(max(v[j] for j in range(len(b)) if prio[j] == p)) for p in set(prio)}
+
+
+def _solve_rows(a, b, lo, hi, prio, u_nom):
+    blocks = [HighOrderCBF(dtcbf.half_space(-a[j], -b[j], name=f"h{j}"), gammas=(1.0,),
+                           priority=int(prio[j])) for j in range(len(b))]  # fmt: skip
+    nu = a.shape[1]
+    flt = SafetyFilter(dtcbf.LinearSystem(np.eye(nu), np.eye(nu)), blocks, u_min=lo, u_max=hi)
+    return flt.solve(np.zeros(nu), u_nom)  # psi_j = a_j u - b_j
+
+
+def _check_against_reference(a, b, lo, hi, prio, u_nom):
+    want, n = _lexicographic(a, b, lo, hi, prio, u_nom)
+    r = _solve_rows(a, b, lo, hi, prio, u_nom)
+    got = _levels_of(a, b, n, r.u, prio)
+    for p in sorted(want, reverse=True):  # lexicographic: the first level that differs decides
+        if abs(got[p] - want[p]) > 1e-6 * (1 + want[p]):
+            assert got[p] < want[p], (p, got, want)  # never worse than the exact optimum
+            break
+    return r
+
+
+def test_the_final_qp_keeps_the_no_worse_limit():
+    """Found by fuzzing: the cost QP at the least violation dropped the limit that keeps every
+    row no worse than at the nominal, so the point failed it and the clipped nominal (0.92)
+    was returned where 0.28 is achievable."""
+    a = np.array([[-0.1318532, 1.00773467], [0.55324407, -0.63807437]])
+    b = np.array([0.75109999, -0.47804469])
+    lo, hi = np.array([-0.4806741, -1.41417373]), np.array([0.19673535, 0.4377275])
+    r = _check_against_reference(a, b, lo, hi, [0, 0], np.array([-0.57181259, -0.17470217]))
+    assert r.u == pytest.approx([-0.35923022, 0.4377275], abs=1e-6)
+
+
+def test_a_degenerate_level_does_not_drop_the_priorities():
+    """Found by fuzzing: DAQP called the next level's min-max QP infeasible (the top level's
+    rows held exactly at their optimum), the "hard rows conflict" branch softened every row,
+    and the top row ended at 0.75 where 0.16 is achievable."""
+    a = np.array([
+        [-1.8516850300587613, -0.1770535081731753, 0.42582566727720134],
+        [-0.12983135641150817, -1.8695972328417114, -0.42334910981158214],
+        [-0.23805880511791805, -1.8449398759528108, 0.16957772908778576],
+        [0.2763338112116042, 0.60509748714115, -0.25656890687358347],
+        [0.5045526940525952, -0.48954647183368644, 1.152695318344823],
+        [-1.3288018246050828, 0.5154848458324957, -0.3448165176946628],
+    ])  # fmt: skip
+    b = np.array([3.1382959228243372, 2.758953130748176, 1.01245825347352,
+                  -1.5874549786155052, 2.4603168904094925, -4.737469909162016])  # fmt: skip
+    lo = np.array([-2.0671094393433935, -2.525243172936837, -1.2765269922149298])
+    hi = np.array([1.7610253144355377, 0.7778351235385079, 0.08295210454665836])
+    u_nom = np.array([-0.5922263945913563, 0.777319748163555, -0.9209891267456614])
+    prio = [3, 1, 1, 1, 7, 1]
+    r = _check_against_reference(a, b, lo, hi, prio, u_nom)
+    assert r.gave_way == ("psi1[h0]", "psi1[h4]")
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_random_conflicts_match_the_exact_lexicographic_optimum(seed):
+    rng = np.random.default_rng(seed)
+    nu, R = int(rng.integers(1, 4)), int(rng.integers(2, 6))
+    lo = -rng.uniform(0.1, 3.0, nu)
+    hi = lo + rng.uniform(0.1, 4.0, nu)
+    a = rng.standard_normal((R, nu))
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    b = a @ mid + rng.uniform(-1.5, 1.5, R) * (np.abs(a) @ half)
+    if R > 2 and rng.random() < 0.5:  # an opposite pair: a conflict by construction
+        a[1], b[1] = -a[0], -b[0] + 0.3 * np.abs(a[0]) @ half
+    prio = rng.choice([-1, 0, 2], R).tolist()
+    u_nom = mid + half * rng.uniform(-1.5, 1.5, nu)
+    _check_against_reference(a, b, lo, hi, prio, u_nom)
+
+
+# found by fuzzing the fixed version: the final QP held capped rows tighter than the min-max
+# problem had (the clipped nominal came back: seeds 31, 19), a sub-tolerance violation lost
+# an exact float comparison to the nominal's 0 (216), the choice among candidates kept only
+# the top level no worse than the nominal (924: a lower row pushed from 0.09 to 1.07)
+FUZZED = [
+    # seed 31
+    (
+        [
+            [-0.5999578484570015, 0.6601663130603562],
+            [-0.5853991209052885, -0.25001353358513434],
+            [0.09671912405619901, -1.5591518413922796],
+            [-0.346953600730839, 0.85530027587691],
+            [-0.8274098970826956, 0.14274021925565974],
+            [0.3154090546513482, 1.5041856647552274],
+        ],
+        [
+            0.5625903222947093,
+            -0.7628096728611328,
+            -7.033426630860203,
+            3.9004923843623436,
+            -0.6577687170124032,
+            7.101122981804483,
+        ],
+        [-0.11897416531384386, -0.1536327415504689],
+        [0.5953810902253526, 3.7612591959059793],
+        [2, 2, 2, 2, 2, 2],
+        [0.23820346245575436, 1.8038132271777552],
+    ),
+    # seed 19
+    (
+        [
+            [1.4128433915412895, -2.744429362974854],
+            [-1.268460759596213, -0.0647231203066785],
+            [0.9533610347650155, -0.26311897452920363],
+            [0.9533610347650155, -0.26311897452920363],
+        ],
+        [-3.05274868275405, 0.06285732050952059, 0.5800527526834984, 0.8250641180653773],
+        [-0.2689310357043915, -2.2846293248314677],
+        [1.57526140460083, 0.8262120951464564],
+        [-5, 7, 7, 7],
+        [0.6531651844482192, -0.7292086148425057],
+    ),
+    # seed 216
+    (
+        [
+            [-1.395809263826504, -1.1314639117060625, 1.0018736619435413],
+            [0.9470667721419843, 3.922324415708138, -2.445971241291537],
+            [0.3298667473370962, -1.3718557014257233, -0.43270961668501584],
+            [-0.33751738843871804, 0.03570201473234017, 0.9334174276096046],
+        ],
+        [3446.6283485805125, -583.2325884825951, -164.7810787606938, -0.3037488447563419],
+        [-2808.2249024818375, -0.0024971453828077144, -8.148070373451686],
+        [-65.48731326813548, -0.0021042470755022833, 6.334588101501159],
+        [0, -1, -1, -1],
+        [-3486.028779900418, -0.0021199858361663883, -3.50403321859497],
+    ),
+    # seed 924
+    (
+        [
+            [-2.131097056106029e-07, 8.804752879678093e-07, -7.29288149801792e-07],
+            [2.1568351037082323e-08, -1.6754050474297043e-06, 4.3666012159082386e-07],
+            [-2.1568351037082323e-08, 1.6754050474297043e-06, -4.3666012159082386e-07],
+            [-1.4701382684622024e-06, 6.747261905801302e-07, -1.0995232468861083e-06],
+            [2.5609342785945898e-08, -2.4487840761948333e-06, 2.049223177532909e-07],
+            [-1.07818766922048e-07, 1.7195981196014382e-06, -4.2411816658023195e-07],
+        ],
+        [
+            1.015333649832782e-06,
+            3.88518493184561e-06,
+            -3.8432201431453346e-06,
+            4.069273102739814e-06,
+            2.0406112342094936e-06,
+            -4.174424567818722e-06,
+        ],
+        [-2.064365669288942, -2.6136324732966276, -2.2951027302813807],
+        [-1.1853919720037183, -1.0429274476387558, -2.0815211300461858],
+        [2, 2, 7, 2, 7, 7],
+        [-1.5028802592674353, -1.1849204257810382, -2.3233559447268037],
+    ),
+]
+
+
+@pytest.mark.parametrize("case", FUZZED, ids=["seed31", "seed19", "seed216", "seed924"])
+def test_fuzzed_conflicts_match_the_exact_optimum(case):
+    a, b, lo, hi, prio, u_nom = (np.array(v, dtype=float) if i != 4 else v
+                                 for i, v in enumerate(case))  # fmt: skip
+    r = _check_against_reference(a, b, lo, hi, prio, u_nom)
+    assert not np.allclose(r.u, np.clip(u_nom, lo, hi), rtol=0, atol=1e-12)  # not the nominal
+    want, n = _lexicographic(a, b, lo, hi, prio, u_nom)
+    got = _levels_of(a, b, n, r.u, prio)
+    for p in want:  # every level at its exact optimum (to the tolerances)
+        assert got[p] == pytest.approx(want[p], rel=1e-6, abs=1e-8), (p, got, want)

@@ -149,6 +149,7 @@ def test_solver_failure_is_never_feasible(monkeypatch):
 
     monkeypatch.setattr(filt, "solve_qp", broken)
     monkeypatch.setattr(sqp_module, "solve_qp", broken)
+    monkeypatch.setattr(sqp_module, "_exact_lp", lambda *a: None)  # the LP check fails too
     system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
     cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))
     flt = dtcbf.SafetyFilter(system, [cbf])
@@ -202,3 +203,30 @@ def test_relative_degree_detection_is_scale_free(x_scale, u_scale):
     h = dtcbf.upper_limit(0, 2.0 * x_scale)
     x = np.array([x_scale, 0.3 * x_scale])
     assert dtcbf.detect_relative_degree(system, h, x, input_scale=u_scale) == 2
+
+
+def test_a_failed_min_max_qp_is_decided_by_the_exact_lp(monkeypatch):
+    """A DAQP failure (not only its "infeasible") on the least-violation problem went for
+    "the hard rows conflict", and the no-worse-than-nominal limit was dropped (fuzzing: a row
+    pushed 0.34 past its nominal violation). Now the exact LP decides; with only the cost QP
+    failing, the least violation still holds every row no worse than at the nominal."""
+    import dtcbf.solvers.sqp as sqp_module
+
+    real = sqp_module.solve_qp
+
+    def fails_on_min_max(H, f, A, b, lb, ub, **kw):
+        if H[-1, -1] == 2.0 and np.all(np.diag(H)[:-1] == 1e-10):  # the min-max QP's shape
+            return QPSolution(z=np.zeros(f.shape[0]), status="failed", lam=np.zeros(0),
+                              iterations=0, flag=-4, message="DAQP: iteration limit reached")  # fmt: skip
+        return real(H, f, A, b, lb, ub, **kw)
+
+    monkeypatch.setattr(sqp_module, "solve_qp", fails_on_min_max)
+    system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
+    lo = dtcbf.HighOrderCBF(dtcbf.Barrier(lambda x: x[0] - 1.0, name="lo"), gammas=(0.5,))
+    hi = dtcbf.HighOrderCBF(dtcbf.Barrier(lambda x: 0.2 - x[0], name="hi"), gammas=(0.5,))
+    flt = dtcbf.SafetyFilter(system, [lo, hi], u_min=[-1.0], u_max=[1.0], engine="host")
+    # psi1[lo] = u - 0.25, psi1[hi] = -0.15 - u; at u_nom = -1 only lo is violated: the least
+    # violation keeps hi held (no worse than at the nominal) and brings lo to 0.4
+    r = flt.solve([0.5], [-1.0])
+    assert not r.feasible and r.policy == "least-violation"
+    assert r.u[0] == pytest.approx(-0.15, abs=1e-7) and r.gave_way == ("psi1[lo]",)

@@ -550,6 +550,10 @@ def test_item5g_solver_failure_raises_solver_error(monkeypatch):
         ) is real_minimize:
             monkeypatch.setattr(mod, "minimize", broken_minimize)
     monkeypatch.setattr(scipy.optimize, "minimize", broken_minimize)
+    # and the exact LP that checks the min-max QP's failures (HiGHS) fails too
+    import dtcbf.solvers.sqp as sqp_module
+
+    monkeypatch.setattr(sqp_module, "_exact_lp", lambda *a: None)
 
     s = dtcbf.LinearSystem(np.eye(1), np.eye(1))
     cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.5,))
@@ -646,3 +650,45 @@ def test_a_kink_far_along_an_unbounded_input_voids_the_proof():
     res = flt.solve([0.0, 0.0], [0.0])
     assert res.status is not dtcbf.Status.INFEASIBLE, res.message
     assert not res.feasible or min(res.constraints.values()) >= -1e-9
+
+
+def test_an_affine_barrier_small_by_cancellation_passes_its_affinity_check():
+    """Found by fuzzing: ``half_space`` at a state of size 1e6 with a normal of size 1e-6,
+    where ``h = offset - c.x`` is 1e-8 only through cancellation, failed its own midpoint
+    check (a tolerance relative to |h|, not to the size of the cancelled terms)."""
+    c = np.array([-3.621123944928676e-08, -2.366123998154920e-06])
+    x = np.array([226812.29217626477, -828061.1328380521])
+    bar = dtcbf.half_space(c, float(c @ x) - 1e-8, name="h0")
+    flt = dtcbf.SafetyFilter(dtcbf.LinearSystem(np.eye(2), np.eye(2)),
+                             [dtcbf.HighOrderCBF(bar, gammas=(0.5,))],
+                             u_min=[-1e-3, -1e-3], u_max=[1e-3, 1e-3])  # fmt: skip
+    r = flt.solve(x, np.zeros(2))  # raised ValidationError: "declared affine=True but ..."
+    # psi1 = -0.5e-8 - c.u <= -0.5e-8 + |c|_1 1e-3 < 0 over the box: infeasible (the rows'
+    # own affinity test sees the rounding of 1e6-sized terms, so it is not claimed proven)
+    assert not r.feasible
+    assert r.status in (dtcbf.Status.INFEASIBLE, dtcbf.Status.NO_FEASIBLE_FOUND)
+    # a barrier that is not affine is still refused
+    with pytest.raises(dtcbf.ValidationError, match="not affine"):
+        bent = dtcbf.Barrier(lambda x: x[0] ** 2 - 1.0, affine=True, name="bent")
+        bent.batch(np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 0.0]]))
+
+
+def test_a_barrier_small_by_cancellation_passes_its_batch_check():
+    """Found by fuzzing: ``half_space`` with terms of 1e8 and ``h = -9.6`` failed its own
+    check that ``fn_batch`` equals ``fn`` (``n @ x`` and ``X @ n`` round apart by 1.5e-8, a
+    tolerance relative to |h| refused it)."""
+    n = np.array([116.48855642823324, -99.09984932773398])
+    x = np.array([226812.29217626477, -828061.1328380521])
+    lo = np.array([-0.04413451281097251, -0.00076721440474942])
+    hi = np.array([0.00113814291577729, 0.00012979972305375])
+    flt = dtcbf.SafetyFilter(
+        dtcbf.LinearSystem(np.eye(2), np.eye(2)),
+        [dtcbf.HighOrderCBF(dtcbf.half_space(n, 108481760.44216305, name="h"), gammas=(0.46,))],
+        u_min=lo, u_max=hi,
+    )  # fmt: skip
+    r = flt.solve(x, np.array([-0.02113802535210323, -0.0004991463833236]))
+    assert r.feasible  # raised: "fn_batch disagrees with fn ..."
+    # a fn_batch that computes another function is still refused
+    wrong = dtcbf.Barrier(lambda x: x[0], fn_batch=lambda X: X[:, 0] * (1 + 1e-6), name="w")
+    with pytest.raises(dtcbf.ValidationError, match="fn_batch disagrees with fn"):
+        wrong.batch(np.array([[1.0], [2.0], [3.0]]))

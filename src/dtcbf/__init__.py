@@ -28,6 +28,7 @@ _WHERE: dict[str, str] = {
     "ClassK": "classk",
     "Linear": "classk",
     "CLF": "clf",
+    "HighOrderCLF": "clf",
     "ArgumentError": "errors",
     "ClassKError": "errors",
     "ConfigError": "errors",
@@ -66,7 +67,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .blocks import ConstraintBlock
     from .cbf import HighOrderCBF, detect_relative_degree, psi_table
     from .classk import ClassK, Linear
-    from .clf import CLF
+    from .clf import CLF, HighOrderCLF
     from .errors import (
         ArgumentError,
         ClassKError,
@@ -118,6 +119,7 @@ __all__ = [
     "ClassK",
     "Linear",
     "CLF",
+    "HighOrderCLF",
     "DTCBFError",
     "ArgumentError",
     "ValidationError",

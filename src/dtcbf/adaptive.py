@@ -335,6 +335,12 @@ class AdaptiveCBF(ConstraintBlock):
         satisfy the gain CLFs whatever the input (for gamma_i inside [gamma_min, gamma_max])."""
         return [True] + [False] * (len(self.row_names) - 1)
 
+    @property
+    def slack_rows(self) -> list[tuple[int, int]]:
+        """The gain CLF rows (31d), each ``+1`` times its slack ``delta_i``."""
+        first = 1 + 2 * (self.m - 1)
+        return [(first + i, self.m + i) for i in range(self._n_clf)]
+
     # -- auxiliary state --------------------------------------------------------------------
     def initial_aux(self) -> tuple[np.ndarray, ...]:
         """Chain states ``(gamma_{i,1}, ..., gamma_{i,m-i})`` for ``i = 1..m-1``."""

@@ -31,6 +31,22 @@ from .errors import (
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
 
 
+def _term_size(X: np.ndarray, h: np.ndarray) -> float:
+    """The size of the terms a value of ``h`` may be the small difference of: its largest
+    slope between the states ``X`` times their size (``offset - c.x`` with ``|c.x| >> |h|``
+    carries the rounding of ``|c| |x|``); 0 when it cannot be told (one state, overflow)."""
+    if X.shape[0] < 2:
+        return 0.0
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        size = 0.0
+        for i in range(1, X.shape[0]):
+            step = float(np.max(np.abs(X[i] - X[0])))
+            if step > 0:
+                slope = abs(float(h[i]) - float(h[0])) / step
+                size = max(size, slope * float(np.max(np.abs(X[i])) + np.max(np.abs(X[0]))))
+    return size if np.isfinite(size) else 0.0
+
+
 def _takes_time(fn: Any) -> bool:
     """Whether ``fn`` has two required positional parameters, ``(x, k)``."""
     try:
@@ -201,10 +217,11 @@ class Barrier:
         finite = np.isfinite(ref) & np.isfinite(got)
         scale = max(np.abs(ref[finite]).max(initial=0.0), np.abs(got[finite]).max(initial=0.0))
         eps = np.finfo(float).eps
+        size = _term_size(flat[rows][finite], ref[finite])
         for j, b in enumerate(rows):
             r, g = ref[j], got[j]
             if finite[j]:
-                ok = abs(g - r) <= 1e-9 * scale + 1e3 * eps * max(abs(r), abs(g))
+                ok = abs(g - r) <= 1e-9 * scale + 1e3 * eps * (max(abs(r), abs(g)) + size)
             else:  # both nan, or the same infinity
                 ok = bool((np.isnan(r) and np.isnan(g)) or r == g)
             if not ok:
@@ -218,8 +235,9 @@ class Barrier:
         """Midpoint test of the ``affine=True`` claim on one or two pairs of rows of ``flat``.
 
         Returns ``False`` (check again later) when the batch has fewer than 2 distinct states
-        with finite values. The tolerance is scale-free: rounding of the three values plus
-        ``1e-9`` of the difference between the pair's values.
+        with finite values. The tolerance is scale-free: rounding of the three values and of
+        terms of the size ``slope * |x|`` (a value small by cancellation), plus ``1e-9`` of
+        the difference between the pair's values.
         """
         keep = np.isfinite(out) & np.isfinite(flat).all(axis=1)
         if self.time_varying and K.size:  # affine in x at one time: the first time's rows
@@ -249,7 +267,10 @@ class Barrier:
             xa, xb = flat[a], flat[b]
             xm = 0.5 * (xa + xb)
             ha, hb, hm = self(xa, t), self(xb, t), self(xm, t)
-            tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm)) + 1e-9 * abs(ha - hb)
+            # rounding of h's terms too: a value small by cancellation (offset - c.x with
+            # |c.x| >> |h|) carries the error of terms of about |slope| |x|
+            size = _term_size(np.array([xa, xb]), np.array([ha, hb]))
+            tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm) + size) + 1e-9 * abs(ha - hb)
             err = hm - 0.5 * (ha + hb)
             if not abs(err) <= tol:  # also catches a non-finite h at the midpoint
                 raise ValidationError(

@@ -61,6 +61,14 @@ class ConstraintBlock(abc.ABC):
         return [True] * len(self.row_names)
 
     @property
+    def slack_rows(self) -> list[tuple[int, int]]:
+        """``(row, extra)`` pairs (indices within the block) of the rows that hold ``+1`` times
+        one of the block's extras with no upper bound (a relaxed CLF's ``delta``, a soft CBF's
+        slack): raising that extra by a row's shortfall satisfies the row exactly. Default:
+        none."""
+        return []
+
+    @property
     def row_priorities(self) -> list[int]:
         """Each row's priority under the least-violation policy (higher: given way last;
         read for the rows of :attr:`soft_rows` only). Default: the block's ``priority``."""

@@ -309,6 +309,10 @@ class HighOrderCBF(ConstraintBlock):
     def soft_rows(self) -> list[bool]:
         return [self.soft is None]  # a soft CBF's slack always satisfies its row
 
+    @property
+    def slack_rows(self) -> list[tuple[int, int]]:
+        return [] if self.soft is None else [(0, 0)]
+
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         """Barrier and ψ values at ``x_k`` (``xs`` is a rollout under the applied input)."""
         table = self.chain(xs, k)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .blocks import ConstraintBlock
+from .cbf import HighOrderCBF
 from .errors import (
     ShapeError,
     ValidationError,
@@ -29,7 +30,7 @@ from .errors import (
     returned_array,
 )
 
-__all__ = ["CLF", "clf_decrease"]
+__all__ = ["CLF", "HighOrderCLF", "clf_decrease"]
 
 
 def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) -> np.ndarray:
@@ -152,6 +153,10 @@ class CLF(ConstraintBlock):
     @property
     def soft_rows(self) -> list[bool]:
         return [not self.relaxed]  # the slack always satisfies a relaxed CLF
+
+    @property
+    def slack_rows(self) -> list[tuple[int, int]]:
+        return [(0, 0)] if self.relaxed else []
 
     def _eval(self, fn: Any, arg: np.ndarray, label: str, k: Any = None) -> Any:
         args = (arg,) if k is None else (arg, k)
@@ -304,3 +309,87 @@ class CLF(ConstraintBlock):
 
     def __repr__(self) -> str:
         return f"CLF({self.name!r}, c3={self.c3}, weight={self.weight}, rate={self.rate!r})"
+
+
+class _Negated:
+    """``(x, k) -> -V(x - x_ref(k), k)``: the barrier of a :class:`HighOrderCLF`, evaluated
+    through its CLF's checks (picklable; the compiled engine builds it from ``clf``)."""
+
+    def __init__(self, clf: CLF) -> None:
+        self.clf = clf
+
+    def __call__(self, x: np.ndarray, k: int = 0) -> float:
+        return float(self.batch(np.asarray(x, dtype=float)[None, :], np.array([k]))[0])
+
+    def batch(self, X: np.ndarray, K: Any = None) -> np.ndarray:
+        c = self.clf
+        K = np.zeros(X.shape[0], dtype=np.int64) if K is None else np.asarray(K).reshape(-1)
+        return -c._values(c._error(X, K), K)
+
+
+class HighOrderCLF(HighOrderCBF):
+    """A high-order DT-CLF: the ψ construction (16) applied to ``h = -V``.
+
+    With ``psi_0 = -V(x_k - x_ref(k))`` and ``psi_i`` as in (16) (linear gains ``gamma_i``),
+    the row is ``psi_m(x_k) + delta >= 0`` with a slack ``delta >= 0`` of cost
+    ``weight (delta + 1/2)^2`` (an exact l1 penalty, as for a soft CBF). For ``m = 1`` it is
+    the DT-CLF condition ``V(x_{k+1}) <= (1 - gamma_1) V(x_k)``; for ``m = 2``,
+    ``psi_1 = (1 - gamma_1) V_k - V_{k+1}`` is kept from falling below
+    ``(1 - gamma_2)^k psi_1(x_0)``, so that ``V_{k+1} <= (1 - gamma_1) V_k - (1 - gamma_2)^k
+    psi_1(x_0)`` and ``V`` decays geometrically whenever the slack is 0. This is what a ``V``
+    of the positions of a second-order system needs: its one-step CLF (:class:`CLF`) is
+    refused, because ``V(x_{k+1})`` does not depend on ``u_k``.
+
+    Args:
+        V: ``x -> float`` (or ``(x, k) -> float``), as for :class:`CLF`.
+        gammas: ``(gamma_1, ..., gamma_m)`` in ``(0, 1]``; ``m`` is ``V``'s relative degree
+            (checked at the first solve).
+        weight: the slack's l1 price ``> 0`` (per unit of ``psi``, of ``V``'s units).
+        goal: a state ``(nx,)`` or a reference ``k -> x_ref(k)``, as for :class:`CLF`.
+        time_varying, V_batch, name: as for :class:`CLF`.
+
+    The slack is the extra ``delta[<name>]`` (``result.delta``); the row ``clf<m>[<name>]``
+    stays hard under the least-violation policy (its slack satisfies it), and
+    ``result.report[name]`` is ``V``.
+    """
+
+    @known_kwargs
+    def __init__(
+        self,
+        V: Callable[..., Any],
+        gammas: Any,
+        *,
+        weight: float = 1e3,
+        goal: Any = None,
+        time_varying: bool | None = None,
+        V_batch: Callable[..., Any] | None = None,
+        name: str = "V",
+    ) -> None:
+        from .barriers import Barrier
+
+        self.clf = CLF(V, c3=1.0, goal=goal, time_varying=time_varying, V_batch=V_batch, name=name)
+        neg = _Negated(self.clf)
+        timed = self.clf.time_varying or self.clf.reference is not None
+        barrier = Barrier(neg, fn_batch=neg.batch, name=self.clf.name, time_varying=timed)
+        super().__init__(barrier, gammas, soft=_positive(weight, "weight"), name=self.clf.name)
+        self.weight = self.soft
+
+    @property
+    def row_names(self) -> list[str]:
+        return [f"clf{self.relative_degree}[{self.name}]"]
+
+    @property
+    def extra_names(self) -> list[str]:
+        return [f"delta[{self.name}]"]
+
+    def check_system(self, system: Any) -> None:
+        self.clf.check_system(system)
+
+    def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
+        out = super().report(xs, aux, k)
+        out[self.name] = -out[self.name]  # V, not the barrier -V
+        return out
+
+    def __repr__(self) -> str:
+        gammas = [a.linear_gain for a in self.alphas]
+        return f"HighOrderCLF({self.name!r}, m={self.relative_degree}, gammas={gammas})"

@@ -155,6 +155,7 @@ def _user(fn: Any, kind: str, label: str) -> Any:
     t = numba.types
     names, ndim = _KINDS[kind]
     sig = tuple({"vec": t.float64[::1], "int": t.int64, "float": t.float64}[a] for a in names)
+    sig += _omitted(getattr(jf, "py_func", fn), len(sig), t)  # lambda x, s=scale: ...
     try:
         jf.compile(sig)
         ret = jf.overloads[sig].signature.return_type
@@ -173,6 +174,22 @@ def _user(fn: Any, kind: str, label: str) -> Any:
         with _LOCK:
             _USER.setdefault(fn, {})[kind] = jf
     return jf
+
+
+def _omitted(fn: Any, given: int, t: Any) -> tuple[Any, ...]:
+    """Numba's types for the parameters of ``fn`` after the ``given`` ones that have defaults
+    (a value bound as a default, ``lambda x, s=scale: ...``): compiled as omitted, at their
+    default. Nothing when there are none, or when they are not simple positional ones."""
+    import inspect
+
+    try:
+        params = list(inspect.signature(fn).parameters.values())[given:]
+    except (TypeError, ValueError):
+        return ()
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    if not params or any(p.kind not in kinds or p.default is p.empty for p in params):
+        return ()
+    return tuple(t.Omitted(p.default) for p in params)
 
 
 def _adapter(jf: Any, nargs: int) -> Any:
@@ -270,8 +287,42 @@ def barrier_part(barrier: Any) -> _Part:
     if spec is not None:
         name, params = spec
         return _Part(getattr(kernels, name), np.asarray(params, dtype=float))
+    clf = getattr(barrier.fn, "clf", None)
+    if clf is not None and type(barrier.fn).__name__ == "_Negated":  # a HighOrderCLF's -V
+        return _Part(_negated_clf(clf), _EMPTY, data=False)
     kind = "state_time" if barrier.time_varying else "state"
     return _Part(_user(barrier.fn, kind, label), _EMPTY, data=False)
+
+
+def _negated_clf(clf: Any) -> Any:
+    """``-V(x - x_ref(k), k)`` compiled: the barrier of a :class:`~dtcbf.clf.HighOrderCLF`
+    from its CLF's ``V`` and goal (a function of ``(x, k)`` when either reads the time)."""
+    numba = _numba()
+    fn: Any
+    label = f"the Lyapunov function of HighOrderCLF {clf.name!r}"
+    V = _user(clf.V, "state_time" if clf.time_varying else "state", label)
+    tv = clf.time_varying
+    if clf.reference is not None:
+        ref = _user(clf.reference, "time", f"the goal of HighOrderCLF {clf.name!r}")
+
+        def h_ref(x, k):  # type: ignore[no-untyped-def]
+            return -V(x - ref(k), k) if tv else -V(x - ref(k))
+
+        fn = h_ref
+    else:
+        goal = np.zeros(0) if clf.goal is None else np.array(clf.goal, dtype=float)
+        shift = clf.goal is not None
+
+        def h_goal(x, k):  # type: ignore[no-untyped-def]
+            e = x - goal if shift else x
+            return -V(e, k) if tv else -V(e)
+
+        def h_state(x):  # type: ignore[no-untyped-def]
+            return -V(x - goal) if shift else -V(x)
+
+        fn = h_goal if tv else h_state
+    return _user(numba.njit(error_model="numpy", boundscheck=True)(fn), "state_time"
+                 if (tv or clf.reference is not None) else "state", label)  # fmt: skip
 
 
 def _h_call(h: tuple[str, str], barrier: Any) -> str:
@@ -534,7 +585,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     horizon = max([b.horizon for b in blocks], default=0)
     row, extra, aux = 0, nu, 0
     for b in blocks:
-        if type(b) is HighOrderCBF:
+        if isinstance(b, HighOrderCBF):  # a HighOrderCLF too (its barrier is -V)
             _hocbf(code, b, row, extra)
         elif type(b) is AdaptiveCBF:
             _adaptive(code, b, row, extra, aux)

@@ -66,6 +66,7 @@ from .verify import Verdict, verify
 __all__ = ["SafetyFilter", "FilterResult", "Status", "StepProblem", "POLICIES"]
 
 POLICIES = ("least-violation", "raise", "nominal-clipped")
+_RELINEARISE = 8  # re-linearisations of the least violation while rows are nonlinear
 #: Python-path time [s] after which a filter compiles the paths its steps want (about the cost
 #: of compiling them): short-lived filters never do, long runs gain at once.
 _PAYBACK_S = 0.5
@@ -102,7 +103,10 @@ class FilterResult:
             ``tol`` (checked by evaluating the constraints, not read off a solver).
         status: a :class:`Status`.
         policy: what produced ``u``: ``"optimal"``, ``"least-violation"``,
-            ``"nominal-clipped"``, or ``"solver-output-clipped"`` after a solver failure.
+            ``"nominal-clipped"``, ``"solver-output-clipped"`` after a solver failure, or
+            ``"slack-restored"``: a feasible input whose slacks (soft CBFs, relaxed CLFs) were
+            raised to satisfy their rows after the search found no feasible point (feasible,
+            verified, but not shown optimal).
         z: the full decision vector (``u`` then the extras).
         extras: the extra decision variables by name (CLF slacks ``delta[...]``, adaptive
             ``v``, ``gamma``...).
@@ -170,6 +174,24 @@ class FilterResult:
     def message(self) -> str:
         text = self.status.message + f" (u from policy {self.policy!r})"
         return _with_diagnosis(text, self.diagnosis)
+
+
+def _counted(tried: list[str]) -> list[str]:
+    """The search's account with repeats folded: ``SQP from a random point: restoration
+    stalled`` nine times is ``SQP from 9 random points: restoration stalled``."""
+    counts: dict[str, int] = {}
+    for t in tried:
+        counts[t] = counts.get(t, 0) + 1
+    out = []
+    for t, n in counts.items():
+        if n > 1 and t.startswith("SQP from a "):
+            head, _, why = t.partition(": ")
+            what = head[len("SQP from a ") :]
+            t = f"SQP from {n} {what.replace('point', 'points').replace('corner', 'corners')}: {why}"
+        elif n > 1:
+            t = f"{t} ({n} times)"
+        out.append(t)
+    return out
 
 
 def _with_diagnosis(text: str, diagnosis: str | None) -> str:
@@ -412,6 +434,11 @@ class SafetyFilter:
             r += len(b.row_names)
         self.n_rows = r
         self._soft = np.array([f for b in self.blocks for f in b.soft_rows], dtype=bool)
+        pairs, r, e = [], 0, nu
+        for b in self.blocks:
+            pairs += [(r + j, e + i) for j, i in b.slack_rows]
+            r, e = r + len(b.row_names), e + b.n_extra
+        self._slack_pairs = np.array(pairs, dtype=np.intp).reshape(-1, 2)
         prio = [p for b in self.blocks for p in b.row_priorities]
         self._priority = np.array(prio, dtype=np.int64).reshape(-1)
         # the priorities of the rows that may give way, highest first (one level: no order)
@@ -875,6 +902,10 @@ class SafetyFilter:
             iterations += its
             if found is not None:
                 return _Outcome(found, Status.SOLVED, "optimal", iterations, None)
+            found, its = self._restored(ctx, evaluated, row_scale)
+            iterations += its
+            if found is not None:
+                return _Outcome(found, Status.SOLVED, "slack-restored", iterations, None)
         status = (
             Status.INFEASIBLE if proven
             else Status.SOLVER_FAILURE if failure is not None
@@ -994,19 +1025,49 @@ class SafetyFilter:
             tried.append(f"SQP from {label}: {r.reason}")
         return None, iterations
 
+    def _restored(self, ctx: StepContext, evaluated: list[Verdict], row_scale):  # type: ignore[no-untyped-def]
+        """After a search without a feasible input: the inputs it evaluated (and the clipped
+        nominal) with each slack row's extra raised by the row's shortfall (a soft CBF's
+        slack, a relaxed CLF's delta: the row then holds exactly), the cheapest that passes
+        the check, then SQP from it, kept if feasible and cheaper. ``(None, QPs)`` when no
+        row has such a slack or none passes (a hard row is violated there)."""
+        pairs = self._slack_pairs
+        if not pairs.size:
+            return None, 0
+        ev, opts = self._evaluator, self.options
+        best, best_cost = None, np.inf
+        for v in [verify(ctx, ev, ctx.z0, opts), *evaluated]:
+            z = v.z.copy()
+            short = np.maximum(0.0, -v.g[pairs[:, 0]])
+            if not (np.isfinite(short).all() and short.any()):
+                continue
+            z[pairs[:, 1]] = np.minimum(z[pairs[:, 1]] + short, ctx.upper[pairs[:, 1]])
+            w = verify(ctx, ev, z, opts)
+            cost = ctx.cost(w.z[None, :])[0]
+            if w.feasible and cost < best_cost:
+                best, best_cost = w, cost
+        if best is None:
+            return None, 0
+        r = sqp(ctx, ev, best.z, opts, row_scale)
+        w = verify(ctx, ev, r.z, opts)
+        if w.feasible and ctx.cost(w.z[None, :])[0] <= best_cost:
+            best = w
+        return best, r.iterations
+
     def _infeasible(self, ctx, status, failure, iterations, g0, J, A, b, live, affine,
                     row_scale, evaluated, tried) -> _Outcome:  # fmt: skip
         """Apply the infeasibility policy to a step without a verified feasible input."""
         ev, opts = self._evaluator, self.options
         nominal = verify(ctx, ev, ctx.z0, opts)
         notes: list[str] = []
+        stated: dict[str, float] = {}  # the numbers the diagnosis gives, not to be repeated
         if status is Status.SOLVER_FAILURE:
             text = failure or "the solver failed"
         else:
             text = diagnose(
                 g0, J, ctx.z0, affine, ctx.lower, ctx.upper, ctx.D, opts.tol, self.system.nu,
                 self.row_names, [nominal, *evaluated], self._soft,
-                status is Status.INFEASIBLE,
+                status is Status.INFEASIBLE, stated,
             )  # fmt: skip
             if status is Status.NO_FEASIBLE_FOUND:
                 curved = [n for n, a in zip(self.row_names, affine) if not a]
@@ -1016,10 +1077,10 @@ class SafetyFilter:
                     else "the affine rows' linear model could not be solved to a proof"
                 )
                 text += f"; no feasible input found (infeasibility not proven: {why}). Tried: "
-                text += "; ".join(tried)
+                text += "; ".join(_counted(tried))
         if self.policy == "nominal-clipped":
             chosen, policy = nominal, "nominal-clipped"
-            text += ". At u_nom clipped: " + self._describe(nominal, ctx)
+            text += ". At u_nom clipped: " + self._describe(nominal, ctx, stated)
         else:
             soft = self._soft
             candidates = list(evaluated)
@@ -1027,13 +1088,15 @@ class SafetyFilter:
             # rows are nonlinear: the QP's answer on the true rows, not on one linear model
             gl, Jl, zl = g0, J, ctx.z0
             conflict = False
-            for _ in range(1 if affine.all() else 8):
+            capped = None  # the rows the least-violation point kept no worse than the nominal
+            for _ in range(1 if affine.all() else _RELINEARISE):
                 norms_l, live_l, A_l, b_l = normalised_rows(gl, Jl, zl, ctx.D)
-                v_lv, hard_conflict, its = self._least_violation_point(
+                v_lv, hard_conflict, its, kept = self._least_violation_point(
                     ctx, nominal, norms_l, live_l, A_l, b_l
                 )
                 iterations += its
                 conflict = conflict or hard_conflict
+                capped = kept if kept is not None else capped
                 if v_lv is None:
                     break
                 candidates.append(v_lv)
@@ -1050,10 +1113,11 @@ class SafetyFilter:
                     + ") conflict with each other here"
                 )
             chosen = least_violation(
-                candidates, nominal, soft, row_scale, self._priority, self._levels
-            )
+                candidates, nominal, soft, row_scale, self._priority, self._levels,
+                capped=capped, tol=opts.tol,
+            )  # fmt: skip
             policy = "least-violation"
-            text += ". Least violation achievable: " + self._describe(chosen, ctx)
+            text += ". Least violation achievable: " + self._describe(chosen, ctx, stated)
             if len(self._levels) > 1:
                 text += ". " + self._by_priority(chosen)
         if notes:
@@ -1068,45 +1132,77 @@ class SafetyFilter:
         cost at that violation. With priorities, lexicographically: the highest priority's
         largest violation first, then the next with that one held at its least, ... (a lower
         priority may get worse than at the nominal for a higher one). Returns its verdict,
-        whether the hard rows conflicted, and the QPs solved."""
+        whether the hard rows conflicted, the QPs solved, and the mask of the rows kept no
+        worse than at the nominal (``None`` when no point was found)."""
         opts = self.options
         live_soft = self._soft[live]
         prio = self._priority[live]
-        nom_norm = np.maximum(0.0, -nominal.g) / np.where(live, norms, 1.0)
-        cap = nom_norm[live] + opts.tol
+        nom_norm = (np.maximum(0.0, -nominal.g) / np.where(live, norms, 1.0))[live]
+        cap = nom_norm + opts.tol
         lz, lbs, ubs = ctx.z0 / ctx.D, ctx.lbs, ctx.ubs
-        rhs = b.copy()  # a row of a level done: held at its level's least violation
+        allow = np.zeros(b.shape)  # each soft row's violation, fixed once its level is done
         done = np.zeros_like(live_soft)
+        kept = np.zeros_like(live_soft)
         conflict, solves, zeta = False, 0, None
+
+        def held(rows: np.ndarray, eps: float = 1e-9) -> np.ndarray:  # at its least violation
+            pad = np.where(allow[rows] > 0, eps * (1 + np.abs(b[rows])), 0.0)
+            return b[rows] - allow[rows] - pad
+
         for i, level in enumerate(self._levels):
             cur = live_soft & (prio == level)
             if not cur.any():
                 continue
             keep = ~live_soft | done | cur  # the lower levels are left out of this one
-            solves += 1
-            mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz, cap=cap[keep])
+            rhs = b.copy()
+            rhs[done] = held(done, 1e-12)
+            capped = True
+            for limit in (nom_norm, cap):  # exactly no worse; else within the tolerance
+                solves += 1
+                mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz, cap=limit[keep])
+                if mm is not None:
+                    break
             if mm is None and i > 0:  # a higher level held: this one may pass the nominal's
+                capped = False
                 solves += 1
                 mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz)
-            if mm is None:  # the rows that must stay hard conflict with each other: soften all
+            if mm is None and i == 0:  # the rows that must stay hard conflict: soften all
                 conflict = True
                 solves += 1
                 mm = min_max_violation(A, b, np.ones_like(live_soft), lbs, ubs, lz)
                 if mm is None:
-                    return None, conflict, solves
+                    return None, conflict, solves, None
                 zeta, t = mm
-                rhs = b - t - 1e-12 * (1 + np.abs(b))
+                allow[:] = t
                 done[:] = True
+                kept[:] = False
+                break
+            if mm is None:  # (numerically) lost: the rest where the last level left them
+                rest = live_soft & ~done
+                allow[rest] = np.maximum(0.0, b[rest] - A[rest] @ zeta)
+                done |= rest
                 break
             zeta, t = mm
-            rhs = np.where(cur, b - t - 1e-12 * (1 + np.abs(b)), rhs)
+            # the level's rows at the least largest violation, none past its cap when capped
+            # (the cap the min-max problem had: its t may have used the cap's tolerance)
+            allow[cur] = np.minimum(t, limit[cur]) if capped else t
+            kept |= cur & capped
             done |= cur
         if zeta is None:
-            return None, conflict, solves
-        rhs = np.where(done, rhs, b + opts.margin * opts.tol)
+            return None, conflict, solves, None
+        # the cost at those violations: the rows held (allow 0) and the hard ones strictly
+        strict = b + opts.margin * opts.tol
+        rhs = np.where(done & (allow > 0), 0.0, strict)
+        rhs[done] = np.where(allow[done] > 0, held(done, 1e-12), strict[done])
         sol = solve_qp(self._H, ctx.fs, A, rhs, lbs, ubs)
+        if sol.status != "optimal":  # the held rows exactly (not strictly)
+            rhs[done] = np.where(allow[done] > 0, held(done, 1e-12), b[done])
+            sol = solve_qp(self._H, ctx.fs, A, rhs, lbs, ubs)
+            solves += 1
         z = np.clip((sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper)
-        return verify(ctx, self._evaluator, z, opts), conflict, solves + 1
+        kept_rows = np.zeros(self.n_rows, dtype=bool)
+        kept_rows[np.flatnonzero(live)[kept]] = True
+        return verify(ctx, self._evaluator, z, opts), conflict, solves + 1, kept_rows
 
     def _by_priority(self, v: Verdict) -> str:
         """Which rows gave way at ``v`` and which held, by priority (highest first)."""
@@ -1121,8 +1217,8 @@ class SafetyFilter:
                 )
         return "By priority, " + "; ".join(part)
 
-    def _describe(self, v: Verdict, ctx: StepContext) -> str:
-        return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper)
+    def _describe(self, v: Verdict, ctx: StepContext, stated: dict[str, float]) -> str:
+        return describe(v, self.row_names, self.var_names, ctx.lower, ctx.upper, stated)
 
     # -- result -----------------------------------------------------------------------------
     def _solved_first(

@@ -27,32 +27,56 @@ def least_violation(
     row_scale: np.ndarray,
     priority: np.ndarray | None = None,
     levels: Sequence[int] = (0,),
+    *,
+    capped: np.ndarray | None = None,
+    tol: float = 0.0,
 ) -> Verdict:
     """The candidate to return under the ``"least-violation"`` policy (module docstring).
 
     The score is the largest violation of a soft row divided by its ``row_scale`` (the
     quantity the result reports as ``violation`` is the same maximum, in each row's units);
     with ``priority`` (per row) and ``levels`` (the priorities present, highest first), one
-    score per level, compared lexicographically, and "no row worse than at the nominal"
-    applies to the highest level only (a lower one may give way for it).
+    score per level, compared lexicographically. A row within its tolerance counts as held,
+    and scores within ``tol`` (relative) of each other as equal (the next level decides).
+    ``capped``: the rows no candidate may make worse than the nominal (by more than the
+    tolerances) -- the rows the least-violation point kept so; default: the highest level.
     """
     prio = np.zeros(soft.shape, dtype=np.int64) if priority is None else priority
     groups = [soft & (prio == p) for p in levels] if len(levels) > 1 else [soft]
-    top = groups[0]
-    nom_viol = np.maximum(0.0, -nominal.g)
+    keep = groups[0] if capped is None else (capped & soft)
+    nom_viol = np.where(nominal.rows_ok, 0.0, np.maximum(0.0, -nominal.g))
     best, best_key = nominal, None
     for c in [nominal, *candidates]:
-        hard_ok = bool(np.all(c.rows_ok[~soft]))
-        viol = np.maximum(0.0, -c.g)
-        no_worse = bool(np.all(viol[top] <= nom_viol[top] + c.tol[top]))
-        if not np.isfinite(c.g).all() or not (no_worse or c is nominal):
+        if not np.isfinite(c.g).all():
+            continue
+        viol = np.where(c.rows_ok, 0.0, np.maximum(0.0, -c.g))  # within tolerance: held
+        slack = c.tol + tol * row_scale
+        no_worse = bool(np.all(viol[keep] <= nom_viol[keep] + slack[keep]))
+        if not (no_worse or c is nominal):
             continue
         rel = viol / row_scale
-        scores = tuple(float(np.max(rel[g], initial=0.0)) for g in groups)
-        key = (not hard_ok, *scores, float(np.sum(rel[soft])))
-        if best_key is None or key < best_key:
+        key = (
+            bool(not np.all(c.rows_ok[~soft])),
+            [float(np.max(rel[g], initial=0.0)) for g in groups],
+            float(np.sum(rel[soft])),
+        )
+        if best_key is None or _before(key, best_key, tol):
             best, best_key = c, key
     return best
+
+
+def _before(a, b, tol: float) -> bool:  # type: ignore[no-untyped-def]
+    """Whether key ``a`` comes strictly before ``b``: hard rows held first, then each level's
+    score, then the total, each compared to the relative ``tol`` (closer is a tie)."""
+    if a[0] != b[0]:
+        return not a[0]
+    for x, y in [*zip(a[1], b[1]), (a[2], b[2])]:
+        gap = tol * (1.0 + max(x, y))
+        if x < y - gap:
+            return True
+        if x > y + gap:
+            return False
+    return False
 
 
 def best_over_box(
@@ -65,17 +89,46 @@ def best_over_box(
         return c + np.sum(np.where(J > 0, J * upper, np.where(J < 0, J * lower, 0.0)), axis=1)
 
 
-def describe(v: Verdict, row_names: Sequence[str], var_names: Sequence[str], lower, upper) -> str:
-    """Violated rows and variables at their bounds at the verdict's point."""
+def describe(
+    v: Verdict,
+    row_names: Sequence[str],
+    var_names: Sequence[str],
+    lower,  # type: ignore[no-untyped-def]
+    upper,
+    stated: dict[str, float] | None = None,
+) -> str:
+    """Violated rows and variables at their bounds at the verdict's point.
+
+    ``stated``: numbers the text before this one already gave (a row's best value, ``u1_max``):
+    a quantity equal to one of them is referred to, not printed again (one number per
+    quantity).
+    """
     z = v.z
-    bad = [f"{row_names[int(j)]} = {v.g[j]:.3g}" for j in np.flatnonzero(~v.rows_ok)]
-    at = [
-        f"{n} = {'min' if z[i] <= lower[i] else 'max'} ({z[i]:.6g})"
-        for i, n in enumerate(var_names)
-        if z[i] <= lower[i] or z[i] >= upper[i]
-    ]
+    said = stated or {}
+
+    def same(name: str, value: float) -> bool:
+        prior = said.get(name)
+        return prior is not None and abs(prior - value) <= 1e-9 * max(abs(prior), abs(value))
+
+    bad = [
+        f"{row_names[int(j)]} at that value" if same(row_names[int(j)], float(v.g[j]))
+        else f"{row_names[int(j)]} = {v.g[j]:.6g}"
+        for j in np.flatnonzero(~v.rows_ok)
+    ]  # fmt: skip
+    at = []
+    for i, n in enumerate(var_names):
+        if z[i] <= lower[i] or z[i] >= upper[i]:
+            side = "min" if z[i] <= lower[i] else "max"
+            value = float(lower[i] if side == "min" else upper[i])
+            at.append(
+                f"{n} at {side}" if same(f"{n}_{side}", value) else f"{n} = {side} ({z[i]:.6g})"
+            )
     out = ", ".join(bad) if bad else "no row violated"
-    return out + (f", with {', '.join(at)} at their bounds" if at else "")
+    return out + (
+        f", with {', '.join(at)}" + (" at their bounds" if any("(" in a for a in at) else "")
+        if at
+        else ""
+    )
 
 
 def diagnose(
@@ -92,6 +145,7 @@ def diagnose(
     evaluated: Sequence[Verdict],
     soft: np.ndarray,
     constant_proven: bool = True,
+    stated: dict[str, float] | None = None,
 ) -> str:
     """Which rows conflict with the bounds, each on its own and how far.
 
@@ -99,8 +153,10 @@ def diagnose(
     ``evaluated``: the candidates checked, for the best value found of nonlinear rows;
     ``soft``: the rows that may be violated (a nonlinear hard row, such as a relaxed CLF, is
     satisfiable by its own variables and not reported); ``constant_proven``: whether a row
-    without gradient was shown constant along every unbounded variable too.
+    without gradient was shown constant along every unbounded variable too; ``stated``
+    (filled when given): the numbers the text gives, by quantity (``psi1[h]``, ``u1_max``).
     """
+    said = {} if stated is None else stated
     c = g0 - J @ z0
     best_rows = best_over_box(g0, J, z0, lower, upper)
     parts = []
@@ -111,6 +167,7 @@ def diagnose(
             vals = [v.g[j] for v in evaluated if np.isfinite(v.g[j])]
             if vals and max(vals) < 0 and all(not v.rows_ok[j] for v in evaluated):
                 k = int(np.argmax(vals))
+                said[name] = float(vals[k])
                 parts.append(
                     f"{name} is nonlinear and stayed violated at every input tried: its best "
                     f"value found is {vals[k]:.6g} at u = {np.array2string(evaluated[k].z[:nu], precision=6)}"
@@ -139,6 +196,7 @@ def diagnose(
             i = int(nzc[0])
             need = -c[j] / a[i]
             rel, bound, bname = (">=", upper[i], "max") if a[i] > 0 else ("<=", lower[i], "min")
+            said[f"u{i + 1}_{bname}"] = float(bound)
             parts.append(
                 f"{name} needs u{i + 1} {rel} {need:.6g} but u{i + 1}_{bname} = {bound:.6g}"
             )

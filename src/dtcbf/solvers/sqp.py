@@ -49,6 +49,9 @@ def min_max_violation(
     kept, bounds kept; ``cap``: soft row ``j`` may be violated by at most ``cap_j``).
 
     Returns ``(zeta, t)``, or ``None`` if even that problem is infeasible (hard rows conflict).
+    DAQP solves it first (a QP in ``t^2``, regularised towards ``zeta_ref``); a claim of
+    infeasibility from it is checked by the exact LP (SciPy's HiGHS), which DAQP's
+    regularised problem can miss on degenerate rows (rows held at a level's optimum).
     """
     nz, nl = A.shape[1], A.shape[0]
     H = np.diag(np.concatenate([np.full(nz, 1e-10), [2.0]]))
@@ -59,13 +62,29 @@ def min_max_violation(
         keep = soft & np.isfinite(cap)
         rows.append(np.hstack([A[keep], np.zeros((int(keep.sum()), 1))]))
         rhs.append(b[keep] - cap[keep])
-    sol = solve_qp(
-        H, f, np.vstack(rows), np.concatenate(rhs),
-        np.concatenate([lbs, [0.0]]), np.concatenate([ubs, [np.inf]]),
-    )  # fmt: skip
-    if sol.status != "optimal" or nl == 0:
-        return None if sol.status != "optimal" else (np.clip(sol.z[:nz], lbs, ubs), 0.0)
-    return np.clip(sol.z[:nz], lbs, ubs), max(float(sol.z[nz]), 0.0)
+    M, c = np.vstack(rows), np.concatenate(rhs)
+    lo, hi = np.concatenate([lbs, [0.0]]), np.concatenate([ubs, [np.inf]])
+    sol = solve_qp(H, f, M, c, lo, hi)
+    # DAQP's "infeasible" (or a failure) is a claim to check: the exact LP decides
+    z = sol.z if sol.status == "optimal" else _exact_lp(M, c, lo, hi)
+    if z is None:
+        return None
+    if nl == 0:
+        return np.clip(z[:nz], lbs, ubs), 0.0
+    return np.clip(z[:nz], lbs, ubs), max(float(z[nz]), 0.0)
+
+
+def _exact_lp(M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """``min t`` (the last variable) subject to ``M y >= c`` and the bounds, by HiGHS; ``None``
+    only when HiGHS proves it infeasible (or fails)."""
+    from scipy.optimize import linprog
+
+    cost = np.zeros(M.shape[1])
+    cost[-1] = 1.0
+    bounds = [(None if not np.isfinite(a) else a, None if not np.isfinite(b) else b)
+              for a, b in zip(lo, hi)]  # fmt: skip
+    res = linprog(cost, A_ub=-M, b_ub=-c, bounds=bounds, method="highs")
+    return np.asarray(res.x, dtype=float) if res.status == 0 else None
 
 
 @dataclass(frozen=True)
