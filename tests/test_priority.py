@@ -313,3 +313,28 @@ def test_fuzzed_conflicts_match_the_exact_optimum(case):
     got = _levels_of(a, b, n, r.u, prio)
     for p in want:  # every level at its exact optimum (to the tolerances)
         assert got[p] == pytest.approx(want[p], rel=1e-6, abs=1e-8), (p, got, want)
+
+
+def test_a_better_higher_level_outweighs_a_lower_levels_limit():
+    """Found by fuzzing (nonlinear rows, seed 50): the search had evaluated an input with the
+    top row at 9.44e-6 (its best value found), but the choice kept the least-violation point
+    (1.30e-5) because that input made lower rows worse than at the nominal; a lower level's
+    no-worse limit now never outweighs a better higher level (a dense grid's best: 9.438e-6)."""
+    system = dtcbf.LinearSystem(np.eye(2), np.eye(2))
+
+    def disc(c, rad, sign, s, name):
+        return Barrier(lambda x: s * sign * (rad**2 - (x[0] - c[0]) ** 2 - (x[1] - c[1]) ** 2),
+                       name=name)  # fmt: skip
+
+    rows = [
+        (disc((2.96945225e-03, -4.04971369), 1.4799454226594455, 1, 1e-6, "h0"), 0.9880140701354249, 1),
+        (disc((-0.30163323, -1.65224858), 0.7462911046936627, -1, 1.0, "h1"), 0.6210455805296943, 0),
+        (disc((-4.58656297, -1.18005208), 0.7831937152399562, 1, 1e6, "h2"), 0.43635779586472323, -2),
+    ]  # fmt: skip
+    flt = SafetyFilter(
+        system, [HighOrderCBF(h, gammas=(g,), priority=p) for h, g, p in rows],
+        u_min=[-1.68397174, -1.14101847], u_max=[1.24168573, -0.27788451],
+    )  # fmt: skip
+    r = flt.solve(np.array([-0.19093152, 0.53434886]), np.array([-1.69854749, -0.00579157]))
+    assert not r.feasible
+    assert -r.constraints["psi1[h0]"] == pytest.approx(9.438e-6, rel=1e-3)  # was 1.296e-5

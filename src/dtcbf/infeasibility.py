@@ -38,8 +38,10 @@ def least_violation(
     with ``priority`` (per row) and ``levels`` (the priorities present, highest first), one
     score per level, compared lexicographically. A row within its tolerance counts as held,
     and scores within ``tol`` (relative) of each other as equal (the next level decides).
-    ``capped``: the rows no candidate may make worse than the nominal (by more than the
-    tolerances) -- the rows the least-violation point kept so; default: the highest level.
+    ``capped``: the rows to keep no worse than at the nominal (by more than the tolerances)
+    -- the rows the least-violation point kept so; default: the highest level. At each
+    level, a candidate that keeps its capped rows so comes first, then the smaller score: a
+    lower level's limit never outweighs a better higher level.
     """
     prio = np.zeros(soft.shape, dtype=np.int64) if priority is None else priority
     groups = [soft & (prio == p) for p in levels] if len(levels) > 1 else [soft]
@@ -50,14 +52,11 @@ def least_violation(
         if not np.isfinite(c.g).all():
             continue
         viol = np.where(c.rows_ok, 0.0, np.maximum(0.0, -c.g))  # within tolerance: held
-        slack = c.tol + tol * row_scale
-        no_worse = bool(np.all(viol[keep] <= nom_viol[keep] + slack[keep]))
-        if not (no_worse or c is nominal):
-            continue
+        worse = keep & (viol > nom_viol + c.tol + tol * row_scale)
         rel = viol / row_scale
         key = (
             bool(not np.all(c.rows_ok[~soft])),
-            [float(np.max(rel[g], initial=0.0)) for g in groups],
+            [(bool(worse[g].any()), float(np.max(rel[g], initial=0.0))) for g in groups],
             float(np.sum(rel[soft])),
         )
         if best_key is None or _before(key, best_key, tol):
@@ -66,11 +65,14 @@ def least_violation(
 
 
 def _before(a, b, tol: float) -> bool:  # type: ignore[no-untyped-def]
-    """Whether key ``a`` comes strictly before ``b``: hard rows held first, then each level's
-    score, then the total, each compared to the relative ``tol`` (closer is a tie)."""
+    """Whether key ``a`` comes strictly before ``b``: hard rows held first, then per level its
+    capped rows no worse than at the nominal and its score, then the total, the scores
+    compared to the relative ``tol`` (closer is a tie)."""
     if a[0] != b[0]:
         return not a[0]
-    for x, y in [*zip(a[1], b[1]), (a[2], b[2])]:
+    for (broke_a, x), (broke_b, y) in [*zip(a[1], b[1]), ((False, a[2]), (False, b[2]))]:
+        if broke_a != broke_b:
+            return not broke_a
         gap = tol * (1.0 + max(x, y))
         if x < y - gap:
             return True
