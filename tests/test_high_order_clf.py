@@ -166,3 +166,16 @@ def test_the_declared_slack_rows_are_unit_slacks(block):
         diff = block.rows(xs, bumped, aux, 0) - base
         np.testing.assert_allclose(diff[:, row], 0.25, rtol=1e-12)
         np.testing.assert_allclose(np.delete(diff, row, axis=1), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [None, (), "fast", 0.5])
+def test_the_gains_of_a_high_order_clf_are_asked_for_by_its_own_name(bad):
+    with pytest.raises(dtcbf.ValidationError, match=r"gammas = .*HighOrderCLF\(V, gammas=") as e:
+        HighOrderCLF(_position, bad)
+    assert "alphas" not in str(e.value)  # HighOrderCLF takes no alphas
+
+
+def test_a_hard_clf_takes_a_priority():
+    assert CLF(_position, c3=0.2, relaxed=False, priority=2).priority == 2
+    with pytest.raises(dtcbf.ValidationError, match="priority = .* must be an integer"):
+        CLF(_position, c3=0.2, priority=0.5)

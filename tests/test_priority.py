@@ -338,3 +338,25 @@ def test_a_better_higher_level_outweighs_a_lower_levels_limit():
     r = flt.solve(np.array([-0.19093152, 0.53434886]), np.array([-1.69854749, -0.00579157]))
     assert not r.feasible
     assert -r.constraints["psi1[h0]"] == pytest.approx(9.438e-6, rel=1e-3)  # was 1.296e-5
+
+
+def test_a_top_priority_without_live_rows_leaves_the_conflict_to_the_next():
+    """Found in review: the top priority's row is flat at the nominal (not live), the next
+    level's min-max problem is infeasible because rows that never give way conflict (an
+    adaptive CBF's gain limits, m = 3, unequal betas), and the least violation crashed with
+    a bare ValueError (zeta was None) instead of reporting the conflict as one level does."""
+    T = 0.1
+    A = np.array([[1.0, T, 0.0], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
+    system = dtcbf.LinearSystem(A, np.array([[0.0], [0.0], [T]]))
+    ada = AdaptiveCBF(dtcbf.upper_limit(0, 1.0, name="h"), 3, betas=(0.12, 0.61))
+    aux = ((np.array([0.7614, 0.1109]), np.array([0.5])), None)
+    results = []
+    for priority in (1, 0):
+        top = HighOrderCBF(Barrier(lambda x: 1.0 - x[2] ** 2, name="q"), gammas=(0.5,),
+                           priority=priority)  # fmt: skip
+        flt = SafetyFilter(system, [ada, top])
+        results.append(flt.solve(np.zeros(3), [0.0], aux=aux, commit=False))
+    for r in results:
+        assert not r.feasible and r.status is dtcbf.Status.NO_FEASIBLE_FOUND
+        assert "gamma1_max[h]" in r.gave_way
+    np.testing.assert_allclose(results[0].u, results[1].u, atol=1e-9)

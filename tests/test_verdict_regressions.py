@@ -667,10 +667,13 @@ def test_an_affine_barrier_small_by_cancellation_passes_its_affinity_check():
     # own affinity test sees the rounding of 1e6-sized terms, so it is not claimed proven)
     assert not r.feasible
     assert r.status in (dtcbf.Status.INFEASIBLE, dtcbf.Status.NO_FEASIBLE_FOUND)
-    # a barrier that is not affine is still refused
+    # a barrier that is not affine is still refused, also one small by cancellation itself
     with pytest.raises(dtcbf.ValidationError, match="not affine"):
         bent = dtcbf.Barrier(lambda x: x[0] ** 2 - 1.0, affine=True, name="bent")
         bent.batch(np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 0.0]]))
+    with pytest.raises(dtcbf.ValidationError, match="not affine"):  # bends by 0.25 at 1e6
+        far = dtcbf.Barrier(lambda x: x[0] ** 2 - 1e12, affine=True, name="far")
+        far.batch(np.array([[1e6], [1e6 + 1.0]]))
 
 
 def test_a_barrier_small_by_cancellation_passes_its_batch_check():

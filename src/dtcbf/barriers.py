@@ -221,7 +221,7 @@ class Barrier:
         for j, b in enumerate(rows):
             r, g = ref[j], got[j]
             if finite[j]:
-                ok = abs(g - r) <= 1e-9 * scale + 1e3 * eps * (max(abs(r), abs(g)) + size)
+                ok = abs(g - r) <= 1e-9 * scale + 1e3 * eps * max(abs(r), abs(g)) + 16 * eps * size
             else:  # both nan, or the same infinity
                 ok = bool((np.isnan(r) and np.isnan(g)) or r == g)
             if not ok:
@@ -270,7 +270,9 @@ class Barrier:
             # rounding of h's terms too: a value small by cancellation (offset - c.x with
             # |c.x| >> |h|) carries the error of terms of about |slope| |x|
             size = _term_size(np.array([xa, xb]), np.array([ha, hb]))
-            tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm) + size) + 1e-9 * abs(ha - hb)
+            # (the terms' rounding at 16 eps: a curve small by cancellation, x^2 - 1e12 at
+            # x = 1e6, bends by more than that and is still refused)
+            tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm)) + 16 * eps * size + 1e-9 * abs(ha - hb)
             err = hm - 0.5 * (ha + hb)
             if not abs(err) <= tol:  # also catches a non-finite h at the midpoint
                 raise ValidationError(

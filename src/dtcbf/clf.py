@@ -22,6 +22,7 @@ from .errors import (
     ValidationError,
     _short,
     as_flag,
+    as_items,
     as_name,
     as_real,
     as_vector,
@@ -81,6 +82,9 @@ class CLF(ConstraintBlock):
             ``V(x_k - x_ref(k))`` (default: the origin). Without it, ``rate="norm"`` measures
             the distance from the origin, and a CLF meant for another goal stalls.
         time_varying: whether ``V`` takes the time step (default: read from its signature).
+        priority: for a hard CLF (``relaxed=False``), its rank under the least-violation
+            policy, as for :class:`~dtcbf.cbf.HighOrderCBF` (default 0; a relaxed CLF's
+            slack always satisfies its row).
         name: label.
     """
 
@@ -100,11 +104,14 @@ class CLF(ConstraintBlock):
         V_batch: Callable[..., Any] | None = None,
         goal: Any = None,
         time_varying: bool | None = None,
+        priority: int = 0,
         name: str = "V",
     ) -> None:
         from .barriers import _takes_time
+        from .errors import as_priority
 
         name = as_name(name)
+        self.priority = as_priority(priority)
         if not callable(V):
             raise ValidationError(f"V must be callable x -> V(x) or (x, k) -> V(x, k), got {V!r}")
         self.time_varying = (
@@ -367,6 +374,13 @@ class HighOrderCLF(HighOrderCBF):
     ) -> None:
         from .barriers import Barrier
 
+        items = as_items(gammas)
+        if not items:
+            raise ValidationError(
+                f"gammas = {_short(gammas)}; give one gain in (0, 1] per order of V's relative "
+                "degree, e.g. HighOrderCLF(V, gammas=(0.2, 0.3)) for a V of positions of a "
+                "second-order system"
+            )
         self.clf = CLF(V, c3=1.0, goal=goal, time_varying=time_varying, V_batch=V_batch, name=name)
         neg = _Negated(self.clf)
         timed = self.clf.time_varying or self.clf.reference is not None

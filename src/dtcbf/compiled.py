@@ -576,7 +576,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     """The filter's rows as one kernel (module docstring); raises :class:`NotCompilable`."""
     from .adaptive import AdaptiveCBF
     from .cbf import HighOrderCBF
-    from .clf import CLF
+    from .clf import CLF, HighOrderCLF
 
     code = _Code()
     sys_part = system_part(system)
@@ -585,7 +585,7 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     horizon = max([b.horizon for b in blocks], default=0)
     row, extra, aux = 0, nu, 0
     for b in blocks:
-        if isinstance(b, HighOrderCBF):  # a HighOrderCLF too (its barrier is -V)
+        if type(b) in (HighOrderCBF, HighOrderCLF):  # a HighOrderCLF's barrier is -V
             _hocbf(code, b, row, extra)
         elif type(b) is AdaptiveCBF:
             _adaptive(code, b, row, extra, aux)

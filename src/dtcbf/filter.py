@@ -1149,10 +1149,11 @@ class SafetyFilter:
             pad = np.where(allow[rows] > 0, eps * (1 + np.abs(b[rows])), 0.0)
             return b[rows] - allow[rows] - pad
 
-        for i, level in enumerate(self._levels):
+        for level in self._levels:
             cur = live_soft & (prio == level)
             if not cur.any():
                 continue
+            first = zeta is None  # the first level with live rows: nothing above it held
             keep = ~live_soft | done | cur  # the lower levels are left out of this one
             rhs = b.copy()
             rhs[done] = held(done, 1e-12)
@@ -1162,11 +1163,11 @@ class SafetyFilter:
                 mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz, cap=limit[keep])
                 if mm is not None:
                     break
-            if mm is None and i > 0:  # a higher level held: this one may pass the nominal's
+            if mm is None and not first:  # a higher level held: this one may pass the nominal's
                 capped = False
                 solves += 1
                 mm = min_max_violation(A[keep], rhs[keep], cur[keep], lbs, ubs, lz)
-            if mm is None and i == 0:  # the rows that must stay hard conflict: soften all
+            if mm is None and first:  # the rows that must stay hard conflict: soften all
                 conflict = True
                 solves += 1
                 mm = min_max_violation(A, b, np.ones_like(live_soft), lbs, ubs, lz)
