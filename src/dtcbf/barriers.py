@@ -267,11 +267,10 @@ class Barrier:
             xa, xb = flat[a], flat[b]
             xm = 0.5 * (xa + xb)
             ha, hb, hm = self(xa, t), self(xb, t), self(xm, t)
-            # rounding of h's terms too: a value small by cancellation (offset - c.x with
-            # |c.x| >> |h|) carries the error of terms of about |slope| |x|
+            # rounding of h's terms too, at 16 eps: a value small by cancellation (offset - c.x
+            # with |c.x| >> |h|) carries the error of terms of about |slope| |x|; a curve small
+            # by cancellation (x^2 - 1e12 at x = 1e6) bends by more and is still refused
             size = _term_size(np.array([xa, xb]), np.array([ha, hb]))
-            # (the terms' rounding at 16 eps: a curve small by cancellation, x^2 - 1e12 at
-            # x = 1e6, bends by more than that and is still refused)
             tol = 1e3 * eps * (abs(ha) + abs(hb) + abs(hm)) + 16 * eps * size + 1e-9 * abs(ha - hb)
             err = hm - 0.5 * (ha + hb)
             if not abs(err) <= tol:  # also catches a non-finite h at the midpoint

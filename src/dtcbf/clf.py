@@ -39,19 +39,6 @@ def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) 
     return v_next - v_now + c3 * rate_term
 
 
-class _OfError:
-    """``(x, k) -> V(x - x_ref(k), k)``: a CLF's ``V`` of the state and time (picklable)."""
-
-    def __init__(self, clf: CLF) -> None:
-        self.clf = clf
-
-    def __call__(self, x: np.ndarray, k: int) -> Any:
-        c = self.clf
-        e = c._error(np.asarray(x, dtype=float)[None, :], np.array([k]))[0]
-        V: Any = c.V
-        return V(e, int(k)) if c.time_varying else V(e)
-
-
 def _positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
     v = as_real(value, name)
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
@@ -183,10 +170,10 @@ class CLF(ConstraintBlock):
     def _values(self, X: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
         """``V`` on the rows of ``X (B, nx)`` (at the times ``K (B,)`` of a time-varying
         ``V``; default 0), checked: one real number per state."""
-        if self.time_varying and K is None:
-            K = np.zeros(X.shape[0], dtype=np.int64)
         if not self.time_varying:
             K = None
+        elif K is None:
+            K = np.zeros(X.shape[0], dtype=np.int64)
         if self.V_batch is not None:
             out = returned_array(
                 self._eval(self.V_batch, X, "V_batch", K),
@@ -213,6 +200,10 @@ class CLF(ConstraintBlock):
                 )
             vals.append(float(v.reshape(())))
         return np.array(vals)
+
+    def _of_error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``V(x_i - x_ref(k_i), k_i)`` on the rows of ``X (B, nx)`` at the times ``K (B,)``."""
+        return self._values(self._error(X, K), K)
 
     def _error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
         """The states' error from the goal, ``X[i] - x_ref(K[i])`` (``X - goal``; ``X`` itself
@@ -287,10 +278,9 @@ class CLF(ConstraintBlock):
         from .cbf import detect_relative_degree
         from .errors import RelativeDegreeError
 
-        x0 = np.asarray(x, dtype=float).reshape(1, -1)
-        self._values(self._error(x0, np.array([k])), np.array([k]))  # V's checks
-        d = detect_relative_degree(
-            system, Barrier(_OfError(self), name=self.name, time_varying=True), x, k,
+        self._of_error(np.asarray(x, dtype=float).reshape(1, -1), np.array([k]))  # V's checks
+        d = detect_relative_degree(  # (-V has V's relative degree)
+            system, Barrier(_Negated(self), name=self.name, time_varying=True), x, k,
             input_scale=input_scale,
         )  # fmt: skip
         if d == 1:
@@ -310,9 +300,7 @@ class CLF(ConstraintBlock):
         )  # fmt: skip
 
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
-        return {
-            self.name: float(self._values(self._error(xs[0, :1], np.array([k])), np.array([k]))[0])
-        }
+        return {self.name: float(self._of_error(xs[0, :1], np.array([k]))[0])}
 
     def __repr__(self) -> str:
         return f"CLF({self.name!r}, c3={self.c3}, weight={self.weight}, rate={self.rate!r})"
@@ -329,9 +317,8 @@ class _Negated:
         return float(self.batch(np.asarray(x, dtype=float)[None, :], np.array([k]))[0])
 
     def batch(self, X: np.ndarray, K: Any = None) -> np.ndarray:
-        c = self.clf
         K = np.zeros(X.shape[0], dtype=np.int64) if K is None else np.asarray(K).reshape(-1)
-        return -c._values(c._error(X, K), K)
+        return -self.clf._of_error(X, K)
 
 
 class HighOrderCLF(HighOrderCBF):

@@ -279,6 +279,7 @@ def barrier_part(barrier: Any) -> _Part:
     """The barrier: a helper's kernel ``(x, p)``, or the user's ``h(x)``."""
     from . import kernels
     from .barriers import Barrier
+    from .clf import _Negated
 
     label = f"barrier {barrier.name!r}"
     if type(barrier).__call__ is not Barrier.__call__ or type(barrier).batch is not Barrier.batch:
@@ -287,9 +288,8 @@ def barrier_part(barrier: Any) -> _Part:
     if spec is not None:
         name, params = spec
         return _Part(getattr(kernels, name), np.asarray(params, dtype=float))
-    clf = getattr(barrier.fn, "clf", None)
-    if clf is not None and type(barrier.fn).__name__ == "_Negated":  # a HighOrderCLF's -V
-        return _Part(_negated_clf(clf), _EMPTY, data=False)
+    if isinstance(barrier.fn, _Negated):  # a HighOrderCLF's -V
+        return _Part(_negated_clf(barrier.fn.clf), _EMPTY, data=False)
     kind = "state_time" if barrier.time_varying else "state"
     return _Part(_user(barrier.fn, kind, label), _EMPTY, data=False)
 

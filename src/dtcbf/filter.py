@@ -1145,8 +1145,8 @@ class SafetyFilter:
         kept = np.zeros_like(live_soft)
         conflict, solves, zeta = False, 0, None
 
-        def held(rows: np.ndarray, eps: float = 1e-9) -> np.ndarray:  # at its least violation
-            pad = np.where(allow[rows] > 0, eps * (1 + np.abs(b[rows])), 0.0)
+        def held(rows: np.ndarray) -> np.ndarray:  # the rows at their least violation
+            pad = np.where(allow[rows] > 0, 1e-12 * (1 + np.abs(b[rows])), 0.0)
             return b[rows] - allow[rows] - pad
 
         for level in self._levels:
@@ -1156,7 +1156,7 @@ class SafetyFilter:
             first = zeta is None  # the first level with live rows: nothing above it held
             keep = ~live_soft | done | cur  # the lower levels are left out of this one
             rhs = b.copy()
-            rhs[done] = held(done, 1e-12)
+            rhs[done] = held(done)
             capped = True
             for limit in (nom_norm, cap):  # exactly no worse; else within the tolerance
                 solves += 1
@@ -1192,12 +1192,13 @@ class SafetyFilter:
         if zeta is None:
             return None, conflict, solves, None
         # the cost at those violations: the rows held (allow 0) and the hard ones strictly
-        strict = b + opts.margin * opts.tol
-        rhs = np.where(done & (allow > 0), 0.0, strict)
-        rhs[done] = np.where(allow[done] > 0, held(done, 1e-12), strict[done])
+        relaxed = done & (allow > 0)
+        rhs = b + opts.margin * opts.tol
+        rhs[relaxed] = held(relaxed)
         sol = solve_qp(self._H, ctx.fs, A, rhs, lbs, ubs)
         if sol.status != "optimal":  # the held rows exactly (not strictly)
-            rhs[done] = np.where(allow[done] > 0, held(done, 1e-12), b[done])
+            exact = done & ~relaxed
+            rhs[exact] = b[exact]
             sol = solve_qp(self._H, ctx.fs, A, rhs, lbs, ubs)
             solves += 1
         z = np.clip((sol.z if sol.status == "optimal" else zeta) * ctx.D, ctx.lower, ctx.upper)

@@ -117,20 +117,19 @@ def describe(
         else f"{row_names[int(j)]} = {v.g[j]:.6g}"
         for j in np.flatnonzero(~v.rows_ok)
     ]  # fmt: skip
-    at = []
+    at, valued = [], False  # valued: a bound given by its value ("u1 = max (6)")
     for i, n in enumerate(var_names):
         if z[i] <= lower[i] or z[i] >= upper[i]:
             side = "min" if z[i] <= lower[i] else "max"
-            value = float(lower[i] if side == "min" else upper[i])
-            at.append(
-                f"{n} at {side}" if same(f"{n}_{side}", value) else f"{n} = {side} ({z[i]:.6g})"
-            )
+            if same(f"{n}_{side}", float(lower[i] if side == "min" else upper[i])):
+                at.append(f"{n} at {side}")
+            else:
+                at.append(f"{n} = {side} ({z[i]:.6g})")
+                valued = True
     out = ", ".join(bad) if bad else "no row violated"
-    return out + (
-        f", with {', '.join(at)}" + (" at their bounds" if any("(" in a for a in at) else "")
-        if at
-        else ""
-    )
+    if at:
+        out += f", with {', '.join(at)}" + (" at their bounds" if valued else "")
+    return out
 
 
 def diagnose(
