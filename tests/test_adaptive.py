@@ -56,7 +56,7 @@ def h1(x: np.ndarray) -> float:
 
 @dataclass
 class Problem31:
-    """Problem (31) at one state, from the paper's formulas (independent of dtcbf.adaptive).
+    """Problem (31) at one state, from the paper's formulas (independent of dtcbf.constraints.adaptive).
 
     Decision vector ``z = (u1, u2, u3, v, gamma2, delta)``.
     """

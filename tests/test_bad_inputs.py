@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import dtcbf
-from dtcbf import simulation
 from dtcbf.errors import as_matrix, as_vector
+from dtcbf.sim import simulation
 
 # A number that is silently cut to 0.5 by np.asarray(..., dtype=float) (with only a warning).
 CPLX = np.complex128(0.5 + 0.25j)

@@ -52,7 +52,7 @@ def test_bench_bad_arguments_exit_2(tmp_path, capsys, args, fragment):
 def test_the_batch_throughput_entry(engine):
     """Two processes, a few scenarios: the schema, and the batched runs' inputs those of the
     same scenarios run one at a time."""
-    from dtcbf.throughput import measure_batch
+    from dtcbf.sim.throughput import measure_batch
 
     b = measure_batch(scenarios_per_process=3, processes=2, steps=120, check=2)
     assert b["scenarios"] == 6 and b["processes"] == 2 and b["steps"] == 120

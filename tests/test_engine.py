@@ -11,8 +11,8 @@ import scipy.special
 
 import dtcbf
 from conftest import unicycle_system
-from dtcbf import compiled
 from dtcbf.bench import CASES
+from dtcbf.engines import compiled
 from dtcbf.experiments import adaptive, arm, hocbf
 
 BOTH_ENGINES = False  # each test here picks its engines

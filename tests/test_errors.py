@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dtcbf
-from dtcbf.classk import as_class_k
+from dtcbf.constraints.classk import as_class_k
 from dtcbf.errors import as_matrix, as_vector
 
 

@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 
 import dtcbf
 from conftest import unicycle_system
-from dtcbf import fused
 from dtcbf.bench import CASES
+from dtcbf.engines.compiled import first_pass as fused
 from dtcbf.filter import FilterResult, Status
 from dtcbf.solvers import daqp_native, qp
 

@@ -7,8 +7,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from dtcbf.evaluate import affinity
-from dtcbf.problem import row_norms
+from dtcbf.engines.host import affinity
+from dtcbf.filter.problem import row_norms
 
 _EPS = np.finfo(float).eps
 

@@ -140,7 +140,7 @@ def test_degenerate_row_decided_without_solver():
 
 
 def test_solver_failure_is_never_feasible(monkeypatch):
-    import dtcbf.filter as filt
+    import dtcbf.filter.safety_filter as filt
     import dtcbf.solvers.sqp as sqp_module
 
     def broken(H, f, A, b, lb, ub, **kw):

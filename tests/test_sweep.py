@@ -12,10 +12,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dtcbf import ConfigError, sweeps
+from dtcbf import ConfigError
+from dtcbf.sim import sweeps
 from dtcbf.experiments import example1
 from dtcbf.experiments.common import apply_overrides, run_summary
-from dtcbf.simulation import simulate
+from dtcbf.sim.simulation import simulate
 
 BOTH_ENGINES = False  # the sweep's workers choose their engine as a user's would
 GRID = {"gamma1": [0.2, 0.3], "gamma2": [0.1, 0.25]}

@@ -1,6 +1,6 @@
 """``dtcbf bench``: the cost of one filter step, side by side with other ways to solve it.
 
-For each case and each engine (``compiled`` and ``host``, :mod:`dtcbf.engine`) the closed loop
+For each case and each engine (``compiled`` and ``host``, :mod:`dtcbf.engines`) the closed loop
 is run once with the filter (every step timed: median, p99 and max, iterations, infeasible
 steps; the one-time compilation is timed apart, as ``compile_s``); then, on states sampled
 along the compiled run, the same step is solved by
@@ -38,14 +38,14 @@ from typing import Any
 import numpy as np
 
 from ._version import __version__
-from .barriers import Barrier, lower_limit, upper_limit
-from .cbf import HighOrderCBF
-from .filter import SafetyFilter
+from .constraints.barriers import Barrier, lower_limit, upper_limit
+from .constraints.cbf import HighOrderCBF
+from .filter.problem import scaled_cost
+from .filter.safety_filter import SafetyFilter
 from .io import write_json
-from .problem import scaled_cost
 from .solvers.qp import solve_qp
 from .solvers.sqp import normalised_rows
-from .systems import DiscreteSystem
+from .systems.discrete import DiscreteSystem
 
 __all__ = ["BenchCase", "CASES", "TARGETS_US", "run_bench", "format_bench"]
 
@@ -375,14 +375,14 @@ def run_bench(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark cases and write ``out/bench.json`` (schema in the README); with
-    ``batch``, also the throughput of batched closed loops (:mod:`dtcbf.throughput`)."""
+    ``batch``, also the throughput of batched closed loops (:mod:`dtcbf.sim.throughput`)."""
     names = list(CASES) if cases is None else list(cases)
     doc: dict[str, Any] = {
         "machine": _machine(),
         "dtcbf_version": __version__,
         "engines": {
-            "compiled": "the rows of each filter in one Numba kernel (dtcbf.compiled)",
-            "host": "the system's own Python / NumPy code (dtcbf.evaluate)",
+            "compiled": "the rows of each filter in one Numba kernel (dtcbf.engines.compiled)",
+            "host": "the system's own Python / NumPy code (dtcbf.engines.host)",
         },
         "compile_s": {},
         "targets_median_us": {n: TARGETS_US[n] for n in names if n in TARGETS_US},
@@ -410,7 +410,7 @@ def run_bench(
     if batch:
         if progress is not None:
             progress("batch")
-        from .throughput import measure_batch
+        from .sim.throughput import measure_batch
 
         doc["batch"] = {"hocbf": measure_batch()}
     if reproduce:

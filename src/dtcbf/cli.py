@@ -305,7 +305,7 @@ SCHEDULER_TIMEOUT_S = 30  # how long --scheduler waits to connect
 
 def _sweep(args: argparse.Namespace) -> int:
     from .errors import ConfigError, DTCBFError
-    from .sweeps import sweep
+    from .sim.sweeps import sweep
 
     try:
         spec = _load_overrides(args.spec, [], label="sweep spec")

@@ -80,7 +80,7 @@ def scaled_norms(J, D):  # type: ignore[no-untyped-def]
 
 @numba.njit(error_model="numpy", cache=True)
 def affinity_kernel(g0, J, z0, D, Z, G, affine_tol, ok, curvature):  # type: ignore[no-untyped-def]
-    """See :func:`dtcbf.evaluate.affinity`; writes the mask and the curvatures."""
+    """See :func:`dtcbf.engines.host.affinity`; writes the mask and the curvatures."""
     P, nz = Z.shape
     R = g0.shape[0]
     norms = scaled_norms(J, D)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DTCBFError
-from .simulation import Trajectory
+from .sim.simulation import Trajectory
 
 __all__ = ["new_figure", "plot_states", "plot_inputs"]
 

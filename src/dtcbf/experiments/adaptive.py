@@ -2,7 +2,7 @@
 
 Only ``h1 = 3pi/5 - q1``; ``u1 in [u1_min, 400]`` with ``u1_min in {-400, -300, -200}``;
 ``u2, u3`` bounds as in Sec. V-C. Fixed gains ``(gamma1, gamma2) = (0.8, 0.05)`` solve
-problem (19); the adaptive runs solve problem (31) (see :mod:`dtcbf.adaptive`). The readings of
+problem (19); the adaptive runs solve problem (31) (see :mod:`dtcbf.constraints.adaptive`). The readings of
 the paper's ambiguous points (SPEC.md §2) are the defaults, each a field of :class:`Config`.
 """
 
@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 from math import exp, isfinite
 from pathlib import Path
 
-from ..adaptive import AdaptiveCBF, GainCLF
-from ..cbf import HighOrderCBF
+from ..constraints.adaptive import AdaptiveCBF, GainCLF
+from ..constraints.cbf import HighOrderCBF
 from ..errors import ConfigError
-from ..filter import SafetyFilter
+from ..filter.safety_filter import SafetyFilter
 from ..plotting import new_figure
-from ..simulation import Trajectory
+from ..sim.simulation import Trajectory
 from .arm import ArmSetup, build_system, initial_state, limit_barrier, pd_nominal, reference
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..barriers import Barrier, lower_limit, upper_limit
+from ..constraints.barriers import Barrier, lower_limit, upper_limit
 from ..errors import ConfigError
 from ..models import ElbowArm3, discrete_manipulator
 

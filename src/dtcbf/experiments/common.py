@@ -17,7 +17,7 @@ from .._interrupts import interrupts, saving
 from .._version import __version__
 from ..errors import DTCBFError
 from ..io import atomic_write, write_json
-from ..simulation import SimulationInterrupted, Trajectory, simulate
+from ..sim.simulation import SimulationInterrupted, Trajectory, simulate
 
 __all__ = [
     "Claim",

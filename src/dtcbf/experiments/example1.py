@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..barriers import upper_limit
-from ..cbf import HighOrderCBF
+from ..constraints.barriers import upper_limit
+from ..constraints.cbf import HighOrderCBF
 from ..errors import ConfigError, RelativeDegreeError
-from ..filter import SafetyFilter
+from ..filter.safety_filter import SafetyFilter
 from ..plotting import new_figure, plot_inputs
-from ..simulation import Trajectory
-from ..systems import LinearSystem
+from ..sim.simulation import Trajectory
+from ..systems.discrete import LinearSystem
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 
 NAME = "example1"

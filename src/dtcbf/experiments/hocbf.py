@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cbf import HighOrderCBF
+from ..constraints.cbf import HighOrderCBF
 from ..errors import ConfigError
-from ..filter import SafetyFilter
+from ..filter.safety_filter import SafetyFilter
 from ..plotting import plot_inputs, plot_states
-from ..simulation import Trajectory
+from ..sim.simulation import Trajectory
 from .arm import ArmSetup, build_system, initial_state, limit_barrier, pd_nominal, reference
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 

@@ -81,7 +81,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
-    from ..sweeps import _write_table, sweep
+    from ..sim.sweeps import _write_table, sweep
     from .adaptive import Config as AdaptiveConfig
     from .adaptive import _label
 

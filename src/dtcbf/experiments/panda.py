@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DTCBFError
-from ..simulation import Trajectory
+from ..sim.simulation import Trajectory
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 
 NAME = "panda"
@@ -114,8 +114,8 @@ class ComputedTorque:
 def build(cfg: Config) -> tuple[Any, Any, list[Any], Any, Reference]:
     """The Panda's model, its discrete system, the joint-limit barriers, the table barrier and
     the reference."""
-    from ..barriers import joint_limits
-    from ..cartesian import frame_above
+    from ..constraints.barriers import joint_limits
+    from ..constraints.cartesian import frame_above
     from ..models import discrete_manipulator, pinocchio_model
 
     panda = pinocchio_model(panda_urdf(), lock=list(FINGERS), name="Franka Panda")
@@ -126,8 +126,8 @@ def build(cfg: Config) -> tuple[Any, Any, list[Any], Any, Reference]:
 
 
 def make_filter(cfg: Config, panda: Any, system: Any, joints: list[Any], table: Any) -> Any:
-    from ..cbf import HighOrderCBF
-    from ..filter import SafetyFilter
+    from ..constraints.cbf import HighOrderCBF
+    from ..filter.safety_filter import SafetyFilter
 
     cbfs = [HighOrderCBF(b, gammas=cfg.joint_gammas) for b in joints]
     cbfs.append(HighOrderCBF(table, gammas=cfg.table_gammas))

@@ -29,12 +29,12 @@ from typing import Any
 
 import numpy as np
 
-from ..barriers import Barrier, lower_limit, upper_limit
-from ..cbf import HighOrderCBF
+from ..constraints.barriers import Barrier, lower_limit, upper_limit
+from ..constraints.cbf import HighOrderCBF
 from ..errors import ConfigError
-from ..filter import SafetyFilter
-from ..simulation import Trajectory
-from ..systems import DiscreteSystem
+from ..filter.safety_filter import SafetyFilter
+from ..sim.simulation import Trajectory
+from ..systems.discrete import DiscreteSystem
 from .arm import ArmSetup, build_system, initial_state, pd_nominal
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
 
@@ -210,7 +210,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
         from matplotlib.figure import Figure
 
-        from ..sweeps import _write_table
+        from ..sim.sweeps import _write_table
 
         arm = [_row(_mass_label(e), trajs[_mass_label(e)], mass_error=e) for e in cfg.mass_errors]
         uni = [

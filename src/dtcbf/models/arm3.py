@@ -147,16 +147,16 @@ class ElbowArm3:
     def inertia(self, q: Any) -> np.ndarray:
         """Inertia matrix ``B(q)``, shape ``(3, 3)`` [kg m^2], for ``q`` of shape ``(3,)``.
 
-        The closed form is :func:`dtcbf.kernels.arm3_inertia` (one implementation for both
+        The closed form is :func:`dtcbf.engines.compiled.kernels.arm3_inertia` (one implementation for both
         engines)."""
-        from ..kernels import arm3_inertia
+        from ..engines.compiled.kernels import arm3_inertia
 
         return arm3_inertia(np.array(self._unpack(q, "q")), self._k_arr)  # type: ignore[no-any-return]
 
     def generalized_force(self, q: Any, qd: Any) -> np.ndarray:
         """Generalised force ``f = dL/dq``, shape ``(3,)`` [N m] (closed form:
-        :func:`dtcbf.kernels.arm3_force`)."""
-        from ..kernels import arm3_force
+        :func:`dtcbf.engines.compiled.kernels.arm3_force`)."""
+        from ..engines.compiled.kernels import arm3_force
 
         q_, qd_ = np.array(self._unpack(q, "q")), np.array(self._unpack(qd, "qd"))
         return arm3_force(q_, qd_, self._k_arr)  # type: ignore[no-any-return]
@@ -220,7 +220,7 @@ class ElbowArm3:
 
     def model(self) -> ManipulatorModel:
         """This arm as a :class:`ManipulatorModel` (n = 3, with the batch functions)."""
-        from .. import kernels
+        from ..engines.compiled import kernels
 
         m = ", ".join(f"{v:g}" for v in self.masses)
         ln = ", ".join(f"{v:g}" for v in self.lengths)

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from ..errors import ShapeError, ValidationError, as_vector, known_kwargs
-from ..systems import DiscreteSystem
+from ..systems.discrete import DiscreteSystem
 
 __all__ = ["ManipulatorModel", "DiscreteManipulator", "discrete_manipulator", "momentum_residual"]
 

@@ -46,7 +46,7 @@ from .manipulator import ManipulatorModel
 __all__ = ["PinocchioModel", "JointLimits", "pinocchio_model", "joint_limits_of"]
 
 #: the reason the compiled engine gives for not compiling Pinocchio functions (read by
-#: :func:`dtcbf.compiled._user` through the ``dtcbf_host_only`` attribute)
+#: :func:`dtcbf.engines.compiled._user` through the ``dtcbf_host_only`` attribute)
 HOST_ONLY = (
     "Pinocchio models run on the host engine (their functions call Pinocchio's C++ library, "
     "which Numba cannot compile)"

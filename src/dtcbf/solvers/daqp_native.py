@@ -1,7 +1,7 @@
 """DAQP's C entry ``daqp_quadprog`` called from compiled code, without Python in between.
 
 The ``daqp`` wheel's extension module exports DAQP's C API. A compiled step (see
-:mod:`dtcbf.fused`) and :func:`dtcbf.solvers.qp.solve_qp` call it through :func:`quadprog`,
+:mod:`dtcbf.engines.compiled.first_pass`) and :func:`dtcbf.solvers.qp.solve_qp` call it through :func:`quadprog`,
 which lays out DAQP's ``DAQPProblem`` and ``DAQPResult`` structs in NumPy buffers and calls the
 function at its address (runtime data, so the kernels stay in Numba's on-disk cache).
 

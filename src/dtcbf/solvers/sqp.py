@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from ..filter.problem import StepContext
 from ..numerics import normalise_rows
 from ..options import FilterOptions
-from ..problem import StepContext
 from .qp import solve_qp
 
 __all__ = ["SQPResult", "sqp", "normalised_rows", "min_max_violation"]

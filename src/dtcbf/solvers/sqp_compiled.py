@@ -4,13 +4,13 @@ On the compiled engine a step with curved rows spends its time in SQP iterations
 stencil, the rows' Hessians, a QP, a line search — each a handful of kernel calls, and about
 130 us of interpreted NumPy around them. Here the same iteration is one Numba function
 (:func:`sqp_kernel`), compiled once per machine into Numba's cache, calling the filter's rows
-kernel through its C entry (:mod:`dtcbf.rows_abi`) and DAQP through its own
+kernel through its C entry (:mod:`dtcbf.engines.compiled.rows_abi`) and DAQP through its own
 (:mod:`dtcbf.solvers.daqp_native`).
 
 It is the same algorithm, step for step: the same stencils, shifts, multipliers, penalty, line
 search and stopping rules as :func:`~dtcbf.solvers.sqp.sqp` (whose docstring describes them).
 Sums are taken in a fixed order, so its numbers equal the Python version's to rounding, not
-bit for bit; the step's verdict is decided afterwards by :func:`dtcbf.verify.verify` in either
+bit for bit; the step's verdict is decided afterwards by :func:`dtcbf.filter.verify.verify` in either
 case.
 """
 
@@ -19,8 +19,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ..engines.compiled.rows_abi import rows_ok as _rows
 from ..numerics import central_stencil, normalise_rows
-from ..rows_abi import rows_ok as _rows
 from .daqp_native import solve_ge
 
 __all__ = ["sqp_kernel", "load", "REASONS", "SOLVER_FAILED", "RAISED"]
@@ -132,7 +132,7 @@ def _max_viol(G, row_scale, out):  # type: ignore[no-untyped-def]
 
 @numba.njit(error_model="numpy", cache=True)
 def _difference_jacobian(G, h, J):  # type: ignore[no-untyped-def]
-    """:func:`dtcbf.evaluate.difference_jacobian` from the tangent stencil's rows ``G``."""
+    """:func:`dtcbf.engines.host.difference_jacobian` from the tangent stencil's rows ``G``."""
     nz = h.shape[0]
     for r in range(G.shape[1]):
         g0 = G[0, r]
@@ -163,7 +163,7 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
 ):  # fmt: skip
     """:func:`dtcbf.solvers.sqp.sqp` from ``z_start`` with the rows kernel at address
     ``rows``; the Hessian stencil's ``offsets`` and variable ``pairs`` as
-    :meth:`~dtcbf.evaluate.HostEvaluator.hessians` builds them. Returns ``(z, converged,
+    :meth:`~dtcbf.engines.host.HostEvaluator.hessians` builds them. Returns ``(z, converged,
     iterations, reason, flag)``: ``reason`` an index into :data:`REASONS`, ``flag`` DAQP's
     last exit flag (its message when the QP solver failed)."""
     nz = D.shape[0]

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .evaluate import HostEvaluator, difference_jacobian
-from .numerics import clip_to_box, rows_hold
-from .options import FilterOptions
+from ..engines.host import HostEvaluator, difference_jacobian
+from ..numerics import clip_to_box, rows_hold
+from ..options import FilterOptions
 from .problem import StepContext, row_norms
 
 __all__ = ["Verdict", "verify"]

@@ -1,7 +1,7 @@
 """Which engine evaluates a filter's rows: the seam between the filter and the evaluators.
 
-``"compiled"`` (:mod:`dtcbf.compiled`): the system, barriers, class-K functions, CLFs and gain
-chains in one Numba kernel per filter structure. ``"host"`` (:mod:`dtcbf.evaluate`): the
+``"compiled"`` (:mod:`dtcbf.engines.compiled`): the system, barriers, class-K functions, CLFs and gain
+chains in one Numba kernel per filter structure. ``"host"`` (:mod:`dtcbf.engines.host`): the
 system's own Python / NumPy code, for anything Numba cannot compile (SciPy calls, Pinocchio,
 objects). ``"auto"`` (the default) uses the compiled engine when every part compiles and
 otherwise the host engine, with one :class:`~dtcbf.errors.EngineWarning` naming the part that
@@ -16,10 +16,10 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
-from ._interrupts import saving
-from .blocks import ConstraintBlock
-from .errors import EngineWarning, ValidationError
-from .evaluate import HostEvaluator
+from .._interrupts import saving
+from ..constraints.blocks import ConstraintBlock
+from ..errors import EngineWarning, ValidationError
+from .host import HostEvaluator
 
 __all__ = ["ENGINES", "default_engine", "check_engine", "make_evaluator"]
 
@@ -46,7 +46,9 @@ def make_evaluator(system: Any, blocks: Sequence[ConstraintBlock], engine: str) 
     """
     if engine == "host":
         return HostEvaluator(system, blocks)
-    from .compiled import CompiledEvaluator, NotCompilable, compile_rows
+    from .compiled.codegen import compile_rows
+    from .compiled.evaluator import CompiledEvaluator
+    from .compiled.parts import NotCompilable
 
     try:
         with saving():  # a Ctrl-C during compilation waits for its end (Numba's callbacks

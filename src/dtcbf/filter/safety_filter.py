@@ -40,10 +40,12 @@ from typing import Any
 
 import numpy as np
 
-from ._interrupts import interrupts, reraise_interrupt, saving
-from .blocks import ConstraintBlock
-from .engine import check_engine, default_engine, make_evaluator
-from .errors import (
+from .._interrupts import interrupts, reraise_interrupt, saving
+from ..constraints.blocks import ConstraintBlock
+from ..engines.compiled.first_pass import REDO, SOLVED, Layout, first_pass
+from ..engines.host import HostEvaluator, affinity, box_vertices, probe_points, probe_uniforms
+from ..engines.select import check_engine, default_engine, make_evaluator
+from ..errors import (
     InfeasibleError,
     SolverError,
     ValidationError,
@@ -51,16 +53,14 @@ from .errors import (
     as_vector,
     known_kwargs,
 )
-from .evaluate import HostEvaluator, affinity, box_vertices, probe_points, probe_uniforms
-from .fused import REDO, SOLVED, Layout, first_pass
+from ..numerics import probe_design, row_scale, stencil_jacobian, warm_up
+from ..options import FilterOptions
+from ..solvers.daqp_native import native
+from ..solvers.qp import solve_qp
+from ..solvers.sqp import min_max_violation, normalised_rows, sqp
+from ..systems.discrete import DiscreteSystem
 from .infeasibility import best_over_box, describe, diagnose, least_violation
-from .numerics import probe_design, row_scale, stencil_jacobian, warm_up
-from .options import FilterOptions
 from .problem import StepContext, StepProblem, scaled_cost
-from .solvers.daqp_native import native
-from .solvers.qp import solve_qp
-from .solvers.sqp import min_max_violation, normalised_rows, sqp
-from .systems import DiscreteSystem
 from .verify import Verdict, verify
 
 __all__ = ["SafetyFilter", "FilterResult", "Status", "StepProblem", "POLICIES"]
@@ -317,7 +317,7 @@ class SafetyFilter:
         check_relative_degree: verify each CBF's relative degree on the first solve.
         options: further numbers of the solve (:class:`FilterOptions`: stencils, the affinity
             test, the search's starts and time budget); ``tol`` and ``max_iter`` override it.
-        engine: how the rows are evaluated (:mod:`dtcbf.engine`): ``"auto"`` (the compiled
+        engine: how the rows are evaluated (:mod:`dtcbf.engines`): ``"auto"`` (the compiled
             engine when every part compiles with Numba, else the host engine with one
             :class:`EngineWarning` naming the part), ``"compiled"`` (an error if a part does
             not compile) or ``"host"``. Default: ``DTCBF_ENGINE``, else ``"auto"``. The kernel
@@ -471,7 +471,9 @@ class SafetyFilter:
         self._probe_R = probe_uniforms(self.options.probes, self.nz, self.options.seed)
         self._engine = default_engine() if engine is None else check_engine(engine)
         self._ev: HostEvaluator | None = None
-        self._fp: Any = None  # the compiled first pass (dtcbf.fused), once it is wanted
+        self._fp: Any = (
+            None  # the compiled first pass (dtcbf.engines.compiled.first_pass), once it is wanted
+        )
         self._fp_wanted = False  # a step the first pass decides was seen on the compiled engine
         self._fp_off = False  # never use it (the tests compare both paths)
         self._fp_data: tuple[Any, ...] = (None, ())
@@ -518,7 +520,7 @@ class SafetyFilter:
             self._ev.entry_wanted = False  # type: ignore[union-attr]
 
     def _compile_first_pass(self) -> None:
-        """Use the compiled first pass (:mod:`dtcbf.fused`) once a step was decided by the
+        """Use the compiled first pass (:mod:`dtcbf.engines.compiled.first_pass`) once a step was decided by the
         exact QP or by the search's first start, on the compiled engine with the native QP on
         (the kernel's C entry compiles now, about 0.5 s per structure)."""
         ev = self._ev
@@ -532,7 +534,7 @@ class SafetyFilter:
             self._fp_wanted = False
 
     def _first_pass(self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray):
-        """The compiled engine's first pass of the step (:mod:`dtcbf.fused`): ``None`` where
+        """The compiled engine's first pass of the step (:mod:`dtcbf.engines.compiled.first_pass`): ``None`` where
         it does not apply (host engine, rows not yet checked against the host's, the native
         QP off) or when the rows kernel raised (the Python path raises the library's error)."""
         fp, ev = self._fp, self._ev
@@ -566,7 +568,7 @@ class SafetyFilter:
         )  # fmt: skip
 
     def _batch_spec(self) -> tuple[tuple[Any, ...], dict[str, Any]] | str:
-        """What :mod:`dtcbf.batch` needs to advance this filter with others in one compiled
+        """What :mod:`dtcbf.sim.batch` needs to advance this filter with others in one compiled
         call: ``(key, data)`` -- scenarios with equal ``key`` share a rows kernel, its C entry
         and every number but the stacked ``data`` -- or why it cannot be batched. Call after
         :meth:`prepare`."""

@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, DTCBFError
-from .io import atomic_write
+from ..errors import ConfigError, DTCBFError
+from ..io import atomic_write
 
 __all__ = ["sweep", "SweepResult", "points", "CHUNK"]
 
@@ -105,7 +105,7 @@ def points(
 
 
 def _nested(flat: dict[str, Any]) -> dict[str, Any]:
-    from .experiments.common import set_dotted
+    from ..experiments.common import set_dotted
 
     out: dict[str, Any] = {}
     for key, value in flat.items():
@@ -114,8 +114,8 @@ def _nested(flat: dict[str, Any]) -> dict[str, Any]:
 
 
 def _config(experiment: str, overrides: dict[str, Any]) -> Any:
-    from .experiments import get
-    from .experiments.common import apply_overrides
+    from ..experiments import get
+    from ..experiments.common import apply_overrides
 
     module = get(experiment)
     return apply_overrides(module.Config(), overrides)
@@ -167,7 +167,7 @@ def _run_points(
 
 
 def _row(spec: Any, tr: Any) -> dict[str, Any]:
-    from .experiments.common import run_summary
+    from ..experiments.common import run_summary
 
     s = run_summary(spec.name, tr, u_min=spec.u_min, u_max=spec.u_max, adaptive=spec.adaptive)
     du = np.linalg.norm(tr.u - tr.u_nom, axis=1) if tr.steps else np.zeros(0)
@@ -240,8 +240,8 @@ def sweep(
     Raises:
         ConfigError: a bad spec or point, before any run starts (names it).
     """
-    from .experiments import REGISTRY
-    from .experiments.common import merge_settings
+    from ..experiments import REGISTRY
+    from ..experiments.common import merge_settings
 
     if experiment not in REGISTRY:
         raise ConfigError(f"experiment {experiment!r}; choose one of {', '.join(REGISTRY)}")
@@ -309,7 +309,7 @@ def sweep(
             text = json.dumps({"experiment": experiment, "point": cells, "rows": full})
             atomic_write(_row_path(folder, i), lambda fh: fh.write(text.encode()))
 
-    from .experiments.common import progress_bar
+    from ..experiments.common import progress_bar
 
     bar = progress_bar(f"sweep {experiment}", len(pts), unit="point") if progress else None
     finished = [len(done)]

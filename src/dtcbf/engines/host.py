@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from .blocks import ConstraintBlock
-from .errors import ValidationError
-from .problem import StepContext
-from .systems import DiscreteSystem
+from ..constraints.blocks import ConstraintBlock
+from ..errors import ValidationError
+from ..filter.problem import StepContext
+from ..systems.discrete import DiscreteSystem
 
 __all__ = ["HostEvaluator"]
 
@@ -170,7 +170,7 @@ def probe_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
 
     Along an unbounded variable the points lie within one scaled unit of ``z0``.
     """
-    from .numerics import random_probes
+    from ..numerics import random_probes
 
     R = probe_uniforms(n, ctx.z0.shape[0], seed)
     out = np.empty((2 * n, ctx.z0.shape[0]))
@@ -218,7 +218,7 @@ def affinity(
     the mask and, per row, the largest departure relative to ``||J D|| * distance`` (inf for a
     row whose gradient vanishes but whose value changes).
     """
-    from .numerics import affinity_kernel
+    from ..numerics import affinity_kernel
 
     ok = np.empty(g0.shape[0], dtype=np.bool_)
     curvature = np.empty(g0.shape[0])

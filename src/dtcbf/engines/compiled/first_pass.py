@@ -7,14 +7,14 @@ scale); then, when every row is affine, the exact QP and the check of its soluti
 a row is curved, the QP of the affine rows alone, SQP from the clipped nominal (the search's
 first start, :mod:`dtcbf.solvers.sqp_compiled`) and the full check of its end point. On the
 compiled engine that work is one Numba function (:func:`first_pass`), compiled once per
-machine, calling the filter's rows kernel through its C entry (:mod:`dtcbf.rows_abi`) and DAQP
+machine, calling the filter's rows kernel through its C entry (:mod:`dtcbf.engines.compiled.rows_abi`) and DAQP
 through its own (:mod:`dtcbf.solvers.daqp_native`): the same arithmetic, in the same order,
 as the filter's Python path, so the two give the same ``u`` bit for bit (tested).
 
 Its outcome is one of
 
 * :data:`SOLVED`: every row affine, the QP (rows tightened by the margin) optimal, and its
-  solution passed the check of :func:`dtcbf.verify.verify` (with the affine rows' gradients);
+  solution passed the check of :func:`dtcbf.filter.verify.verify` (with the affine rows' gradients);
   or a curved row, SQP from the clipped nominal converged, and its end point passed the full
   check: the step is decided, exactly as the Python path decides it;
 * :data:`PROBED`: the probe is complete, the rest is not decided here (a QP that is not
@@ -30,7 +30,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .numerics import (
+from ...numerics import (
     affinity_kernel,
     clip_to_box,
     normalise_rows,
@@ -40,8 +40,8 @@ from .numerics import (
     rows_hold,
     stencil_jacobian,
 )
+from ...solvers.sqp_compiled import RAISED, _difference_jacobian, _solve, sqp_kernel
 from .rows_abi import rows_ok as _rows
-from .solvers.sqp_compiled import RAISED, _difference_jacobian, _solve, sqp_kernel
 
 __all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "batch_step", "load"]
 
@@ -227,7 +227,7 @@ def _curved(  # type: ignore[no-untyped-def]
 ):  # fmt: skip
     """A step with a curved row, as the Python path takes it (``SafetyFilter._solve_inner``
     and ``_search``): the QP of the affine rows alone (relaxed by ``tol``), then SQP from the
-    clipped nominal and the full check of its end point (:func:`dtcbf.verify.verify` with the
+    clipped nominal and the full check of its end point (:func:`dtcbf.filter.verify.verify` with the
     tangent stencil). :data:`SOLVED` when that end point is a converged, verified feasible
     one; otherwise :data:`PROBED` (the affine rows infeasible: the Python path decides the
     proof; SQP not converged or its point infeasible: the Python path polishes it or tries
@@ -376,7 +376,7 @@ def batch_step(  # type: ignore[no-untyped-def]
     horizon, qp, settings, Hs, grad_step, hess_step, offsets, pairs, max_iter, sqp_margin, OUT,
     outcome, XN,
 ):  # fmt: skip
-    """:func:`first_pass` for each scenario ``s`` of a batch (:mod:`dtcbf.batch`): its state
+    """:func:`first_pass` for each scenario ``s`` of a batch (:mod:`dtcbf.sim.batch`): its state
     ``X[s]``, its data in row ``s`` of every stacked argument, the numbers the scenarios share
     as they are; the outcome in ``outcome[s]``, the outputs in ``OUT[s]`` (:class:`Layout`),
     and, when :data:`SOLVED`, the next state (the step's prediction at the returned input, the

@@ -22,10 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import Barrier
-from .blocks import ConstraintBlock
-from .classk import ClassK, as_class_k
-from .errors import (
+from ..errors import (
     RelativeDegreeError,
     ValidationError,
     _short,
@@ -36,7 +33,10 @@ from .errors import (
     as_vector,
     known_kwargs,
 )
-from .systems import DiscreteSystem
+from ..systems.discrete import DiscreteSystem
+from .barriers import Barrier
+from .blocks import ConstraintBlock
+from .classk import ClassK, as_class_k
 
 __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
 

@@ -1,8 +1,8 @@
 """A filter's rows kernel behind a C entry, so generic compiled code can call it.
 
-The compiled step (:mod:`dtcbf.fused`) and the compiled SQP
+The compiled step (:mod:`dtcbf.engines.compiled.first_pass`) and the compiled SQP
 (:mod:`dtcbf.solvers.sqp_compiled`) are the same for every filter; only the rows kernel
-(:mod:`dtcbf.compiled`) is generated per structure. Linking a kernel into them would make
+(:mod:`dtcbf.engines.compiled`) is generated per structure. Linking a kernel into them would make
 Numba optimise them anew for every structure (seconds each); instead each kernel gets a small C
 adapter (:func:`c_entry`, a ``numba.cfunc``) and the generic code, compiled once per machine
 into Numba's cache, calls the adapter at its address (runtime data) through
@@ -86,7 +86,7 @@ def c_entry(kernel_fn: Any, nx: int, nz: int, n_rows: int, horizon: int) -> Any:
 
 @numba.njit(inline="always")
 def rows_ok(rows, x, k, Z, aux, P, G, xs):  # type: ignore[no-untyped-def]
-    """The rows kernel at address ``rows`` (:mod:`dtcbf.rows_abi`) on the candidates ``Z``;
+    """The rows kernel at address ``rows`` (:mod:`dtcbf.engines.compiled.rows_abi`) on the candidates ``Z``;
     ``False`` when it raised."""
     status = call_rows(
         rows, x.ctypes.data, k, Z.ctypes.data, Z.shape[0], aux.ctypes.data, aux.shape[0],

@@ -13,7 +13,7 @@ __all__ = ["StepContext", "StepProblem", "scaled_cost", "row_norms"]
 def row_norms(M: np.ndarray, axis: int = 1) -> np.ndarray:
     """Euclidean norms along ``axis`` without overflow or underflow of the squares (a row of
     size 1e160 or 1e-200 has the norm it has, not inf or 0; a row holding inf or nan: inf)."""
-    from .numerics import row_norms_kernel
+    from ..numerics import row_norms_kernel
 
     M = np.asarray(M, dtype=float)
     M = np.ascontiguousarray(M if axis == 1 else M.T)

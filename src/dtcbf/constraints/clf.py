@@ -15,9 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .blocks import ConstraintBlock
-from .cbf import HighOrderCBF
-from .errors import (
+from ..errors import (
     ShapeError,
     ValidationError,
     _short,
@@ -30,6 +28,8 @@ from .errors import (
     known_kwargs,
     returned_array,
 )
+from .blocks import ConstraintBlock
+from .cbf import HighOrderCBF
 
 __all__ = ["CLF", "HighOrderCLF", "clf_decrease"]
 
@@ -70,7 +70,7 @@ class CLF(ConstraintBlock):
             the distance from the origin, and a CLF meant for another goal stalls.
         time_varying: whether ``V`` takes the time step (default: read from its signature).
         priority: for a hard CLF (``relaxed=False``), its rank under the least-violation
-            policy, as for :class:`~dtcbf.cbf.HighOrderCBF` (default 0; a relaxed CLF's
+            policy, as for :class:`~dtcbf.constraints.cbf.HighOrderCBF` (default 0; a relaxed CLF's
             slack always satisfies its row).
         name: label.
     """
@@ -94,8 +94,8 @@ class CLF(ConstraintBlock):
         priority: int = 0,
         name: str = "V",
     ) -> None:
+        from ..errors import as_priority
         from .barriers import _takes_time
-        from .errors import as_priority
 
         name = as_name(name)
         self.priority = as_priority(priority)
@@ -215,7 +215,7 @@ class CLF(ConstraintBlock):
 
     def _ref(self, k: int) -> np.ndarray:
         """``x_ref(k)``, checked: a finite vector of the state's size."""
-        from .errors import _float_array, _NotReal
+        from ..errors import _float_array, _NotReal
 
         def failed(exc: Exception, k: int) -> ValidationError:
             return ValidationError(
@@ -274,9 +274,9 @@ class CLF(ConstraintBlock):
         """Raise :class:`~dtcbf.errors.RelativeDegreeError` unless ``V(x_{k+1})`` depends on
         ``u_k`` at ``x``: the CLF's row (3) is then a row in its slack alone, which the filter
         satisfies by the slack while ``u`` does nothing for the CLF (every step "solved")."""
+        from ..errors import RelativeDegreeError
         from .barriers import Barrier
         from .cbf import detect_relative_degree
-        from .errors import RelativeDegreeError
 
         self._of_error(np.asarray(x, dtype=float).reshape(1, -1), np.array([k]))  # V's checks
         d = detect_relative_degree(  # (-V has V's relative degree)

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import (
+from ..errors import (
     ClassKError,
     ValidationError,
     as_name,

@@ -37,11 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import Barrier
-from .blocks import ConstraintBlock
-from .cbf import _times, psi_table, require_relative_degree
-from .classk import ClassK, _Gain, as_class_k
-from .errors import (
+from ..errors import (
     ClassKError,
     ShapeError,
     ValidationError,
@@ -55,6 +51,10 @@ from .errors import (
     known_kwargs,
     real_array,
 )
+from .barriers import Barrier
+from .blocks import ConstraintBlock
+from .cbf import _times, psi_table, require_relative_degree
+from .classk import ClassK, _Gain, as_class_k
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
 
@@ -185,12 +185,12 @@ class AdaptiveCBF(ConstraintBlock):
         alphas: base class-K functions ``alpha_1..alpha_m`` multiplied by the gains (default
             the identity, i.e. linear class-K with gain ``gamma_j``), one per order: each a
             :class:`ClassK`, a callable checked for ``alpha(r) < r``, or a number (a linear
-            gain in ``(0, 1]``), as for :class:`~dtcbf.cbf.HighOrderCBF`.
+            gain in ``(0, 1]``), as for :class:`~dtcbf.constraints.cbf.HighOrderCBF`.
         clf: optional :class:`GainCLF` (31d).
         v_weight: ``P2``.
         gamma_m_weight: ``P4``.
         priority: an integer (default 0): when hard rows conflict, the least-violation policy
-            lets lower priorities give way first (as for :class:`~dtcbf.cbf.HighOrderCBF`);
+            lets lower priorities give way first (as for :class:`~dtcbf.constraints.cbf.HighOrderCBF`);
             the gain limits stay hard.
         name: label.
 

@@ -106,7 +106,7 @@ class ConstraintBlock(abc.ABC):
         """
         if aux is None:
             return None
-        from .errors import ValidationError, _short
+        from ..errors import ValidationError, _short
 
         raise ValidationError(
             f"{label} = {_short(aux)}: block {getattr(self, 'name', '?')!r} "

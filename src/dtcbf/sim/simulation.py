@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import Barrier
-from .errors import (
+from ..constraints.barriers import Barrier
+from ..errors import (
     DTCBFError,
     ShapeError,
     ValidationError,
@@ -24,9 +24,9 @@ from .errors import (
     known_kwargs,
     returned_array,
 )
-from .filter import SafetyFilter
-from .io import atomic_write
-from .systems import DiscreteSystem
+from ..filter.safety_filter import SafetyFilter
+from ..io import atomic_write
+from ..systems.discrete import DiscreteSystem
 
 __all__ = ["simulate", "Trajectory", "SimulationInterrupted"]
 

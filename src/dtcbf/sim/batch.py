@@ -4,7 +4,7 @@
 once -- each its own filter (gains, bounds, masses: any numbers), initial state and nominal
 controller -- and returns the trajectories :func:`~dtcbf.simulate` would. Scenarios whose filters
 share a structure (one rows kernel: the same system, blocks and options up to their numbers)
-are advanced by one compiled call per step (:func:`dtcbf.fused.batch_step`): the first pass of
+are advanced by one compiled call per step (:func:`dtcbf.engines.compiled.first_pass.batch_step`): the first pass of
 each scenario's step -- probe, exact QP (DAQP, called from compiled code), check -- and its
 next state, without Python in between. A step the first pass does not decide (a curved row
 SQP did not settle, a point that failed the check, an infeasible step) is finished by that
@@ -38,9 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import Barrier
-from .errors import DTCBFError, ShapeError, ValidationError
-from .filter import SafetyFilter
+from ..constraints.barriers import Barrier
+from ..errors import DTCBFError, ShapeError, ValidationError
+from ..filter.safety_filter import SafetyFilter
 from .simulation import (
     SimulationInterrupted,
     Trajectory,
@@ -269,7 +269,7 @@ class _Group:
         return U
 
     def run(self) -> list[Trajectory]:
-        from .fused import SOLVED, batch_step
+        from ..engines.compiled.first_pass import SOLVED, batch_step
 
         f0, S, N, nu = self.filters[0], self.S, self.N, self.nu
         L = f0._layout
@@ -331,7 +331,7 @@ class _Group:
         self.X[k + 1, s] = f.system.step(x, res.u, k)
 
     def _trajectories(self, n, U, UN, G, EX, VIN, T, feas, notes, partial) -> list[Trajectory]:  # type: ignore[no-untyped-def]
-        from .filter import Status
+        from ..filter.safety_filter import Status
 
         out = []
         for s, f in enumerate(self.filters):

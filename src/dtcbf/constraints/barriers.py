@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import (
+from ..errors import (
     ShapeError,
     ValidationError,
     _is_float_array,
@@ -114,7 +114,7 @@ class Barrier:
         # _needs_nx entries (x[_needs_nx - 1] is read), or exactly _exact_nx entries
         self._needs_nx: int | None = None
         self._exact_nx: int | None = None
-        # (name of a function of dtcbf.kernels, its data) for the compiled engine (helpers)
+        # (name of a function of dtcbf.engines.compiled.kernels, its data) for the compiled engine (helpers)
         self._kernel: tuple[str, np.ndarray] | None = None
 
     def check_state_size(self, nx: int, where: str = "") -> None:

@@ -32,8 +32,8 @@ __all__ = ["measure_batch", "scenario_specs"]
 
 def scenario_specs(n: int, seed: int, steps: int | None = None) -> list[Any]:
     """``n`` scenarios of Sec. V-D (the filtered run of each), h1's gains drawn (seeded)."""
-    from .experiments import hocbf
-    from .experiments.arm import ArmSetup
+    from ..experiments import hocbf
+    from ..experiments.arm import ArmSetup
 
     rng = np.random.default_rng(seed)
     base = hocbf.Config()

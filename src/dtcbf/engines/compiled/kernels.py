@@ -1,4 +1,4 @@
-"""Numba kernels of the shipped models, for the compiled engine (:mod:`dtcbf.compiled`).
+"""Numba kernels of the shipped models, for the compiled engine (:mod:`dtcbf.engines.compiled`).
 
 Every function takes its numbers as a runtime array ``p`` (never as compile-time constants), so
 a sweep over limits, gains or masses compiles once. Each mirrors a host implementation exactly:
