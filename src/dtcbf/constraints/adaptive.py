@@ -39,22 +39,22 @@ import numpy as np
 
 from ..errors import (
     ClassKError,
+    NotReal,
     ShapeError,
     ValidationError,
-    _float_array,
-    _NotReal,
-    _short,
     as_items,
     as_name,
     as_priority,
     as_real,
+    float_array,
     known_kwargs,
     real_array,
+    short_repr,
 )
 from .barriers import Barrier
-from .blocks import ConstraintBlock
-from .cbf import _times, psi_table, require_relative_degree
-from .classk import ClassK, _Gain, as_class_k
+from .blocks import ConstraintBlock, RowEmitter
+from .cbf import require_relative_degree
+from .classk import Linear, as_class_k
 
 __all__ = ["AdaptiveCBF", "GainCLF"]
 
@@ -93,7 +93,7 @@ def _pair(value: Any, name: str, example: str) -> tuple[Any, Any]:
             else f"{len(items)} entr{'y' if len(items) == 1 else 'ies'}"
         )
         raise ValidationError(
-            f"{name} = {_short(value)} ({got}); give a pair of two numbers, e.g. {name}={example}"
+            f"{name} = {short_repr(value)} ({got}); give a pair of two numbers, e.g. {name}={example}"
         )
     return items[0], items[1]
 
@@ -143,7 +143,7 @@ class GainCLF:
         targets = real_array(self.targets, "GainCLF targets", what="a number or one per gain")
         if targets.ndim > 1 or not np.isfinite(targets).all():
             raise ValidationError(
-                f"GainCLF targets = {_short(self.targets)}; give a finite number or one per gain "
+                f"GainCLF targets = {short_repr(self.targets)}; give a finite number or one per gain "
                 "gamma_1 .. gamma_(m-1)"
             )
         targets = np.array(targets, dtype=float)  # a copy the caller cannot change
@@ -253,16 +253,16 @@ class AdaptiveCBF(ConstraintBlock):
         )
         if min(self.betas) <= 0:
             raise ClassKError(f"betas = {betas}; each beta must lie in (0, 1]")
+        # the linear class-K functions of the gain limits (31c), made once
+        self.beta_alphas = tuple(Linear(b, name="beta") for b in self.betas)
         if alphas is None:
-            self.alphas = tuple(
-                ClassK(_Gain(1.0), name="identity", linear_gain=1.0) for _ in range(self.m)
-            )
+            self.alphas = tuple(Linear(1.0, name="identity") for _ in range(self.m))
         else:
             example = ", ".join(["0.5"] * self.m) + ("," if self.m == 1 else "")
             items = as_items(alphas)
             if items is None:
                 raise ValidationError(
-                    f"alphas = {_short(alphas)}; give one class-K function per order, "
+                    f"alphas = {short_repr(alphas)}; give one class-K function per order, "
                     f"m = {self.m} of them, e.g. alphas=({example})"
                 )
             if len(items) != self.m:
@@ -273,7 +273,7 @@ class AdaptiveCBF(ConstraintBlock):
             )
         if clf is not None and not isinstance(clf, GainCLF):
             raise ValidationError(
-                f"clf = {_short(clf)}; give a dtcbf.GainCLF (the DT-CLF on the adaptive gains, "
+                f"clf = {short_repr(clf)}; give a dtcbf.GainCLF (the DT-CLF on the adaptive gains, "
                 "e.g. clf=GainCLF(targets=0.8)) or None"
             )
         self.clf = clf
@@ -374,24 +374,24 @@ class AdaptiveCBF(ConstraintBlock):
         if aux is None and n == 0:
             return ()
         if not isinstance(aux, (tuple, list)):
-            raise ValidationError(f"{label} = {_short(aux)} ({type(aux).__name__}); {want}")
+            raise ValidationError(f"{label} = {short_repr(aux)} ({type(aux).__name__}); {want}")
         if len(aux) != n:
             raise ValidationError(f"{label} has {len(aux)} entries; {want}")
         out = []
         for i, (entry, shape) in enumerate(zip(aux, shapes)):
             where = f"{label}[{i}]"
             try:
-                arr = _float_array(entry, strings=False)
-            except _NotReal as exc:
+                arr = float_array(entry, strings=False)
+            except NotReal as exc:
                 raise ValidationError(
-                    f"{where} = {_short(entry)} is not real numbers ({exc.reason}); {want}"
+                    f"{where} = {short_repr(entry)} is not real numbers ({exc.reason}); {want}"
                 ) from None
             if arr.ndim == 0 and shape == (1,):
                 arr = arr.reshape(1)
             if arr.shape != shape:
                 raise ShapeError(f"{where} has shape {arr.shape}, expected {shape}; {want}")
             if not np.isfinite(arr).all():
-                raise ValidationError(f"{where} = {_short(entry)} is not finite; {want}")
+                raise ValidationError(f"{where} = {short_repr(entry)} is not finite; {want}")
             out.append(np.array(arr, dtype=float))
         return tuple(out)
 
@@ -434,47 +434,33 @@ class AdaptiveCBF(ConstraintBlock):
         out[:, -1] += v
         return out
 
-    def _gain_paths(self, aux: tuple[np.ndarray, ...], V: np.ndarray) -> list[np.ndarray]:
-        """``gamma_i(k + t)`` for ``t = 0..m-i`` per candidate, for ``i = 1..m-1``: ``(m-i+1, B)``."""
-        B = V.shape[0]
-        paths = []
-        for i in range(1, self.m):
-            S = np.broadcast_to(aux[i - 1], (B, self.m - i)).copy()
-            rows = [S[:, 0].copy()]
-            for _ in range(self.m - i):
-                S = self._chain_step(S, V[:, i - 1])
-                rows.append(S[:, 0].copy())
-            paths.append(np.array(rows))
-        return paths
-
     # -- rows -------------------------------------------------------------------------------
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
+    def emit_rows(self, em: RowEmitter) -> None:
+        """The rows (25)/(31b), (31c) and (31d) of the module docstring: ``gamma_i(k + t)``
+        along chain (22) from the auxiliary state and ``v_i``, the chain (23) of ``h`` with
+        those gains and ``gamma_m``, the gain limits as chains of relative degree ``m - i``
+        with linear ``beta``'s, and the gain CLFs."""
         m = self.m
-        B = extras.shape[0]
-        V = extras[:, : m - 1]
-        gm = extras[:, m - 1]
-        paths = self._gain_paths(aux, V)
-        hs = self.barrier.batch(xs[: m + 1], k=_times(k, m))
-        gains = [p for p in paths] + [gm[None, :]]
-        out = [psi_table(hs, self.alphas, gains)[-1][0]]
-        b_lo, b_hi = self.betas
-        for i in range(1, m):
-            p = paths[i - 1]  # gamma_i along t = 0..m-i, relative degree m-i in v_i
-            n = m - i
-            lo = psi_table(p - self.gamma_min, [_lin(b_lo)] * n)[-1][0]
-            hi = psi_table(self.gamma_max - p, [_lin(b_hi)] * n)[-1][0]
-            out += [lo, hi]
+        paths, off = [], 0
+        for i in range(1, m):  # gamma_i(k + t), t = 0..m-i: relative degree m-i in v_i
+            paths.append(em.integrator(off, m - i, em.extra(i - 1)))
+            off += m - i
+        hs = em.barrier(self.barrier, m + 1)
+        em.row(em.chain(hs, self.alphas, [*paths, em.extra(m - 1)])[0])
+        gamma_min, gamma_max = em.const(self.gamma_min), em.const(self.gamma_max)
+        lo, hi = self.beta_alphas
+        for i, p in enumerate(paths, start=1):
+            em.row(em.chain(p - gamma_min, [lo] * (m - i))[0])
+            em.row(em.chain(gamma_max - p, [hi] * (m - i))[0])
         if self.clf is not None:
-            deltas = extras[:, m:]
-            for i in range(1, m):
-                p = paths[i - 1]
+            c3 = em.const(self.clf.c3)
+            for i, p in enumerate(paths, start=1):
                 # gamma_i one step ahead: reached through the chain, v_i only if m - i == 1
                 g_now, g_next = p[0], p[1]
-                tgt = self.clf_targets[i - 1]
-                v_now = (g_now - tgt) ** 2
+                tgt = em.const(self.clf_targets[i - 1])
+                v_now = em.let((g_now - tgt) ** 2)
                 rho = g_now**2 if self.clf.rate == "literal" else v_now
-                out.append(deltas[:, i - 1] - ((g_next - tgt) ** 2 - v_now + self.clf.c3 * rho))
-        return np.array(out).T.reshape(B, -1)
+                em.row(em.extra(m + i - 1) - ((g_next - tgt) ** 2 - v_now + c3 * rho))
 
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         hs = self.barrier.batch(xs[:1], k=k)
@@ -501,7 +487,3 @@ class AdaptiveCBF(ConstraintBlock):
 
     def __repr__(self) -> str:
         return f"AdaptiveCBF({self.name!r}, m={self.m})"
-
-
-def _lin(beta: float) -> ClassK:
-    return ClassK(_Gain(beta), name="beta", linear_gain=beta)

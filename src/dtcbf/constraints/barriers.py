@@ -15,17 +15,17 @@ import numpy as np
 from ..errors import (
     ShapeError,
     ValidationError,
-    _is_float_array,
-    _short,
     as_flag,
     as_items,
     as_name,
     as_real,
     as_vector,
     call_user,
+    is_float_array,
     known_kwargs,
     real_array,
     returned_array,
+    short_repr,
 )
 
 __all__ = ["Barrier", "half_space", "upper_limit", "lower_limit", "box", "joint_limits"]
@@ -47,7 +47,7 @@ def _term_size(X: np.ndarray, h: np.ndarray) -> float:
     return size if np.isfinite(size) else 0.0
 
 
-def _takes_time(fn: Any) -> bool:
+def takes_time(fn: Any) -> bool:
     """Whether ``fn`` has two required positional parameters, ``(x, k)``."""
     try:
         sig = inspect.signature(getattr(fn, "py_func", fn))
@@ -105,7 +105,7 @@ class Barrier:
         self.name = name
         self.affine = as_flag(affine, "affine")
         self.time_varying = (
-            _takes_time(fn) if time_varying is None else as_flag(time_varying, "time_varying")
+            takes_time(fn) if time_varying is None else as_flag(time_varying, "time_varying")
         )
         # one-time checks of fn_batch against fn and of the affine claim (see batch)
         self._batch_checked = fn_batch is None
@@ -116,6 +116,13 @@ class Barrier:
         self._exact_nx: int | None = None
         # (name of a function of dtcbf.engines.compiled.kernels, its data) for the compiled engine (helpers)
         self._kernel: tuple[str, np.ndarray] | None = None
+
+    @property
+    def kernel(self) -> tuple[str, np.ndarray] | None:
+        """How the compiled engine evaluates a helper's barrier: the name of a function of
+        :mod:`dtcbf.engines.compiled.kernels` and its data; ``None`` for a barrier of a plain
+        function (that function is compiled)."""
+        return self._kernel
 
     def check_state_size(self, nx: int, where: str = "") -> None:
         """Raise :class:`ValidationError` unless the barrier can read a state of ``nx`` entries.
@@ -185,7 +192,7 @@ class Barrier:
             )
             out = (
                 raw
-                if _is_float_array(raw)
+                if is_float_array(raw)
                 else returned_array(
                     raw,
                     f"barrier {self.name!r} (fn_batch)",
@@ -316,6 +323,22 @@ class _Limit:
         return self.value - X[:, self.index]
 
 
+class HelperBarrier(Barrier):
+    """A barrier made by one of the library's helpers (:func:`half_space`, :func:`upper_limit`,
+    :func:`lower_limit`): evaluated as any :class:`Barrier`, with the compiled engine's kernel
+    ``(name in kernels, runtime data)`` and the states it reads declared (``needs_nx``: it
+    reads ``x[needs_nx - 1]``; ``exact_nx``: it needs exactly that many states)."""
+
+    def __init__(
+        self, fn: Any, *, name: str, fn_batch: Any, kernel: tuple[str, np.ndarray],
+        needs_nx: int | None = None, exact_nx: int | None = None,
+    ) -> None:  # fmt: skip
+        super().__init__(fn, name=name, fn_batch=fn_batch, affine=True)
+        self._kernel = kernel
+        self._needs_nx = needs_nx
+        self._exact_nx = exact_nx
+
+
 def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     """``h(x) = offset - normal . x`` (safe where ``normal . x <= offset``)."""
     a = as_vector(normal, "normal")
@@ -326,10 +349,8 @@ def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
         raise ValidationError(f"offset is {offset!r}; it must be finite")
     name = as_name(name)
     fn = _HalfSpace(a, b)
-    out = Barrier(fn, name=name, fn_batch=fn.batch, affine=True)
-    out._exact_nx = a.shape[0]
-    out._kernel = ("half_space", np.concatenate([[b], a]))
-    return out
+    kernel = ("half_space", np.concatenate([[b], a]))
+    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, exact_nx=a.shape[0])
 
 
 def _index(index: int, name: str) -> int:
@@ -342,15 +363,12 @@ def _limit(value: Any, kind: str) -> float:
     try:
         v = as_real(value, "value")
     except ValidationError as exc:
-        raise ValidationError(f"value is {_short(value)}; {kind} must be a finite number") from exc
+        raise ValidationError(
+            f"value is {short_repr(value)}; {kind} must be a finite number"
+        ) from exc
     if not np.isfinite(v):
         raise ValidationError(f"value is {value!r}; {kind} must be finite")
     return v
-
-
-def _reads(barrier: Barrier, index: int) -> Barrier:
-    barrier._needs_nx = index + 1
-    return barrier
 
 
 def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier:
@@ -359,9 +377,8 @@ def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     v = _limit(value, "an upper limit")
     name = as_name(name, default=f"x{i}_max")
     fn = _Limit(i, v, -1.0)
-    out = Barrier(fn, name=name, fn_batch=fn.batch, affine=True)
-    out._kernel = ("upper_limit", np.array([i, v], dtype=float))
-    return _reads(out, i)
+    kernel = ("upper_limit", np.array([i, v], dtype=float))
+    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, needs_nx=i + 1)
 
 
 def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier:
@@ -370,9 +387,8 @@ def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     v = _limit(value, "a lower limit")
     name = as_name(name, default=f"x{i}_min")
     fn = _Limit(i, v, 1.0)
-    out = Barrier(fn, name=name, fn_batch=fn.batch, affine=True)
-    out._kernel = ("lower_limit", np.array([i, v], dtype=float))
-    return _reads(out, i)
+    kernel = ("lower_limit", np.array([i, v], dtype=float))
+    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, needs_nx=i + 1)
 
 
 def box(
@@ -398,7 +414,7 @@ def box(
         items = as_items(indices)
         if items is None:
             raise ValidationError(
-                f"indices = {_short(indices)}; give a sequence of state indices, one per limit"
+                f"indices = {short_repr(indices)}; give a sequence of state indices, one per limit"
             )
         idx = [_index(i, f"indices[{j}]") for j, i in enumerate(items)]
     check_name_pair(names, "('x{i}_min', 'x{i}_max')")
@@ -435,7 +451,7 @@ def check_name_pair(names: Any, example: str) -> None:
         or not all(isinstance(n, str) for n in names)
     ):
         raise ValidationError(
-            f"names = {_short(names)}; give two format strings (lower, upper), e.g. {example}"
+            f"names = {short_repr(names)}; give two format strings (lower, upper), e.g. {example}"
         )
 
 

@@ -1,23 +1,265 @@
-"""The abstract interface every per-step constraint implements.
+"""The abstract interface every per-step constraint implements, and the one description of
+its rows that both engines evaluate.
 
 A *block* contributes rows ``g(z) >= 0`` to the per-step problem of the safety filter, where
 ``z = (u, extras)`` stacks the input and the block's own extra decision variables (a CLF slack,
 the virtual inputs and last gain of an adaptive CBF, ...). A block may also carry an auxiliary
 state between steps (the adaptive gains).
+
+One description of the rows
+---------------------------
+A block writes its rows once, in :meth:`ConstraintBlock.emit_rows`, against a
+:class:`RowEmitter` ``em``: plain Python arithmetic (``+ - * / **``, unary ``-``, ``abs``) on
+the values the emitter hands out, and a few primitives that carry the loops along the rollout
+(no branching on a value: the compiled emitter's values are source text):
+
+* ``em.u(j)``, ``em.extra(j)``: input ``u_j`` and the block's extra ``j``, per candidate;
+* ``em.aux(j)``: entry ``j`` of the block's auxiliary state flattened (:func:`flatten_aux`);
+* ``em.const(value)``: a number of the block (runtime data of a compiled kernel, so that
+  filters differing only in numbers share one kernel);
+* ``em.barrier(barrier, n)``: the sequence ``h(x_{k+t}, k + t)``, ``t = 0..n-1``;
+* ``em.state(fn, t)``: a function of the state (a :class:`~dtcbf.constraints.barriers.Barrier`,
+  a CLF's ``V``) at ``x_{k+t}``; at ``t = 0`` the value is shared by every candidate;
+* ``em.chain(seq, alphas, gains)``: the ψ chain (16) of a sequence (with the gains of (23));
+* ``em.integrator(offset, n, v)``: the outputs of the integrator chain (22) started from
+  ``aux[offset:offset + n]`` and driven by ``v``, ``t = 0..n``;
+* ``em.let(value)``: a value computed once (read more than once);
+* ``em.row(value)``: the block's next row, in the order of :attr:`~ConstraintBlock.row_names`.
+
+A sequence is indexed by its step ``t`` (``seq[0]``), combined with numbers, values and
+sequences of its length, and consumed by :meth:`RowEmitter.chain` (read it through the chain's
+result afterwards). A block's own numbers go through ``em.const``. The row of
+:class:`~dtcbf.constraints.cbf.HighOrderCBF`, for instance, is::
+
+    def emit_rows(self, em):
+        psi = em.chain(em.barrier(self.barrier, self.relative_degree + 1), self.alphas)[0]
+        em.row(psi + em.extra(0) if self.soft is not None else psi)
+
+Two emitters evaluate that one description. :class:`HostRows` (here) runs ``emit_rows`` with
+NumPy, vectorised over the candidates with the candidate axis last: a value per candidate is
+``(B,)``, a sequence ``(n, B)``, a shared value a float; a barrier's sequence is one
+:meth:`Barrier.batch` call over the rollout, the chain :func:`psi_table`, and the user's
+functions go through their checked batched forms (``Barrier.batch``, ``ClassK.__call__``, a
+CLF's ``values``), so a bad function is reported by their messages. The compiled engine's
+emitter (:mod:`dtcbf.engines.compiled.codegen`) runs ``emit_rows`` once per filter with
+symbolic values and writes the Numba source of the rows of one candidate ``b``; the loops of
+the primitives stay loops. Only the primitives have an implementation per engine, not the
+blocks; the arithmetic of a description runs in the order written on both. Adding a block type means writing its ``emit_rows`` (and its names,
+horizon and :meth:`~ConstraintBlock.report`) in one place.
+
+A block that implements :meth:`~ConstraintBlock.rows` itself (NumPy, batched) instead runs on
+the host engine only: the compiled engine reports that it cannot compile it, and ``engine="auto"``
+falls back with an :class:`~dtcbf.errors.EngineWarning`. ``report`` stays NumPy code of each
+block (it runs once per step, on the applied input).
 """
 
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ConstraintBlock"]
+__all__ = [
+    "ConstraintBlock",
+    "RowEmitter",
+    "HostRows",
+    "evaluate_rows",
+    "flatten_aux",
+    "psi_table",
+]
+
+
+def flatten_aux(aux: Any) -> np.ndarray:
+    """A block's auxiliary state as one float vector: ``None`` empty, a tuple (or list) of
+    arrays their entries in order, anything else its entries (``em.aux(j)`` reads entry ``j``)."""
+    if aux is None:
+        return np.zeros(0)
+    items = aux if isinstance(aux, (tuple, list)) else (aux,)
+    parts = [np.asarray(s, dtype=float).reshape(-1) for s in items]
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def psi_table(
+    hs: np.ndarray, alphas: Sequence[Any], gains: Sequence[np.ndarray] | None = None
+) -> list[np.ndarray]:
+    """The ψ chain of eq. (16) (or (23) with ``gains``) from barrier values along a rollout.
+
+    Args:
+        hs: ``h(x_{k+i})`` for ``i = 0..m``, shape ``(m + 1, B)``.
+        alphas: the ``m`` class-K functions.
+        gains: optional time-varying multipliers of eq. (23): ``gains[j - 1]`` has shape
+            ``(m - j + 1, B)``, the value of ``gamma_j`` at ``k + i`` for ``i = 0..m-j``.
+
+    Returns:
+        ``[psi_0, ..., psi_m]`` where ``psi_j`` has shape ``(m - j + 1, B)``: row ``i`` is
+        ``psi_j(x_{k+i})``. ``psi_m[0]`` is the constraint value of eq. (18).
+    """
+    m = len(alphas)
+    out = [hs]
+    cur = hs
+    for j in range(1, m + 1):
+        now = cur[:-1]
+        a = alphas[j - 1](now)
+        if gains is not None:
+            a = gains[j - 1] * a
+        cur = cur[1:] - now + a
+        out.append(cur)
+    return out
+
+
+class RowEmitter(abc.ABC):
+    """What :meth:`ConstraintBlock.emit_rows` writes its rows with (the module docstring).
+
+    The values returned are NumPy arrays and floats (:class:`HostRows`) or symbolic values
+    (the compiled engine's emitter); a description uses only the operations listed there.
+    """
+
+    @abc.abstractmethod
+    def u(self, j: int) -> Any:
+        """Input ``u_j`` of each candidate."""
+
+    @abc.abstractmethod
+    def extra(self, j: int) -> Any:
+        """The block's extra variable ``j`` of each candidate."""
+
+    @abc.abstractmethod
+    def aux(self, j: int) -> Any:
+        """Entry ``j`` of the block's flattened auxiliary state (:func:`flatten_aux`)."""
+
+    @abc.abstractmethod
+    def const(self, value: float) -> Any:
+        """The number ``value`` (runtime data of a compiled kernel)."""
+
+    @abc.abstractmethod
+    def barrier(self, barrier: Any, n: int) -> Any:
+        """The sequence ``h(x_{k+t}, k + t)`` for ``t = 0..n-1`` (``n <= horizon + 1``)."""
+
+    @abc.abstractmethod
+    def state(self, fn: Any, t: int) -> Any:
+        """``fn(x_{k+t}, k + t)`` of a function of the state with a checked ``batch(X, k)``
+        (a barrier; a CLF's :attr:`~dtcbf.constraints.clf.CLF.value`); shared at ``t = 0``."""
+
+    @abc.abstractmethod
+    def chain(self, seq: Any, alphas: Sequence[Any], gains: Sequence[Any] | None = None) -> Any:
+        """The ψ chain (16) of ``seq`` (length ``n``) with the class-K functions ``alphas``
+        (``m`` of them), each term ``alpha_j`` times ``gains[j - 1]`` when given (eq. (23): a
+        sequence along ``t`` or one value); the result has length ``n - m``. Consumes ``seq``."""
+
+    @abc.abstractmethod
+    def integrator(self, offset: int, n: int, v: Any) -> Any:
+        """The first output ``s_1(k + t)``, ``t = 0..n``, of the chain (22)
+        ``s_q(k+1) = s_q(k) + s_{q+1}(k)``, ``s_n(k+1) = s_n(k) + v``, started from
+        ``aux[offset:offset + n]`` (a sequence of length ``n + 1``)."""
+
+    @abc.abstractmethod
+    def let(self, value: Any) -> Any:
+        """``value``, computed once where it is read more than once."""
+
+    @abc.abstractmethod
+    def row(self, value: Any) -> None:
+        """The block's next row ``value >= 0``."""
+
+
+def _times(k: int, n: int) -> np.ndarray:
+    """The time steps ``k + t`` of a rollout's rows ``t = 0..n-1``, shape ``(n, 1)``."""
+    return (int(k) + np.arange(n))[:, None]
+
+
+class HostRows(RowEmitter):
+    """The host engine's emitter: :meth:`ConstraintBlock.emit_rows` evaluated with NumPy for
+    a batch of ``B`` candidates, candidate axis last (the module docstring), into ``out``.
+
+    Args:
+        out: the rows ``(B, >= row + n_rows)``; the block's are written from column ``row`` on.
+        xs: predictions ``(>= horizon + 1, B, nx)``.
+        u: the candidates' inputs ``(B, nu)``, or ``None`` (then ``u(j)`` raises).
+        extras: the block's extras ``(B, n_extra)``.
+        aux: the block's auxiliary state; ``k``: the time step of ``xs[0]``.
+        row: the block's first column in ``out``; ``n_rows``: its number of rows.
+    """
+
+    __slots__ = ("out", "xs", "inputs", "extras", "state_aux", "k", "row0", "n", "end", "flat")
+
+    def __init__(
+        self, out: np.ndarray, xs: np.ndarray, u: np.ndarray | None, extras: np.ndarray,
+        aux: Any, k: int, row: int = 0, n_rows: int | None = None,
+    ) -> None:  # fmt: skip
+        self.out, self.xs, self.inputs, self.extras = out, xs, u, extras
+        self.state_aux, self.k, self.row0, self.n = aux, k, row, 0
+        self.end = out.shape[1] if n_rows is None else row + n_rows
+        self.flat: np.ndarray | None = None
+
+    def u(self, j: int) -> np.ndarray:
+        if self.inputs is None:
+            from ..errors import ValidationError
+
+            raise ValidationError(
+                "this block's rows read the input u: give it to rows(..., u=U) with U (B, nu)"
+            )
+        return self.inputs[:, j]
+
+    def extra(self, j: int) -> np.ndarray:
+        return self.extras[:, j]
+
+    def aux(self, j: int) -> float:
+        if self.flat is None:
+            self.flat = flatten_aux(self.state_aux)
+        return float(self.flat[j])
+
+    def const(self, value: float) -> float:
+        return value
+
+    def barrier(self, barrier: Any, n: int) -> np.ndarray:
+        return barrier.batch(self.xs[:n], k=_times(self.k, n))
+
+    def state(self, fn: Any, t: int) -> Any:
+        if t == 0:  # x_k: the same state for every candidate
+            return float(fn.batch(self.xs[0, :1], self.k + t)[0])
+        return fn.batch(self.xs[t], self.k + t)
+
+    def chain(
+        self, seq: np.ndarray, alphas: Sequence[Any], gains: Sequence[Any] | None = None
+    ) -> np.ndarray:
+        if gains is not None:  # one value per candidate: the same at every t
+            gains = [g if np.ndim(g) == 2 else np.reshape(g, (1, -1)) for g in gains]
+        return psi_table(seq, alphas, gains)[-1]
+
+    def integrator(self, offset: int, n: int, v: Any) -> np.ndarray:
+        if self.flat is None:
+            self.flat = flatten_aux(self.state_aux)
+        B = self.extras.shape[0]
+        S = np.broadcast_to(self.flat[offset : offset + n], (B, n)).copy()
+        path = [S[:, 0].copy()]
+        for _ in range(n):
+            nxt = S.copy()
+            nxt[:, :-1] += S[:, 1:]
+            nxt[:, -1] += v
+            S = nxt
+            path.append(S[:, 0].copy())
+        return np.array(path)
+
+    def let(self, value: Any) -> Any:
+        return value
+
+    def row(self, value: Any) -> None:
+        r = self.row0 + self.n
+        if r >= self.end:
+            from ..errors import ValidationError
+
+            raise ValidationError(
+                f"emit_rows wrote more rows than the block's {self.end - self.row0} row names; "
+                "write one row per name"
+            )
+        self.out[:, r] = value
+        self.n += 1
 
 
 class ConstraintBlock(abc.ABC):
-    """Abstract base of :class:`HighOrderCBF`, :class:`CLF` and :class:`AdaptiveCBF`."""
+    """Abstract base of :class:`HighOrderCBF`, :class:`CLF` and :class:`AdaptiveCBF`: a block
+    states its layout (names, horizon, extras, auxiliary state) and describes its rows once
+    (:meth:`emit_rows`, see the module docstring)."""
 
     name: str
     priority: int = 0
@@ -25,16 +267,38 @@ class ConstraintBlock(abc.ABC):
     @property
     @abc.abstractmethod
     def horizon(self) -> int:
-        """How many steps of prediction ``rows`` reads (``xs`` has ``horizon + 1`` states)."""
+        """How many steps of prediction the rows read (``xs`` has ``horizon + 1`` states)."""
 
     @property
     @abc.abstractmethod
     def row_names(self) -> list[str]:
-        """One name per row returned by :meth:`rows`."""
+        """One name per row (in the order :meth:`emit_rows` writes them)."""
 
-    @abc.abstractmethod
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
-        """Constraint values for a batch of candidates.
+    def emit_rows(self, em: RowEmitter) -> None:
+        """Write the block's rows with ``em`` (see the module docstring): one ``em.row(...)``
+        per name of :attr:`row_names`. Both engines evaluate this one description.
+
+        The default has none: a block that implements :meth:`rows` itself instead runs on the
+        host engine only.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} implements neither emit_rows (the description of its rows "
+            "that both engines evaluate) nor rows (NumPy, host engine only)"
+        )
+
+    @property
+    def describes_rows(self) -> bool:
+        """Whether the rows come from :meth:`emit_rows` (not from a :meth:`rows` of its own):
+        then both engines evaluate them."""
+        cls = type(self)
+        return cls.emit_rows is not ConstraintBlock.emit_rows and cls.rows is ConstraintBlock.rows
+
+    def rows(
+        self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0, *,
+        u: np.ndarray | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """Constraint values for a batch of candidates (default: :meth:`emit_rows` evaluated
+        with NumPy by :class:`HostRows`).
 
         Args:
             xs: predictions, shape ``(>= horizon + 1, B, nx)``; ``xs[i, b]`` is ``x_{k+i}`` under
@@ -42,10 +306,14 @@ class ConstraintBlock(abc.ABC):
             extras: the block's extra decision variables per candidate, ``(B, n_extra)``.
             aux: the block's auxiliary state at step ``k`` (``None`` for stateless blocks).
             k: the time step of ``xs[0]`` (time-varying barriers read ``k + i`` at ``xs[i]``).
+            u: the candidates' inputs ``(B, nu)``, for a description that reads them.
 
         Returns:
             ``(B, len(row_names))`` values; the constraint is ``rows >= 0``.
         """
+        out = np.empty((extras.shape[0], len(self.row_names)))
+        evaluate_rows(self, out, xs, u, extras, aux, k, described=True)
+        return out
 
     @abc.abstractmethod
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
@@ -106,10 +374,10 @@ class ConstraintBlock(abc.ABC):
         """
         if aux is None:
             return None
-        from ..errors import ValidationError, _short
+        from ..errors import ValidationError, short_repr
 
         raise ValidationError(
-            f"{label} = {_short(aux)}: block {getattr(self, 'name', '?')!r} "
+            f"{label} = {short_repr(aux)}: block {getattr(self, 'name', '?')!r} "
             f"({type(self).__name__}) has no auxiliary state; pass None"
         )
 
@@ -127,3 +395,27 @@ class ConstraintBlock(abc.ABC):
     ) -> None:
         """Raise :class:`dtcbf.RelativeDegreeError` if the block does not fit ``system``."""
         return None
+
+
+def evaluate_rows(
+    block: ConstraintBlock, out: np.ndarray, xs: np.ndarray, u: np.ndarray | None,
+    extras: np.ndarray, aux: Any, k: int, rows: slice | None = None,
+    described: bool | None = None,
+) -> None:  # fmt: skip
+    """Write ``block``'s rows of a batch into the columns ``rows`` of ``out`` (default: all):
+    its description (:meth:`ConstraintBlock.emit_rows`, evaluated by :class:`HostRows`), or its
+    own ``rows``. ``described`` is :attr:`ConstraintBlock.describes_rows` when the caller knows
+    it (the host engine, once per filter)."""
+    rows = slice(0, out.shape[1]) if rows is None else rows
+    if not (block.describes_rows if described is None else described):
+        out[:, rows] = block.rows(xs, extras, aux, k)
+        return
+    em = HostRows(out, xs, u, extras, aux, k, rows.start, rows.stop - rows.start)
+    block.emit_rows(em)
+    if em.n != rows.stop - rows.start:
+        from ..errors import ValidationError
+
+        raise ValidationError(
+            f"block {getattr(block, 'name', '?')!r} ({type(block).__name__}): emit_rows wrote "
+            f"{em.n} rows but row_names names {rows.stop - rows.start}; write one row per name"
+        )

@@ -34,8 +34,16 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ShapeError, ValidationError, _short, as_name, as_real, as_vector, known_kwargs
-from ..models.pinocchio_model import _PinFunction, as_pin_model
+from ..errors import (
+    ShapeError,
+    ValidationError,
+    as_name,
+    as_real,
+    as_vector,
+    known_kwargs,
+    short_repr,
+)
+from ..models.pinocchio_model import PinFunction, as_pin_model
 from .barriers import Barrier, check_name_pair
 
 __all__ = [
@@ -53,7 +61,7 @@ _HOST_ONLY = (
 _AXES = ("x", "y", "z")
 
 
-class _FramePosition(_PinFunction):
+class _FramePosition(PinFunction):
     """``q (n,) -> p (3,)``: the world position of one frame's origin."""
 
     dtcbf_host_only = _HOST_ONLY
@@ -192,7 +200,7 @@ def _frame(model: Any, frame: Any) -> tuple[Any, int, str]:
             )
     else:
         raise ValidationError(
-            f"frame = {_short(frame)} ({type(frame).__name__}); give a frame name (str), e.g. "
+            f"frame = {short_repr(frame)} ({type(frame).__name__}); give a frame name (str), e.g. "
             f"{names[-1]!r}, or a frame index"
         )
     return pm, fid, names[fid]

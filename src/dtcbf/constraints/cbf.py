@@ -25,17 +25,17 @@ import numpy as np
 from ..errors import (
     RelativeDegreeError,
     ValidationError,
-    _short,
     as_items,
     as_name,
     as_priority,
     as_real,
     as_vector,
     known_kwargs,
+    short_repr,
 )
 from ..systems.discrete import DiscreteSystem
 from .barriers import Barrier
-from .blocks import ConstraintBlock
+from .blocks import ConstraintBlock, RowEmitter, psi_table
 from .classk import ClassK, as_class_k
 
 __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
@@ -44,34 +44,6 @@ __all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relat
 def _times(k: int, m: int) -> np.ndarray:
     """The time steps ``k + i`` of a rollout's rows ``i = 0..m``, shape ``(m + 1, 1)``."""
     return (int(k) + np.arange(m + 1))[:, None]
-
-
-def psi_table(
-    hs: np.ndarray, alphas: Sequence[ClassK], gains: Sequence[np.ndarray] | None = None
-) -> list[np.ndarray]:
-    """The ψ chain of eq. (16) (or (23) with ``gains``) from barrier values along a rollout.
-
-    Args:
-        hs: ``h(x_{k+i})`` for ``i = 0..m``, shape ``(m + 1, B)``.
-        alphas: the ``m`` class-K functions.
-        gains: optional time-varying multipliers of eq. (23): ``gains[j - 1]`` has shape
-            ``(m - j + 1, B)``, the value of ``gamma_j`` at ``k + i`` for ``i = 0..m-j``.
-
-    Returns:
-        ``[psi_0, ..., psi_m]`` where ``psi_j`` has shape ``(m - j + 1, B)``: row ``i`` is
-        ``psi_j(x_{k+i})``. ``psi_m[0]`` is the constraint value of eq. (18).
-    """
-    m = len(alphas)
-    out = [hs]
-    cur = hs
-    for j in range(1, m + 1):
-        now = cur[:-1]
-        a = alphas[j - 1](now)
-        if gains is not None:
-            a = gains[j - 1] * a
-        cur = cur[1:] - now + a
-        out.append(cur)
-    return out
 
 
 def detect_relative_degree(
@@ -96,7 +68,7 @@ def detect_relative_degree(
             f"system must be a DiscreteSystem (or LinearSystem), got {type(system).__name__}"
         )
     if not isinstance(barrier, Barrier):
-        raise ValidationError(f"barrier must be a dtcbf.Barrier, got {_short(barrier)}")
+        raise ValidationError(f"barrier must be a dtcbf.Barrier, got {short_repr(barrier)}")
     nu = system.nu
     if max_degree is None:
         horizon = system.nx + 1
@@ -240,7 +212,7 @@ class HighOrderCBF(ConstraintBlock):
         spec = as_items(given)
         if spec is None:
             raise ValidationError(
-                f"{label} = {_short(given)}; give one class-K gain per order, e.g. "
+                f"{label} = {short_repr(given)}; give one class-K gain per order, e.g. "
                 f"{label}=(0.5,) for relative degree 1 or {label}=(0.5, 0.5) for relative degree 2"
             )
         if len(spec) < 1:
@@ -282,11 +254,11 @@ class HighOrderCBF(ConstraintBlock):
         hs = self.barrier.batch(xs[: m + 1], k=_times(k, m))
         return psi_table(hs, self.alphas)
 
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
-        """Constraint values ``psi_m(x_k)`` (plus the slack of a soft CBF) for each
-        candidate, shape ``(B, 1)``."""
-        psi = self.chain(xs, k)[-1][0]
-        return (psi + extras[:, 0] if self.soft is not None else psi)[:, None]
+    def emit_rows(self, em: RowEmitter) -> None:
+        """``psi_m(x_k) >= 0`` (plus the slack of a soft CBF): the chain (16) of ``h`` along
+        the rollout."""
+        psi = em.chain(em.barrier(self.barrier, self.relative_degree + 1), self.alphas)[0]
+        em.row(psi + em.extra(0) if self.soft is not None else psi)
 
     # -- the slack of a soft CBF ------------------------------------------------------------
     @property

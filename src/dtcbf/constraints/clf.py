@@ -18,7 +18,6 @@ import numpy as np
 from ..errors import (
     ShapeError,
     ValidationError,
-    _short,
     as_flag,
     as_items,
     as_name,
@@ -27,11 +26,12 @@ from ..errors import (
     call_user,
     known_kwargs,
     returned_array,
+    short_repr,
 )
-from .blocks import ConstraintBlock
+from .blocks import ConstraintBlock, RowEmitter
 from .cbf import HighOrderCBF
 
-__all__ = ["CLF", "HighOrderCLF", "clf_decrease"]
+__all__ = ["CLF", "HighOrderCLF", "LyapunovValue", "clf_decrease"]
 
 
 def clf_decrease(v_next: np.ndarray, v_now: float, rate_term: float, c3: float) -> np.ndarray:
@@ -95,18 +95,18 @@ class CLF(ConstraintBlock):
         name: str = "V",
     ) -> None:
         from ..errors import as_priority
-        from .barriers import _takes_time
+        from .barriers import takes_time
 
         name = as_name(name)
         self.priority = as_priority(priority)
         if not callable(V):
             raise ValidationError(f"V must be callable x -> V(x) or (x, k) -> V(x, k), got {V!r}")
         self.time_varying = (
-            _takes_time(V) if time_varying is None else as_flag(time_varying, "time_varying")
+            takes_time(V) if time_varying is None else as_flag(time_varying, "time_varying")
         )
         if V_batch is not None and not callable(V_batch):
             raise ValidationError(
-                f"V_batch must be callable X (B, nx) -> (B,) or None, got {_short(V_batch)}"
+                f"V_batch must be callable X (B, nx) -> (B,) or None, got {short_repr(V_batch)}"
             )
         if not isinstance(rate, str) or rate not in ("norm", "value"):
             raise ValidationError(f"rate = {rate!r}; use 'norm' (c3 ||x||^2) or 'value' (c3 V(x))")
@@ -120,6 +120,9 @@ class CLF(ConstraintBlock):
         # V and the rate are taken of the error x - goal, or x_k - x_ref(k) for a reference
         self.reference = goal if callable(goal) else None
         self.goal = None if goal is None or callable(goal) else as_vector(goal, "goal")
+        # what the rows read: V of the error and (rate "norm") its squared size, both engines
+        self.value = LyapunovValue(self)
+        self.rate_value = LyapunovValue(self, norm=True)
 
     # -- block protocol ---------------------------------------------------------------------
     @property
@@ -167,7 +170,7 @@ class CLF(ConstraintBlock):
             f"of shape {arg.shape}: {type(exc).__name__}: {exc}; {label} must accept " + what + time
         )
 
-    def _values(self, X: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+    def values(self, X: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
         """``V`` on the rows of ``X (B, nx)`` (at the times ``K (B,)`` of a time-varying
         ``V``; default 0), checked: one real number per state."""
         if not self.time_varying:
@@ -203,9 +206,9 @@ class CLF(ConstraintBlock):
 
     def _of_error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
         """``V(x_i - x_ref(k_i), k_i)`` on the rows of ``X (B, nx)`` at the times ``K (B,)``."""
-        return self._values(self._error(X, K), K)
+        return self.values(self.error(X, K), K)
 
-    def _error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    def error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
         """The states' error from the goal, ``X[i] - x_ref(K[i])`` (``X - goal``; ``X`` itself
         without a goal). ``X`` is ``(..., nx)`` with the time along its first axis."""
         if self.reference is not None:
@@ -215,7 +218,7 @@ class CLF(ConstraintBlock):
 
     def _ref(self, k: int) -> np.ndarray:
         """``x_ref(k)``, checked: a finite vector of the state's size."""
-        from ..errors import _float_array, _NotReal
+        from ..errors import NotReal, float_array
 
         def failed(exc: Exception, k: int) -> ValidationError:
             return ValidationError(
@@ -226,8 +229,8 @@ class CLF(ConstraintBlock):
         ref: Any = self.reference
         out = call_user(ref, (k,), failed, k)
         try:
-            r = _float_array(out)
-        except _NotReal:
+            r = float_array(out)
+        except NotReal:
             r = np.full(1, np.nan)
         if (
             r.ndim != 1
@@ -235,7 +238,7 @@ class CLF(ConstraintBlock):
             or not np.isfinite(r).all()
         ):
             raise ValidationError(
-                f"CLF {self.name!r}: goal({k}) returned {_short(out)}; a reference must return "
+                f"CLF {self.name!r}: goal({k}) returned {short_repr(out)}; a reference must return "
                 f"the state x_ref(k): {self._nx or 'nx'} finite numbers"
             )
         return r
@@ -253,20 +256,13 @@ class CLF(ConstraintBlock):
             self._nx = int(system.nx)
             self._ref(0)
 
-    def _rate_term(self, x: np.ndarray, v_now: float) -> float:
-        return float(x @ x) if self.rate == "norm" else v_now
-
-    def rows(self, xs: np.ndarray, extras: np.ndarray, aux: Any, k: int = 0) -> np.ndarray:
+    def emit_rows(self, em: RowEmitter) -> None:
         """``delta - (V(x_{k+1}) - V(x_k) + c3 rho(x_k)) >= 0`` for each candidate (of the
         errors ``x_{k+i} - x_ref(k+i)``, at times ``k + i`` for a time-varying ``V``)."""
-        e = self._error(xs[:2], np.array([k, k + 1]))
-        x = e[0, 0]
-        B = e.shape[1]
-        v_now = float(self._values(e[0, :1], np.full(1, k))[0])
-        v_next = self._values(e[1], np.full(B, k + 1))
-        dec = clf_decrease(v_next, v_now, self._rate_term(x, v_now), self.c3)
-        delta = extras[:, 0] if self.relaxed else 0.0
-        return (delta - dec)[:, None]
+        v_now, v_next = em.state(self.value, 0), em.state(self.value, 1)
+        rate = em.state(self.rate_value, 0) if self.rate == "norm" else v_now
+        delta = em.extra(0) if self.relaxed else 0.0
+        em.row(delta - clf_decrease(v_next, v_now, rate, em.const(self.c3)))
 
     def check_relative_degree(
         self, system: Any, x: Any, k: int = 0, *, input_scale: Any = 1.0
@@ -279,10 +275,8 @@ class CLF(ConstraintBlock):
         from .cbf import detect_relative_degree
 
         self._of_error(np.asarray(x, dtype=float).reshape(1, -1), np.array([k]))  # V's checks
-        d = detect_relative_degree(  # (-V has V's relative degree)
-            system, Barrier(_Negated(self), name=self.name, time_varying=True), x, k,
-            input_scale=input_scale,
-        )  # fmt: skip
+        neg = Barrier(LyapunovValue(self, negate=True), name=self.name, time_varying=True)
+        d = detect_relative_degree(system, neg, x, k, input_scale=input_scale)  # V's degree
         if d == 1:
             return
         seen = (
@@ -306,19 +300,32 @@ class CLF(ConstraintBlock):
         return f"CLF({self.name!r}, c3={self.c3}, weight={self.weight}, rate={self.rate!r})"
 
 
-class _Negated:
-    """``(x, k) -> -V(x - x_ref(k), k)``: the barrier of a :class:`HighOrderCLF`, evaluated
-    through its CLF's checks (picklable; the compiled engine builds it from ``clf``)."""
+class LyapunovValue:
+    """``(x, k) -> V(x - x_ref(k), k)`` of ``clf``, evaluated through its checks: ``-V`` with
+    ``negate`` (the barrier of a :class:`HighOrderCLF`), ``||x - x_ref(k)||^2`` with ``norm``
+    (the rate ``rho`` of eq. (3)). Picklable; the compiled engine compiles it from ``clf``,
+    ``negate`` and ``norm``."""
 
-    def __init__(self, clf: CLF) -> None:
-        self.clf = clf
+    def __init__(self, clf: CLF, *, negate: bool = False, norm: bool = False) -> None:
+        self.clf, self.negate, self.norm = clf, negate, norm
+
+    @property
+    def timed(self) -> bool:
+        """Whether the value reads the time step (a time-varying ``V`` or a reference)."""
+        return (self.clf.time_varying and not self.norm) or self.clf.reference is not None
 
     def __call__(self, x: np.ndarray, k: int = 0) -> float:
         return float(self.batch(np.asarray(x, dtype=float)[None, :], np.array([k]))[0])
 
     def batch(self, X: np.ndarray, K: Any = None) -> np.ndarray:
-        K = np.zeros(X.shape[0], dtype=np.int64) if K is None else np.asarray(K).reshape(-1)
-        return -self.clf._of_error(X, K)
+        """The values on the rows of ``X (N, nx)`` at the times ``K`` (``(N,)``, one time for
+        every row, or ``None``: 0)."""
+        k = np.zeros(1, dtype=np.int64) if K is None else np.asarray(K).reshape(-1)
+        e = self.clf.error(X, k)  # one time: x_ref(k) read once
+        if self.norm:
+            return np.array([float(r @ r) for r in e])
+        v = self.clf.values(e, np.full(X.shape[0], k[0]) if k.size == 1 else k)
+        return -v if self.negate else v
 
 
 class HighOrderCLF(HighOrderCBF):
@@ -364,14 +371,13 @@ class HighOrderCLF(HighOrderCBF):
         items = as_items(gammas)
         if not items:
             raise ValidationError(
-                f"gammas = {_short(gammas)}; give one gain in (0, 1] per order of V's relative "
+                f"gammas = {short_repr(gammas)}; give one gain in (0, 1] per order of V's relative "
                 "degree, e.g. HighOrderCLF(V, gammas=(0.2, 0.3)) for a V of positions of a "
                 "second-order system"
             )
         self.clf = CLF(V, c3=1.0, goal=goal, time_varying=time_varying, V_batch=V_batch, name=name)
-        neg = _Negated(self.clf)
-        timed = self.clf.time_varying or self.clf.reference is not None
-        barrier = Barrier(neg, fn_batch=neg.batch, name=self.clf.name, time_varying=timed)
+        neg = LyapunovValue(self.clf, negate=True)
+        barrier = Barrier(neg, fn_batch=neg.batch, name=self.clf.name, time_varying=neg.timed)
         super().__init__(barrier, gammas, soft=_positive(weight, "weight"), name=self.clf.name)
         self.weight = self.soft
 

@@ -1,8 +1,12 @@
 """The compiled engine: every row of the per-step problem in one Numba kernel per filter.
 
-The kernel is generated from the filter's structure -- the system's step, each block's
-barrier, class-K functions, CLF and adaptive gain chains -- and evaluates, for a batch of
+The kernel is generated from the filter's structure -- the system's step and each block's
+description of its rows (:meth:`~dtcbf.constraints.blocks.ConstraintBlock.emit_rows`, run once
+with the symbolic values of :class:`KernelRows`: the barriers, class-K functions, CLFs and gain
+chains it reads become calls and loops of the source) -- and evaluates, for a batch of
 candidates ``Z (B, nz)``, the rollout by the system's own ``step`` and every row, in one call.
+The host engine evaluates the same descriptions with NumPy
+(:class:`~dtcbf.constraints.blocks.HostRows`): no row formula is written twice.
 All numbers (matrices, limits, gains, betas, rates) are runtime data of the kernel (the array
 ``P``), so filters that differ only in numbers share one compiled kernel: a sweep over gains or
 bounds compiles once per structure.
@@ -15,7 +19,8 @@ What compiles:
   kernels (``ElbowArm3``) or plain functions;
 * barriers built from plain functions and the helpers (``half_space``, ``upper_limit``,
   ``lower_limit``, ``box``, ``joint_limits``); class-K functions (linear gains as data);
-  :class:`~dtcbf.constraints.cbf.HighOrderCBF`, :class:`~dtcbf.constraints.adaptive.AdaptiveCBF`, :class:`~dtcbf.constraints.clf.CLF`.
+  :class:`~dtcbf.constraints.cbf.HighOrderCBF`, :class:`~dtcbf.constraints.adaptive.AdaptiveCBF`, :class:`~dtcbf.constraints.clf.CLF`,
+  and any block with a description of its rows (not one that implements ``rows`` itself).
 
 When a part does not compile, :func:`compile_rows` raises :class:`NotCompilable` naming it, and
 the filter falls back to the host engine with one :class:`~dtcbf.errors.EngineWarning`. A
@@ -29,13 +34,14 @@ a function that reads a global which later changes must run on the host (``engin
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ...constraints.blocks import ConstraintBlock
+from ...constraints.blocks import ConstraintBlock, RowEmitter, flatten_aux
 from ...filter.problem import StepContext
 from .parts import (
     EMPTY,
@@ -47,31 +53,26 @@ from .parts import (
     alpha_part,
     barrier_part,
     first_line,
-    function_part,
     numba_module,
+    state_function_part,
     system_part,
 )
 
-__all__ = ["RowsKernel", "compile_rows"]
-
-
-def _h_call(h: tuple[str, str], barrier: Any) -> str:
-    """The generated call of a barrier at the rollout's row ``t``: ``h(x_{k+t}, k + t)`` for a
-    time-varying one, ``h(x_{k+t})`` (with its data) otherwise."""
-    if barrier.time_varying:
-        return f"{h[0]}(xs[t], k + t)"
-    return f"{h[0]}(xs[t]{h[1]})"
+__all__ = ["RowsKernel", "KernelRows", "compile_rows"]
 
 
 class _Code:
-    """The kernel's source, its bound names and its runtime data."""
+    """The kernel's source, its bound names, its runtime data and its work arrays."""
 
     def __init__(self) -> None:
         self.lines: list[str] = []
-        self.buffers: dict[str, str] = {}  # work arrays a block needs: name -> allocation
         self.names: dict[str, Any] = {"np": np}
         self.params: list[np.ndarray] = []
         self.size = 0
+        self.bound: dict[tuple[str, int], tuple[Any, Any]] = {}  # -> (object, bound name)
+        self.buffers = 0  # work arrays s0, s1, ... (shared by the blocks, one after another)
+        self.width = 1  # their length
+        self.temps = 0
 
     def bind(self, part: Part) -> tuple[str, str]:
         """A name for the part's function and the argument list after its own (``", P[a:b]"``
@@ -82,6 +83,15 @@ class _Code:
             return name, ""
         lo = self.data(part.params)
         return name, f", P[{lo}:{self.size}]"
+
+    def bind_once(self, kind: str, obj: Any, make: Callable[[], Any]) -> Any:
+        """``make()`` for ``obj`` read as ``kind``, made once per kernel (a barrier or a class-K
+        function read by several chains is one bound function and one slice of ``P``)."""
+        key = (kind, id(obj))
+        entry = self.bound.get(key)
+        if entry is None:
+            entry = self.bound[key] = (obj, make())  # obj kept: its id stays its own
+        return entry[1]
 
     def data(self, values: Any) -> int:
         """Append ``values`` to ``P``; returns where they start."""
@@ -95,127 +105,293 @@ class _Code:
         self.lines.append("    " * indent + text)
 
 
-def _chain(code: _Code, var: str, m: int, alphas: Sequence[tuple[str, str]], gain: Any) -> None:
-    """In-place ψ chain of eq. (16) on ``var[0..m]`` (``gain(j)``: the gain expression of
-    order ``j`` at index ``t``, or ``None``)."""
-    for j in range(1, m + 1):
-        fn, data = alphas[j - 1]
-        code.emit(2, f"for t in range({m - j + 1}):")
-        a = f"{fn}({var}[t]{data})"
-        g = gain(j)
-        if g is not None:
-            a = f"{g} * {a}"
-        code.emit(3, f"{var}[t] = {var}[t + 1] - {var}[t] + {a}")
+def _text(value: Any) -> str:
+    """The source of a value in the kernel: an :class:`Expr`, or a number as a literal."""
+    if isinstance(value, Expr):
+        return value.text
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise TypeError(
+            f"{value!r} ({type(value).__name__}) is not a value of the rows: a description "
+            "computes with the emitter's values and numbers"
+        )
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    v = float(value)
+    if math.isfinite(v):
+        return repr(v)
+    return "np.nan" if math.isnan(v) else ("np.inf" if v > 0 else "(-np.inf)")
 
 
-def _bind_alphas(code: _Code, block: Any) -> list[tuple[str, str]]:
-    return [
-        code.bind(alpha_part(a, f"alpha_{j + 1} of {block.name!r}"))
-        for j, a in enumerate(block.alphas)
-    ]
+class Expr:
+    """A value of candidate ``b`` in the generated kernel, as source text (every operation
+    parenthesised, so the kernel computes in the order the description wrote)."""
+
+    __slots__ = ("text",)
+
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+    def _op(self, op: str, other: Any, swap: bool = False) -> Any:
+        if isinstance(other, Seq):
+            return NotImplemented  # the sequence's reflected operation maps over t
+        a, b = self.text, _text(other)
+        return Expr(f"({b} {op} {a})" if swap else f"({a} {op} {b})")
+
+    def __add__(self, o: Any) -> Any:
+        return self._op("+", o)
+
+    def __radd__(self, o: Any) -> Any:
+        return self._op("+", o, True)
+
+    def __sub__(self, o: Any) -> Any:
+        return self._op("-", o)
+
+    def __rsub__(self, o: Any) -> Any:
+        return self._op("-", o, True)
+
+    def __mul__(self, o: Any) -> Any:
+        return self._op("*", o)
+
+    def __rmul__(self, o: Any) -> Any:
+        return self._op("*", o, True)
+
+    def __truediv__(self, o: Any) -> Any:
+        return self._op("/", o)
+
+    def __rtruediv__(self, o: Any) -> Any:
+        return self._op("/", o, True)
+
+    def __pow__(self, o: Any) -> Any:
+        return self._op("**", o)
+
+    def __rpow__(self, o: Any) -> Any:
+        return self._op("**", o, True)
+
+    def __neg__(self) -> Expr:
+        return Expr(f"(-{self.text})")
+
+    def __pos__(self) -> Expr:
+        return self
+
+    def __abs__(self) -> Expr:
+        return Expr(f"abs({self.text})")
+
+    def __bool__(self) -> bool:
+        raise TypeError("a value of the rows kernel has no truth value: a description cannot "
+                        "branch on the values it computes")  # fmt: skip
 
 
-def _hocbf(code: _Code, block: Any, row: int, extra: int) -> None:
-    m = block.relative_degree
-    h = code.bind(barrier_part(block.barrier))
-    alphas = _bind_alphas(code, block)
-    code.emit(2, f"for t in range({m + 1}):")
-    code.emit(3, f"hv[t] = {_h_call(h, block.barrier)}")
-    _chain(code, "hv", m, alphas, lambda j: None)
-    slack = f" + Z[b, {extra}]" if block.soft is not None else ""  # a soft CBF's slack
-    code.emit(2, f"out[b, {row}] = hv[0]{slack}")
+class Seq:
+    """A sequence along the rollout's steps ``t`` in the generated kernel: the first ``n``
+    entries of the work array ``buf``."""
+
+    def __init__(self, em: KernelRows, buf: str, n: int) -> None:
+        self.em, self.buf, self.n = em, buf, n
+        self.consumed = False
+
+    def __len__(self) -> int:
+        return self.n
+
+    def at(self, t: str) -> str:
+        """The source of entry ``t`` (an index expression)."""
+        if self.consumed:
+            raise ValueError("a sequence passed to chain() is consumed: read the chain's result")
+        return f"{self.buf}[{t}]"
+
+    def __getitem__(self, t: int) -> Expr:
+        if not isinstance(t, (int, np.integer)) or not -self.n <= t < self.n:
+            raise IndexError(f"index {t!r} of a sequence of length {self.n}")
+        return Expr(self.at(str(int(t) % self.n)))
+
+    def _map(self, op: str, other: Any, swap: bool = False) -> Seq:
+        return self.em.map(self, op, other, swap)
+
+    def __add__(self, o: Any) -> Seq:
+        return self._map("+", o)
+
+    def __radd__(self, o: Any) -> Seq:
+        return self._map("+", o, True)
+
+    def __sub__(self, o: Any) -> Seq:
+        return self._map("-", o)
+
+    def __rsub__(self, o: Any) -> Seq:
+        return self._map("-", o, True)
+
+    def __mul__(self, o: Any) -> Seq:
+        return self._map("*", o)
+
+    def __rmul__(self, o: Any) -> Seq:
+        return self._map("*", o, True)
+
+    def __truediv__(self, o: Any) -> Seq:
+        return self._map("/", o)
+
+    def __rtruediv__(self, o: Any) -> Seq:
+        return self._map("/", o, True)
+
+    def __neg__(self) -> Seq:
+        return self._map("*", -1.0, True)
 
 
-def _adaptive(code: _Code, block: Any, row: int, extra: int, aux: int) -> None:
-    from . import kernels
+class KernelRows(RowEmitter):
+    """The compiled engine's emitter: a block's :meth:`~ConstraintBlock.emit_rows` run once
+    with symbolic values, writing the source of its rows for candidate ``b`` (inside the
+    kernel's loop over the candidates) from row ``row``, extra ``extra`` (an index of ``Z``)
+    and auxiliary entry ``aux`` on; ``nu`` inputs."""
 
-    m = block.m
-    h = code.bind(barrier_part(block.barrier))
-    alphas = _bind_alphas(code, block)
-    lo = code.data([block.gamma_min, block.gamma_max])
-    off = aux
-    for i in range(1, m):  # gamma_i(k + t), t = 0..m-i, along chain (22)
-        n = m - i
-        code.emit(2, f"for q in range({n}):")
-        code.emit(3, f"S[q] = aux[{off} + q]")
-        code.emit(2, f"pth[{i - 1}, 0] = S[0]")
-        code.emit(2, f"for t in range(1, {n + 1}):")
-        code.emit(3, f"for q in range({n - 1}):")
-        code.emit(4, "S[q] = S[q] + S[q + 1]")
-        code.emit(3, f"S[{n - 1}] = S[{n - 1}] + Z[b, {extra + i - 1}]")
-        code.emit(3, f"pth[{i - 1}, t] = S[0]")
-        off += n
-    code.emit(2, f"for t in range({m + 1}):")
-    code.emit(3, f"hv[t] = {_h_call(h, block.barrier)}")
-    gm = f"Z[b, {extra + m - 1}]"
-    _chain(code, "hv", m, alphas, lambda j: f"pth[{j - 1}, t]" if j < m else gm)
-    code.emit(2, f"out[b, {row}] = hv[0]")
-    r = row + 1
-    betas = [code.bind(Part(kernels.linear_alpha, np.array([beta]))) for beta in block.betas]
-    for i in range(1, m):
-        n = m - i  # the gain limits (31c): psi chains of relative degree m - i, linear betas
-        for side, expr, beta in (
-            ("lo", f"pth[{i - 1}, t] - P[{lo}]", betas[0]),
-            ("hi", f"P[{lo + 1}] - pth[{i - 1}, t]", betas[1]),
-        ):
-            code.emit(2, f"for t in range({n + 1}):")
-            code.emit(3, f"w[t] = {expr}")
-            _chain(code, "w", n, [beta] * n, lambda j: None)
-            code.emit(2, f"out[b, {r}] = w[0]  # gamma{i}_{side}")
-            r += 1
-    if block.clf is not None:
-        t0 = code.data(block.clf_targets)
-        c3i = code.data([block.clf.c3])
-        for i in range(1, m):
-            code.emit(2, f"g_now = pth[{i - 1}, 0]")
-            code.emit(2, f"g_next = pth[{i - 1}, 1]")
-            code.emit(2, f"tgt = P[{t0 + i - 1}]")
-            code.emit(2, "v_now = (g_now - tgt) ** 2")
-            rho = "g_now ** 2" if block.clf.rate == "literal" else "v_now"
-            code.emit(
-                2,
-                f"out[b, {r}] = Z[b, {extra + m + i - 1}] - "
-                f"((g_next - tgt) ** 2 - v_now + P[{c3i}] * {rho})",
-            )
-            r += 1
+    def __init__(
+        self, code: _Code, block: ConstraintBlock, row: int, extra: int, aux: int, nu: int
+    ) -> None:
+        self.code, self.block = code, block
+        self.row0, self.extra0, self.aux0, self.nu = row, extra, aux, nu
+        self.n = 0
+        self.buffers = 0
 
+    def _buffer(self, n: int) -> str:
+        name = f"s{self.buffers}"
+        self.buffers += 1
+        self.code.buffers = max(self.code.buffers, self.buffers)
+        self.code.width = max(self.code.width, n)
+        return name
 
-def _clf(code: _Code, block: Any, row: int, extra: int) -> None:
-    label = f"the Lyapunov function of CLF {block.name!r}"
-    kind = "state_time" if block.time_varying else "state"
-    V = code.bind(function_part(block.V, label, kind))
-    c3i = code.data([block.c3])
-    now, nxt = "xs[0]", "xs[1]"
-    if block.goal is not None or block.reference is not None:  # of the error x - goal
-        code.buffers.update(e0="np.empty(xs.shape[1])", e1="np.empty(xs.shape[1])")
-        if block.reference is not None:  # x_ref(k), x_ref(k + 1)
-            ref = code.bind(
-                function_part(block.reference, f"the goal of CLF {block.name!r}", "time")
-            )
-            code.emit(2, f"r0 = {ref[0]}(k)")
-            code.emit(2, f"r1 = {ref[0]}(k + 1)")
-            g0, g1 = "r0[q]", "r1[q]"
+    def _temp(self, text: str) -> Expr:
+        name = f"v{self.code.temps}"
+        self.code.temps += 1
+        self.code.emit(2, f"{name} = {text}")
+        return Expr(name)
+
+    def u(self, j: int) -> Expr:
+        if not 0 <= j < self.nu:
+            raise IndexError(f"input {j} of a system with {self.nu} inputs")
+        return Expr(f"Z[b, {int(j)}]")
+
+    def extra(self, j: int) -> Expr:
+        if not 0 <= j < self.block.n_extra:
+            raise IndexError(f"extra {j} of a block with {self.block.n_extra} extras")
+        return Expr(f"Z[b, {self.extra0 + int(j)}]")
+
+    def aux(self, j: int) -> Expr:
+        return Expr(f"aux[{self.aux0 + int(j)}]")
+
+    def const(self, value: float) -> Expr:
+        return Expr(f"P[{self.code.data([value])}]")
+
+    def _reads(self, n: int) -> None:
+        if n > self.block.horizon + 1:
+            raise ValueError(f"it reads x_(k+{n - 1}) beyond its horizon {self.block.horizon}")
+
+    def barrier(self, barrier: Any, n: int) -> Seq:
+        self._reads(n)
+        fn, data = self.code.bind_once(
+            "barrier", barrier, lambda: self.code.bind(barrier_part(barrier))
+        )
+        buf = self._buffer(n)
+        time = ", k + t" if barrier.time_varying else ""
+        self.code.emit(2, f"for t in range({n}):")
+        self.code.emit(3, f"{buf}[t] = {fn}(xs[t]{time}{data})")
+        return Seq(self, buf, n)
+
+    def state(self, fn: Any, t: int) -> Expr:
+        self._reads(t + 1)
+
+        def make() -> tuple[str, str, bool]:
+            part, timed = state_function_part(fn)
+            return (*self.code.bind(part), timed)
+
+        name, data, timed = self.code.bind_once("state", fn, make)
+        return self._temp(f"{name}(xs[{t}]{f', k + {t}' if timed else ''}{data})")
+
+    def chain(self, seq: Any, alphas: Sequence[Any], gains: Sequence[Any] | None = None) -> Seq:
+        if not isinstance(seq, Seq):
+            raise TypeError(f"chain() takes a sequence, got {type(seq).__name__}")
+        n, m = len(seq), len(alphas)
+        if not 0 < m < n:
+            raise ValueError(f"a chain of order {m} on a sequence of length {n}")
+        seq.at("0")  # not consumed yet
+        buf = seq.buf
+        seq.consumed = True
+        name = getattr(self.block, "name", "?")
+        for j in range(1, m + 1):
+            fn, data = self._alpha(alphas[j - 1], f"alpha_{j} of {name!r}")
+            term = f"{fn}({buf}[t]{data})"
+            if gains is not None:
+                g = gains[j - 1]
+                if isinstance(g, Seq):
+                    if len(g) < n - j:
+                        raise ValueError(f"gain {j} has {len(g)} values along t, not {n - j}")
+                    term = f"{g.at('t')} * {term}"
+                else:
+                    term = f"{_text(g)} * {term}"
+            self.code.emit(2, f"for t in range({n - j}):")
+            self.code.emit(3, f"{buf}[t] = {buf}[t + 1] - {buf}[t] + {term}")
+        return Seq(self, buf, n - m)
+
+    def _alpha(self, alpha: Any, label: str) -> tuple[str, str]:
+        bound: tuple[str, str] = self.code.bind_once(
+            "alpha", alpha, lambda: self.code.bind(alpha_part(alpha, label))
+        )
+        return bound
+
+    def integrator(self, offset: int, n: int, v: Any) -> Seq:
+        S, path = self._buffer(n), self._buffer(n + 1)
+        emit = self.code.emit
+        emit(2, f"for q in range({n}):")
+        emit(3, f"{S}[q] = aux[{self.aux0 + offset} + q]")
+        emit(2, f"{path}[0] = {S}[0]")
+        emit(2, f"for t in range(1, {n + 1}):")
+        emit(3, f"for q in range({n - 1}):")
+        emit(4, f"{S}[q] = {S}[q] + {S}[q + 1]")
+        emit(3, f"{S}[{n - 1}] = {S}[{n - 1}] + {_text(v)}")
+        emit(3, f"{path}[t] = {S}[0]")
+        return Seq(self, path, n + 1)
+
+    def map(self, seq: Seq, op: str, other: Any, swap: bool) -> Seq:
+        """``seq op other`` (``other op seq`` with ``swap``) entry by entry, in a new array."""
+        if isinstance(other, Seq):
+            if len(other) != len(seq):
+                raise ValueError(f"sequences of lengths {len(seq)} and {len(other)}")
+            b = other.at("t")
         else:
-            g = code.data(block.goal)
-            g0 = g1 = f"P[{g} + q]"
-        code.emit(2, "for q in range(xs.shape[1]):")
-        code.emit(3, f"e0[q] = xs[0, q] - {g0}")
-        code.emit(3, f"e1[q] = xs[1, q] - {g1}")
-        now, nxt = "e0", "e1"
-    if block.time_varying:
-        code.emit(2, f"v_now = {V[0]}({now}, k)")
-        code.emit(2, f"v_next = {V[0]}({nxt}, k + 1)")
-    else:
-        code.emit(2, f"v_now = {V[0]}({now}{V[1]})")
-        code.emit(2, f"v_next = {V[0]}({nxt}{V[1]})")
-    if block.rate == "norm":
-        code.emit(2, "rate = 0.0")
-        code.emit(2, "for q in range(xs.shape[1]):")
-        code.emit(3, f"rate += {now}[q] * {now}[q]")
-    else:
-        code.emit(2, "rate = v_now")
-    delta = f"Z[b, {extra}]" if block.relaxed else "0.0"
-    code.emit(2, f"out[b, {row}] = {delta} - (v_next - v_now + P[{c3i}] * rate)")
+            b = _text(other)
+        a = seq.at("t")
+        buf = self._buffer(len(seq))
+        self.code.emit(2, f"for t in range({len(seq)}):")
+        self.code.emit(3, f"{buf}[t] = " + (f"({b} {op} {a})" if swap else f"({a} {op} {b})"))
+        return Seq(self, buf, len(seq))
+
+    def let(self, value: Any) -> Any:
+        return self._temp(value.text) if isinstance(value, Expr) else value
+
+    def row(self, value: Any) -> None:
+        if self.n >= len(self.block.row_names):
+            raise ValueError(f"it writes more rows than its {len(self.block.row_names)} names")
+        self.code.emit(2, f"out[b, {self.row0 + self.n}] = {_text(value)}")
+        self.n += 1
+
+
+def _emit_block(
+    code: _Code, block: ConstraintBlock, row: int, extra: int, aux: int, nu: int
+) -> None:
+    """The source of ``block``'s rows from its description; raises :class:`NotCompilable`."""
+    label = f"block {getattr(block, 'name', '?')!r}"
+    if not block.describes_rows:
+        raise NotCompilable(
+            label,
+            f"{type(block).__name__} implements rows itself (NumPy) with no description of "
+            "its rows (emit_rows) to generate code from",
+        )
+    em = KernelRows(code, block, row, extra, aux, nu)
+    try:
+        block.emit_rows(em)
+    except NotCompilable:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a description the kernel cannot express
+        raise NotCompilable(label, f"its description (emit_rows): {first_line(exc)}") from None
+    if em.n != len(block.row_names):
+        raise NotCompilable(
+            label, f"emit_rows wrote {em.n} rows but row_names names {len(block.row_names)}"
+        )
 
 
 @dataclass(frozen=True)
@@ -234,7 +410,7 @@ class RowsKernel:
     source: str
 
     def flat_aux(self, aux: tuple[Any, ...]) -> np.ndarray:
-        parts = [np.asarray(s, dtype=float).reshape(-1) for a in aux if a for s in a]
+        parts = [flatten_aux(a) for a in aux]
         return np.concatenate(parts) if parts else EMPTY
 
     def __call__(
@@ -286,10 +462,6 @@ def _rollout(
 
 def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     """The filter's rows as one kernel (module docstring); raises :class:`NotCompilable`."""
-    from ...constraints.adaptive import AdaptiveCBF
-    from ...constraints.cbf import HighOrderCBF
-    from ...constraints.clf import CLF, HighOrderCLF
-
     code = _Code()
     sys_part = system_part(system)
     sys_fn, sys_data = code.bind(sys_part)
@@ -297,30 +469,15 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     horizon = max([b.horizon for b in blocks], default=0)
     row, extra, aux = 0, nu, 0
     for b in blocks:
-        if type(b) in (HighOrderCBF, HighOrderCLF):  # a HighOrderCLF's barrier is -V
-            _hocbf(code, b, row, extra)
-        elif type(b) is AdaptiveCBF:
-            _adaptive(code, b, row, extra, aux)
-            aux += sum(b.m - i for i in range(1, b.m))
-        elif type(b) is CLF:
-            _clf(code, b, row, extra)
-        else:
-            raise NotCompilable(
-                f"block {getattr(b, 'name', '?')!r}",
-                f"{type(b).__name__} is not a block type the compiled engine generates code for",
-            )
+        _emit_block(code, b, row, extra, aux, nu)
         row += len(b.row_names)
         extra += b.n_extra
-    width = max([b.horizon for b in blocks] + [1]) + 1
+        aux += flatten_aux(b.initial_aux()).size
     src = [
         "def kernel(x, k, Z, aux, P, out, xs_last):",
         f"    xs = np.empty(({horizon + 1}, {nx}))",
-        f"    hv = np.empty({width})",
-        f"    w = np.empty({width})",
-        f"    S = np.empty({width})",
-        f"    pth = np.empty(({width}, {width}))",
         f"    u = np.empty({nu})",
-        *(f"    {name} = {alloc}" for name, alloc in code.buffers.items()),
+        *(f"    s{i} = np.empty({code.width})" for i in range(code.buffers)),
         *_rollout(code, sys_part, sys_fn, sys_data, horizon, nx, nu),
         *code.lines,
         f"    for i in range({horizon + 1}):",

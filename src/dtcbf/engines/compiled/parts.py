@@ -1,5 +1,9 @@
 """What the compiled engine compiles of a filter's parts: the system's step, barriers, class-K
-functions and a CLF's functions, each as a Numba function with its runtime data.
+functions and a CLF's functions (its ``V`` of the error from its goal, the rate's squared
+error: :class:`~dtcbf.constraints.clf.LyapunovValue`), each as a Numba function with its
+runtime data. What a block's rows read of these is its description
+(:meth:`~dtcbf.constraints.blocks.ConstraintBlock.emit_rows`), from which
+:mod:`dtcbf.engines.compiled.codegen` binds the parts it names.
 
 A user's plain function is compiled by Numba for the argument types of its kind (``_KINDS``)
 and checked to return what the engine reads; a shipped type (a linear system, the barrier
@@ -32,7 +36,7 @@ __all__ = [
     "system_part",
     "barrier_part",
     "alpha_part",
-    "function_part",
+    "state_function_part",
     "KERNEL_CACHE_SIZE",
     "EMPTY",
     "KERNELS",
@@ -65,7 +69,7 @@ class Part:
 
 
 LOCK = threading.Lock()
-_USER: weakref.WeakKeyDictionary[Any, dict[str, Any]] = weakref.WeakKeyDictionary()
+_USER: weakref.WeakKeyDictionary[Any, dict[Any, Any]] = weakref.WeakKeyDictionary()
 # compiled kernels by structure, most recent last; bounded, so that a long sweep building new
 # user functions for every filter does not keep every kernel alive
 KERNELS: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
@@ -105,6 +109,8 @@ _KINDS = {
     "state": (("vec",), 0),  # h(x), V(x)
     "state_time": (("vec", "int"), 0),  # h(x, k): a time-varying barrier
     "time": (("int",), 1),  # x_ref(k): a CLF's reference
+    "state_data": (("vec", "vec"), 0),  # V(x - goal) with the goal as data
+    "state_time_data": (("vec", "int", "vec"), 0),  # V(x - x_ref(k), k)
     "scalar": (("float",), 0),  # alpha(r)
     "matrix": (("vec",), 2),  # B(q)
     "pair": (("vec", "vec"), 1),  # f(q, qd)
@@ -215,7 +221,7 @@ def _adapted(fn: Any, kind: str, nargs: int, label: str) -> Any:
 def system_part(system: Any) -> Part:
     """The system's step: a kernel ``(x, u, k, p)``, or the user's ``step(x, u, k)``."""
     from ...models.manipulator import DiscreteManipulator
-    from ...systems.discrete import DiscreteSystem, LinearSystem
+    from ...systems.discrete import LinearSystem
     from . import kernels
 
     label = f"the step of system {system.name!r}"
@@ -230,12 +236,9 @@ def system_part(system: Any) -> Part:
                 label, f"the slope policy a = {system.policy!r} is evaluated on the host"
             )
         return _manipulator_part(system, label)
-    if (
-        type(system).step is not DiscreteSystem.step
-        or type(system)._batch is not DiscreteSystem._batch
-    ):
+    if not type(system).evaluates_as_given():
         raise NotCompilable(label, f"{type(system).__name__} overrides DiscreteSystem.step")
-    return Part(_user(system._step, "step", label), EMPTY, data=False)
+    return Part(_user(system.step_function, "step", label), EMPTY, data=False)
 
 
 def _manipulator_part(system: Any, label: str) -> Part:
@@ -262,53 +265,108 @@ def _manipulator_part(system: Any, label: str) -> Part:
 
 
 def barrier_part(barrier: Any) -> Part:
-    """The barrier: a helper's kernel ``(x, p)``, or the user's ``h(x)``."""
+    """The barrier: a helper's kernel ``(x, p)``, the user's ``h(x)``, or a CLF's ``-V`` (a
+    :class:`~dtcbf.constraints.clf.LyapunovValue`: the barrier of a HighOrderCLF)."""
     from ...constraints.barriers import Barrier
-    from ...constraints.clf import _Negated
+    from ...constraints.clf import LyapunovValue
     from . import kernels
 
-    label = f"barrier {barrier.name!r}"
+    label = f"barrier {getattr(barrier, 'name', '?')!r}"
+    if not isinstance(barrier, Barrier):
+        raise NotCompilable(label, f"{_describe(barrier)} is not a dtcbf.Barrier")
     if type(barrier).__call__ is not Barrier.__call__ or type(barrier).batch is not Barrier.batch:
         raise NotCompilable(label, f"{type(barrier).__name__} overrides Barrier's evaluation")
-    spec = getattr(barrier, "_kernel", None)
+    spec = barrier.kernel
     if spec is not None:
         name, params = spec
         return Part(getattr(kernels, name), np.asarray(params, dtype=float))
-    if isinstance(barrier.fn, _Negated):  # a HighOrderCLF's -V
-        return Part(_negated_clf(barrier.fn.clf), EMPTY, data=False)
+    if isinstance(barrier.fn, LyapunovValue):
+        return clf_part(barrier.fn)
     kind = "state_time" if barrier.time_varying else "state"
     return Part(_user(barrier.fn, kind, label), EMPTY, data=False)
 
 
-def _negated_clf(clf: Any) -> Any:
-    """``-V(x - x_ref(k), k)`` compiled: the barrier of a :class:`~dtcbf.constraints.clf.HighOrderCLF`
-    from its CLF's ``V`` and goal (a function of ``(x, k)`` when either reads the time)."""
-    numba = numba_module()
-    fn: Any
-    label = f"the Lyapunov function of HighOrderCLF {clf.name!r}"
-    V = _user(clf.V, "state_time" if clf.time_varying else "state", label)
-    tv = clf.time_varying
-    if clf.reference is not None:
-        ref = _user(clf.reference, "time", f"the goal of HighOrderCLF {clf.name!r}")
+def state_function_part(fn: Any) -> tuple[Part, bool]:
+    """A function of the state a block's rows read (``em.state``): a barrier or a CLF's value
+    (:class:`~dtcbf.constraints.clf.LyapunovValue`), and whether it takes the time step."""
+    from ...constraints.barriers import Barrier
+    from ...constraints.clf import LyapunovValue
 
-        def h_ref(x, k):  # type: ignore[no-untyped-def]
-            return -V(x - ref(k), k) if tv else -V(x - ref(k))
+    if isinstance(fn, Barrier):
+        return barrier_part(fn), bool(fn.time_varying)
+    if isinstance(fn, LyapunovValue):
+        return clf_part(fn), fn.timed
+    raise NotCompilable(
+        f"the function {_describe(fn)}", "the compiled engine reads a Barrier or a CLF's value"
+    )
 
-        fn = h_ref
-    else:
-        goal = np.zeros(0) if clf.goal is None else np.array(clf.goal, dtype=float)
-        shift = clf.goal is not None
 
-        def h_goal(x, k):  # type: ignore[no-untyped-def]
-            e = x - goal if shift else x
-            return -V(e, k) if tv else -V(e)
+def clf_part(value: Any) -> Part:
+    """A CLF's :class:`~dtcbf.constraints.clf.LyapunovValue` compiled: ``(x, [k,] p)`` with
+    its fixed goal as the data ``p``; ``V`` and the reference compiled by :func:`_user`, the
+    wrapper made once per ``(V, reference)`` and kind."""
+    clf = value.clf
+    owner = "HighOrderCLF" if value.negate else "CLF"
+    tv, ref, shift = clf.time_varying and not value.norm, clf.reference, clf.goal is not None
+    goal = np.array(clf.goal, dtype=float) if shift else EMPTY
+    key = ("clf", value.negate, value.norm, tv, shift, ref)
+    with LOCK:
+        cache = _USER.get(clf.V) if isinstance(clf.V, pytypes.FunctionType) else None
+        made = None if cache is None else cache.get(key)
+    if made is not None:
+        return Part(made, goal)
+    V = None if value.norm else _user(clf.V, "state_time" if tv else "state",
+                                      f"the Lyapunov function of {owner} {clf.name!r}")  # fmt: skip
+    R = None if ref is None else _user(ref, "time", f"the goal of {owner} {clf.name!r}")
+    fn = _clf_wrapper(V, R, tv=tv, shift=shift, negate=value.negate)
+    kind = "state_time_data" if value.timed else "state_data"
+    jf = _user(numba_module().njit(error_model="numpy", boundscheck=True)(fn), kind,
+               f"the Lyapunov function of {owner} {clf.name!r}")  # fmt: skip
+    if isinstance(clf.V, pytypes.FunctionType):
+        with LOCK:
+            _USER.setdefault(clf.V, {})[key] = jf
+    return Part(jf, goal)
 
-        def h_state(x):  # type: ignore[no-untyped-def]
-            return -V(x - goal) if shift else -V(x)
 
-        fn = h_goal if tv else h_state
-    return _user(numba.njit(error_model="numpy", boundscheck=True)(fn), "state_time"
-                 if (tv or clf.reference is not None) else "state", label)  # fmt: skip
+def _clf_wrapper(V: Any, R: Any, *, tv: bool, shift: bool, negate: bool) -> Any:
+    """``(x, [k,] p) -> s V(x - x_ref(k), [k])`` (``s = -1`` with ``negate``), or, with no
+    ``V``, ``||x - x_ref(k)||^2`` summed entry by entry; ``p`` is the fixed goal."""
+    s = -1.0 if negate else 1.0
+    if V is None:
+        if R is not None:
+
+            def norm_ref(x, k, p):  # type: ignore[no-untyped-def]
+                r = R(k)
+                acc = 0.0
+                for q in range(x.shape[0]):
+                    acc += (x[q] - r[q]) * (x[q] - r[q])
+                return acc
+
+            return norm_ref
+
+        def norm_goal(x, p):  # type: ignore[no-untyped-def]
+            acc = 0.0
+            for q in range(x.shape[0]):
+                e = x[q] - p[q] if shift else x[q]
+                acc += e * e
+            return acc
+
+        return norm_goal
+    if R is not None:
+
+        def v_ref(x, k, p):  # type: ignore[no-untyped-def]
+            return s * V(x - R(k), k) if tv else s * V(x - R(k))
+
+        return v_ref
+
+    def v_goal_time(x, k, p):  # type: ignore[no-untyped-def]
+        e = x - p if shift else x
+        return s * V(e, k)
+
+    def v_goal(x, p):  # type: ignore[no-untyped-def]
+        return s * V(x - p) if shift else s * V(x)
+
+    return v_goal_time if tv else v_goal
 
 
 def alpha_part(alpha: Any, label: str) -> Part:
@@ -318,12 +376,3 @@ def alpha_part(alpha: Any, label: str) -> Part:
     if alpha.linear_gain is not None:
         return Part(kernels.linear_alpha, np.array([alpha.linear_gain]))
     return Part(_user(alpha.fn, "scalar", label), EMPTY, data=False)
-
-
-def function_part(fn: Any, label: str, kind: str = "state") -> Part:
-    """A user's function (a CLF's ``V`` of the state, of the state and time; its reference
-    ``x_ref(k)``), compiled for ``kind``."""
-    return Part(_user(fn, kind, label), EMPTY, data=False)
-
-
-# -- code generation --------------------------------------------------------------------------
