@@ -12,7 +12,7 @@ import numpy as np
 
 from .daqp_native import BIG, PRIMAL_TOL, native, solve_ge
 
-__all__ = ["QPSolution", "solve_qp"]
+__all__ = ["QPSolution", "solve_qp", "daqp_message"]
 
 # DAQP exit flags (https://darnstrom.github.io/daqp/parameters).
 _FLAGS = {
@@ -25,6 +25,11 @@ _FLAGS = {
     -5: "non-convex problem",
     -6: "initial point infeasible",
 }
+
+
+def daqp_message(flag: int) -> str:
+    """What DAQP's exit ``flag`` means, as :attr:`QPSolution.message` says it."""
+    return f"DAQP: {_FLAGS.get(flag, f'exit flag {flag}')}"
 
 
 @dataclass(frozen=True)
@@ -95,5 +100,5 @@ def solve_qp(
         lam=np.asarray(info.get("lam", np.zeros(n + m)), dtype=float),
         iterations=int(info.get("iterations", 0)),
         flag=flag,
-        message=f"DAQP: {_FLAGS.get(flag, f'exit flag {flag}')}",
+        message=daqp_message(flag),
     )

@@ -2,6 +2,9 @@
 
 Both work in scaled variables ``zeta = z / D`` on rows normalised by their local gradient, so
 that every number they compare is a distance in scaled inputs (free of the rows' units).
+The SQP itself is one compiled function, :func:`dtcbf.solvers.sqp_compiled.sqp_kernel` (its
+module docstring describes the iteration); :func:`sqp` gives it the entries it reads the rows
+and solves the QPs through, for either engine (:mod:`dtcbf.solvers.entries`).
 """
 
 from __future__ import annotations
@@ -14,7 +17,17 @@ import numpy as np
 from ..filter.problem import StepContext
 from ..numerics import normalise_rows
 from ..options import FilterOptions
-from .qp import solve_qp
+from . import daqp_native
+from .entries import PythonEntries
+from .qp import daqp_message, solve_qp
+from .sqp_compiled import (
+    MIN_MAX_REGULARISATION,
+    MIN_MAX_T_HESSIAN,
+    RAISED,
+    REASONS,
+    SOLVER_FAILED,
+    sqp_kernel,
+)
 
 __all__ = ["SQPResult", "sqp", "normalised_rows", "min_max_violation"]
 
@@ -54,8 +67,8 @@ def min_max_violation(
     regularised problem can miss on degenerate rows (rows held at a level's optimum).
     """
     nz, nl = A.shape[1], A.shape[0]
-    H = np.diag(np.concatenate([np.full(nz, 1e-10), [2.0]]))
-    f = np.concatenate([-1e-10 * zeta_ref, [0.0]])
+    H = np.diag(np.concatenate([np.full(nz, MIN_MAX_REGULARISATION), [MIN_MAX_T_HESSIAN]]))
+    f = np.concatenate([-MIN_MAX_REGULARISATION * zeta_ref, [0.0]])
     A1 = np.hstack([A, soft.astype(float)[:, None]])
     rows, rhs = [A1], [b]
     if cap is not None:
@@ -91,20 +104,20 @@ def _exact_lp(M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> n
 class SQPResult:
     """Where SQP from one start ended.
 
-    ``converged``: the last QP step was below the ``1e-9`` scaled resolution (a KKT point of
-    the true problem to that accuracy); otherwise ``reason`` says why it stopped.
+    ``converged``: the last QP step was below the scaled resolution
+    (:data:`~dtcbf.solvers.sqp_compiled.CONVERGED_STEP`: a KKT point of the true problem to
+    that accuracy), or below the finite-difference model's and the line search damped it;
+    otherwise ``reason`` says why it stopped.
     """
 
     z: np.ndarray
     converged: bool
     iterations: int
     reason: str
-    visited: tuple[np.ndarray, ...] = ()
 
 
-def _psd(M: np.ndarray) -> np.ndarray:
-    w, V = np.linalg.eigh(0.5 * (M + M.T))
-    return (V * np.maximum(w, 0.0)) @ V.T
+_EMPTY = np.zeros(0)
+_NO_SETTINGS = np.zeros(1)  # the Python QP entry reads no settings
 
 
 def sqp(
@@ -116,124 +129,42 @@ def sqp(
     *,
     curved: bool = True,
 ) -> SQPResult:
-    """SQP with an exact-penalty line search from ``z_start`` (see the module docstring).
+    """SQP with an exact-penalty line search from ``z_start``
+    (:func:`~dtcbf.solvers.sqp_compiled.sqp_kernel`), on ``evaluator``'s rows.
 
-    Each iteration linearises the true rows by a tangent stencil at the iterate, adds the
-    rows' curvature weighted by the last multipliers (finite-difference Hessians, made
-    positive semidefinite) to the cost's Hessian, and solves the QP with DAQP. When the
-    linearisation admits no point, a restoration step minimises the largest linearised
-    violation instead. Steps are accepted by an Armijo test on the l1 merit
-    ``cost + mu sum_j max(0, -g_j) / row_scale_j``.
+    The rows are read through the rows kernel's C entry when the evaluator has one in use
+    (``evaluator.sqp_entry(ctx)``: the compiled engine, its rows checked and its entry
+    made); otherwise -- the host engine, the compiled engine before that, or when its kernel
+    raised -- through ``evaluator.rows``, whose exceptions (the library's errors for a user's
+    function that failed or rows that are not finite, an interrupt) are raised here as the
+    host raises them. The QPs go to DAQP's C entry, or to ``daqp.solve`` when that entry is
+    off (:func:`~dtcbf.solvers.daqp_native.native`).
     """
-    compiled = getattr(evaluator, "compiled_sqp", None)
-    if compiled is not None:  # the same iteration compiled (dtcbf.solvers.sqp_compiled)
-        out = compiled(ctx, z_start, options, row_scale, curved)
-        if out is not None:
-            return out
-    D, lbs, ubs, Hs, fs = ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs
-    tol = options.tol
-    zeta = np.clip(z_start / D, lbs, ubs)
-    zeta = np.where(np.isfinite(zeta), zeta, 0.0)
-    mu = 1.0
-    lam: np.ndarray | None = None
-    iterations = 0
-    visited: list[np.ndarray] = []
-    alphas = 0.5 ** np.arange(10)
-    shifts = (options.margin * tol, 0.0, -0.5 * tol)
-    first_shift = 0
+    entries = PythonEntries()
+    nat = daqp_native.native()
+    qp, settings = (
+        (nat.address, nat.settings) if nat is not None else (entries.daqp(), _NO_SETTINGS)
+    )
+    offsets, pairs = evaluator.hessian_stencil_arrays(options.hess_step)
+    x = np.ascontiguousarray(ctx.x, dtype=float)
+    common = (
+        np.ascontiguousarray(z_start, dtype=float), ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs,
+        np.ascontiguousarray(row_scale, dtype=float), options.tol, options.margin,
+        options.grad_step, options.hess_step, offsets, pairs, options.max_iter, bool(curved),
+        evaluator.horizon, qp, settings,
+    )  # fmt: skip
+    entry = evaluator.sqp_entry(ctx)
+    if entry is not None:
+        out = sqp_kernel(entry[0], x, ctx.k, entry[1], entry[2], *common)
+        entries.reraise()  # the Python QP entry's
+        if out[3] != RAISED:
+            return _result(*out)
+        # the kernel raised: the start again on evaluator.rows, which raises the error
+    out = sqp_kernel(entries.rows(evaluator, ctx), x, ctx.k, _EMPTY, _EMPTY, *common)
+    entries.reraise()
+    return _result(*out)
 
-    def merit(G: np.ndarray, Z: np.ndarray, mu: float) -> np.ndarray:
-        viol = np.sum(np.maximum(0.0, -G) / row_scale[None, :], axis=1)
-        out = ctx.cost(Z) + mu * viol
-        return np.where(np.isfinite(out), out, np.inf)
 
-    def max_viol(G: np.ndarray) -> np.ndarray:
-        out = np.max(np.maximum(0.0, -G) / row_scale[None, :], axis=1, initial=0.0)
-        return np.where(np.isfinite(G).all(axis=1), out, np.inf)
-
-    g, J = evaluator.tangent(ctx, zeta * D, options.grad_step)
-    if not np.isfinite(g).all():
-        return SQPResult(zeta * D, False, 0, "the rows are not finite at the start")
-    for _ in range(options.max_iter):
-        J = np.where(np.isfinite(J), J, 0.0)
-        norms, live, A, b = normalised_rows(g, J, zeta * D, D)
-        dead_bad = ~live & (g < 0)
-        if dead_bad.any():
-            return SQPResult(
-                zeta * D, False, iterations,
-                "a violated row is stationary there (zero local gradient)", tuple(visited),
-            )  # fmt: skip
-        Hq = np.diag(Hs)
-        if curved and lam is not None and np.any(lam > 0):
-            Hr = evaluator.hessians(ctx, zeta * D, options.hess_step)
-            Hq = Hq + _psd(-np.einsum("j,jab->ab", lam, Hr))
-        grad_f = Hs * zeta + fs
-        # rows kept margin * tol inside; where that admits nothing (rows tight against each
-        # other, a feasible set that is a single point along some direction), on the boundary,
-        # then relaxed by half the tolerance the check allows
-        # (from the shift the last iteration needed: rows tight at one iteration stay tight,
-        # and retrying the margin would double the QPs of every later iteration)
-        for shift in shifts[first_shift:]:
-            sol = solve_qp(Hq, grad_f - Hq @ zeta, A, b + shift, lbs, ubs)
-            iterations += 1
-            if sol.status != "infeasible":
-                break
-        if sol.status == "optimal":
-            first_shift = shifts.index(shift)
-        b = b + shift
-        restoring = False
-        if sol.status == "infeasible":
-            mm = min_max_violation(A, b, np.ones(A.shape[0], dtype=bool), lbs, ubs, zeta)
-            if mm is None:
-                return SQPResult(zeta * D, False, iterations, "QP failure", tuple(visited))
-            target, restoring = mm[0], True
-        elif sol.status != "optimal":
-            return SQPResult(zeta * D, False, iterations, sol.message, tuple(visited))
-        else:
-            target = sol.z
-            lam = np.zeros(g.shape[0])
-            lam[live] = np.abs(sol.lam[A.shape[1] :]) / norms[live]
-            mu = max(mu, 2.0 * float(np.max(lam * row_scale, initial=0.0)))
-        d = target - zeta
-        if np.max(np.abs(d), initial=0.0) <= 1e-9 and not restoring:
-            return SQPResult(zeta * D, True, iterations, "converged", tuple(visited))
-        Zt = (zeta[None, :] + alphas[:, None] * d[None, :]) * D
-        Gt = evaluator.rows(ctx, Zt)
-        if restoring:
-            v0 = max_viol(g[None, :])[0]
-            vt = max_viol(Gt)
-            ok = np.flatnonzero(vt < v0 * (1 - 1e-4 * alphas))
-        else:
-            phi0 = merit(g[None, :], (zeta * D)[None, :], mu)[0]
-            phit = merit(Gt, Zt, mu)
-            viol0 = np.sum(np.maximum(0.0, -g) / row_scale)
-            pred = float(grad_f @ d) - mu * viol0
-            ok = np.flatnonzero(phit <= phi0 + 1e-4 * alphas * min(pred, 0.0))
-            if ok.size == 0:
-                # second chance: a step that reduces the violation and does not raise the merit
-                vt, v0 = max_viol(Gt), max_viol(g[None, :])[0]
-                ok = np.flatnonzero((vt <= v0) & (phit <= phi0))
-        tiny = not restoring and np.max(np.abs(d), initial=0.0) <= 1e-6
-        if ok.size == 0 or (tiny and ok[0] > 0):
-            if tiny:
-                # a step below the resolution of the finite-difference model that the line
-                # search rejects or damps: the merit's change is rounding, and the iterate is
-                # a KKT point to that resolution (taking such steps creeps along a boundary
-                # by 1e-8 per QP: one step of the adaptive arm took 80 QPs doing so)
-                return SQPResult(
-                    zeta * D, True, iterations, "converged (finite-difference resolution)",
-                    tuple(visited),
-                )  # fmt: skip
-            reason = "restoration stalled" if restoring else "line search failed"
-            return SQPResult(zeta * D, False, iterations, reason, tuple(visited))
-        a = alphas[ok[0]]
-        zeta = np.clip(zeta + a * d, lbs, ubs)
-        visited.append(zeta * D)
-        if np.max(np.abs(a * d), initial=0.0) <= 1e-12:
-            return SQPResult(zeta * D, False, iterations, "steps vanished", tuple(visited))
-        g, J = evaluator.tangent(ctx, zeta * D, options.grad_step)
-        if not np.isfinite(g).all():
-            return SQPResult(
-                zeta * D, False, iterations, "the rows left their domain", tuple(visited)
-            )
-    return SQPResult(zeta * D, False, iterations, "iteration limit", tuple(visited))
+def _result(z: np.ndarray, converged: bool, iterations: int, reason: int, flag: int) -> SQPResult:
+    text = daqp_message(int(flag)) if reason == SOLVER_FAILED else REASONS[reason]
+    return SQPResult(z, bool(converged), int(iterations), text)

@@ -1,17 +1,23 @@
-"""The SQP of :func:`dtcbf.solvers.sqp.sqp`, compiled around a filter's rows kernel.
+"""The SQP of a filter step: one Numba function, whatever the engine.
 
-On the compiled engine a step with curved rows spends its time in SQP iterations: a tangent
-stencil, the rows' Hessians, a QP, a line search — each a handful of kernel calls, and about
-130 us of interpreted NumPy around them. Here the same iteration is one Numba function
-(:func:`sqp_kernel`), compiled once per machine into Numba's cache, calling the filter's rows
-kernel through its C entry (:mod:`dtcbf.engines.compiled.rows_abi`) and DAQP through its own
-(:mod:`dtcbf.solvers.daqp_native`).
+:func:`sqp_kernel` runs sequential quadratic programming with an exact-penalty line search
+from one start. Each iteration linearises the true rows by a tangent stencil at the iterate
+(:func:`tangent`), adds the rows' curvature weighted by the last multipliers
+(finite-difference Hessians, made positive semidefinite: :func:`lagrangian_hessian`) to the
+cost's Hessian, and solves the QP with DAQP, its rows shifted inward first
+(:func:`shifted_qp`). When the linearisation admits no point, a restoration step minimises the
+largest linearised violation instead (:func:`min_max_step`). Steps are accepted by an Armijo
+test on the l1 merit ``cost + mu sum_j max(0, -g_j) / row_scale_j`` (:func:`line_search`).
+It works in scaled variables ``zeta = z / D`` on rows normalised by their local gradient, so
+that every number it compares is a distance in scaled inputs (free of the rows' units).
 
-It is the same algorithm, step for step: the same stencils, shifts, multipliers, penalty, line
-search and stopping rules as :func:`~dtcbf.solvers.sqp.sqp` (whose docstring describes them).
-Sums are taken in a fixed order, so its numbers equal the Python version's to rounding, not
-bit for bit; the step's verdict is decided afterwards by :func:`dtcbf.filter.verify.verify` in either
-case.
+The rows come from a C entry of :mod:`dtcbf.engines.compiled.rows_abi`'s signature: on the
+compiled engine the filter's rows kernel (``c_entry``), on the host engine a ctypes callback
+into :meth:`~dtcbf.engines.host.HostEvaluator.rows`; DAQP through its C entry
+(:mod:`dtcbf.solvers.daqp_native`), or a ctypes callback into ``daqp.solve`` of the same ABI when
+that entry is off. Both are addresses (runtime data), so the kernel is compiled once per
+machine into Numba's cache. :func:`dtcbf.solvers.sqp.sqp` picks the entries and calls it; the
+compiled first pass (:mod:`dtcbf.engines.compiled.first_pass`) calls it directly.
 """
 
 from __future__ import annotations
@@ -19,13 +25,71 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..engines.compiled.rows_abi import rows_ok as _rows
+from ..engines.compiled.rows_abi import rows_ok
 from ..numerics import central_stencil, normalise_rows
 from .daqp_native import solve_ge
 
-__all__ = ["sqp_kernel", "load", "REASONS", "SOLVER_FAILED", "RAISED"]
+__all__ = [
+    "sqp_kernel",
+    "load",
+    "tangent",
+    "tangent_jacobian",
+    "lagrangian_hessian",
+    "row_curvature",
+    "psd",
+    "shifted_qp",
+    "daqp_solve",
+    "solved",
+    "min_max_step",
+    "multipliers",
+    "line_search",
+    "merit",
+    "max_violation",
+    "REASONS",
+    "SOLVER_FAILED",
+    "RAISED",
+    "CONVERGED_STEP",
+    "TINY_STEP",
+    "VANISHED_STEP",
+    "ARMIJO",
+    "HALVINGS",
+    "RELAXATION",
+    "INITIAL_PENALTY",
+    "PENALTY_FACTOR",
+    "MIN_MAX_T_HESSIAN",
+    "MIN_MAX_REGULARISATION",
+]
 
-#: What the integer reason of the compiled SQP means (the Python version's texts).
+#: The QP step's largest scaled component at or below which SQP has converged (a KKT point
+#: of the true problem to that accuracy).
+CONVERGED_STEP = 1e-9
+#: A QP step at or below this (its largest scaled component) is under the resolution of the
+#: finite-difference model: when the line search rejects or damps it, the iterate is a KKT
+#: point to that resolution (taking such steps creeps along a boundary by 1e-8 per QP: one
+#: step of the adaptive arm took 80 QPs doing so).
+TINY_STEP = 1e-6
+#: An accepted step at or below this (its largest scaled component): the steps vanished.
+VANISHED_STEP = 1e-12
+#: Armijo's constant: a step of length ``a`` is accepted when the merit falls by at least
+#: ``ARMIJO * a`` times the decrease the QP predicts.
+ARMIJO = 1e-4
+#: The line search tries the step lengths ``1, 1/2, ..., 1/2^(HALVINGS - 1)``.
+HALVINGS = 10
+#: The QP's rows are kept ``margin * tol`` inside their boundaries; where that admits no
+#: point, on them; then relaxed by ``RELAXATION * tol`` (a fraction of what the check allows).
+RELAXATION = 0.5
+#: The l1 merit's penalty ``mu`` starts here and is raised to ``PENALTY_FACTOR`` times the
+#: largest multiplier (scaled by its row's scale) whenever that is more (an exact penalty
+#: needs ``mu`` above every multiplier).
+INITIAL_PENALTY = 1.0
+PENALTY_FACTOR = 2.0
+#: The min-max-violation QP's cost: ``t^2`` (its Hessian ``MIN_MAX_T_HESSIAN``) plus
+#: ``MIN_MAX_REGULARISATION / 2`` times ``|zeta - zeta_ref|^2``, only to make its solution
+#: unique.
+MIN_MAX_T_HESSIAN = 2.0
+MIN_MAX_REGULARISATION = 1e-10
+
+#: What the integer reason of :func:`sqp_kernel` means.
 REASONS = (
     "converged",
     "converged (finite-difference resolution)",
@@ -38,16 +102,16 @@ REASONS = (
     "steps vanished",
     "the rows left their domain",
     "iteration limit",
-    "the rows kernel raised",
+    "the rows entry raised",
 )
 _CONVERGED, _RESOLUTION, _NOT_FINITE, _STATIONARY, _QP_FAILURE, _SOLVER = range(6)
 SOLVER_FAILED = _SOLVER  # the reason whose text is DAQP's message for the returned flag
 _STALLED, _LINE_SEARCH, _VANISHED, _DOMAIN, _LIMIT, _RAISED = range(6, 12)
-RAISED = _RAISED  # the kernel raised: the Python SQP repeats the start on the host
+RAISED = _RAISED  # the rows entry returned 1: the caller reports why
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _psd(M):  # type: ignore[no-untyped-def]
+def psd(M):  # type: ignore[no-untyped-def]
     """The positive-semidefinite part of the symmetric part of ``M``."""
     w, V = np.linalg.eigh(0.5 * (M + M.T))
     n = M.shape[0]
@@ -62,8 +126,9 @@ def _psd(M):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _solve(qp, settings, H, f, A, b, lbs, ubs):  # type: ignore[no-untyped-def]
-    """DAQP on ``lbs <= x <= ubs, A x >= b``: ``(flag, x, lam)``."""
+def daqp_solve(qp, settings, H, f, A, b, lbs, ubs):  # type: ignore[no-untyped-def]
+    """DAQP (its entry at address ``qp``) on ``min 0.5 x'Hx + f'x  s.t.  lbs <= x <= ubs,
+    A x >= b``: ``(flag, x, lam)``."""
     x = np.empty(f.shape[0])
     lam = np.empty(f.shape[0] + A.shape[0])
     flag, _ = solve_ge(qp, settings, H, f, A, b, lbs, ubs, x, lam)
@@ -71,16 +136,22 @@ def _solve(qp, settings, H, f, A, b, lbs, ubs):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _min_max_violation(qp, settings, A, b, lbs, ubs, zeta_ref):  # type: ignore[no-untyped-def]
-    """:func:`dtcbf.solvers.sqp.min_max_violation` with every row soft and no caps:
-    ``(ok, zeta)``."""
+def solved(flag):  # type: ignore[no-untyped-def]
+    """Whether DAQP's exit ``flag`` is an optimum (soft constraints relaxed or not)."""
+    return flag == 1 or flag == 2
+
+
+@numba.njit(error_model="numpy", cache=True)
+def min_max_step(qp, settings, A, b, lbs, ubs, zeta_ref):  # type: ignore[no-untyped-def]
+    """:func:`dtcbf.solvers.sqp.min_max_violation` with every row soft and no caps, by DAQP
+    alone: ``(ok, zeta)``."""
     nz, nl = A.shape[1], A.shape[0]
     H = np.zeros((nz + 1, nz + 1))
     f = np.zeros(nz + 1)
     for i in range(nz):
-        H[i, i] = 1e-10
-        f[i] = -1e-10 * zeta_ref[i]
-    H[nz, nz] = 2.0
+        H[i, i] = MIN_MAX_REGULARISATION
+        f[i] = -MIN_MAX_REGULARISATION * zeta_ref[i]
+    H[nz, nz] = MIN_MAX_T_HESSIAN
     A1 = np.empty((nl, nz + 1))
     for r in range(nl):
         for c in range(nz):
@@ -92,15 +163,15 @@ def _min_max_violation(qp, settings, A, b, lbs, ubs, zeta_ref):  # type: ignore[
     hi[:nz] = ubs
     lo[nz] = 0.0
     hi[nz] = np.inf
-    flag, z, _ = _solve(qp, settings, H, f, A1, b, lo, hi)
+    flag, z, _ = daqp_solve(qp, settings, H, f, A1, b, lo, hi)
     out = np.empty(nz)
     for i in range(nz):
         out[i] = min(max(z[i], lbs[i]), ubs[i])
-    return flag == 1 or flag == 2, out
+    return solved(flag), out
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _merit(G, Z, D, Hs, fs, row_scale, mu, out):  # type: ignore[no-untyped-def]
+def merit(G, Z, D, Hs, fs, row_scale, mu, out):  # type: ignore[no-untyped-def]
     """The l1 merit ``cost + mu sum_j max(0, -g_j) / row_scale_j`` of each candidate."""
     for p in range(G.shape[0]):
         viol = 0.0
@@ -117,7 +188,7 @@ def _merit(G, Z, D, Hs, fs, row_scale, mu, out):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _max_viol(G, row_scale, out):  # type: ignore[no-untyped-def]
+def max_violation(G, row_scale, out):  # type: ignore[no-untyped-def]
     """The largest scaled violation of each candidate (inf where a row is not finite)."""
     for p in range(G.shape[0]):
         m = 0.0
@@ -131,8 +202,9 @@ def _max_viol(G, row_scale, out):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
-def _difference_jacobian(G, h, J):  # type: ignore[no-untyped-def]
-    """:func:`dtcbf.engines.host.difference_jacobian` from the tangent stencil's rows ``G``."""
+def tangent_jacobian(G, h, J):  # type: ignore[no-untyped-def]
+    """:func:`dtcbf.engines.host.difference_jacobian` from the tangent stencil's rows ``G``
+    (the centre, then ``+h_i e_i``, then ``-h_i e_i``): the Jacobian into ``J``."""
     nz = h.shape[0]
     for r in range(G.shape[1]):
         g0 = G[0, r]
@@ -157,221 +229,303 @@ def _mul(a, b):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
+def tangent(rows, x, k, aux, P, z, h, Zs, Gs, J, xs):  # type: ignore[no-untyped-def]
+    """The tangent stencil at ``z`` (half-widths ``h``) into ``Zs``, its rows into ``Gs`` and
+    the Jacobian into ``J`` (non-finite entries zeroed); ``False`` when the rows entry
+    raised."""
+    central_stencil(z, h, Zs)
+    if not rows_ok(rows, x, k, Zs, aux, P, Gs, xs):
+        return False
+    tangent_jacobian(Gs, h, J)
+    return True
+
+
+@numba.njit(error_model="numpy", cache=True)
+def row_curvature(Gh, lam, hess_step, pairs, nz):  # type: ignore[no-untyped-def]
+    """``-sum_j lam_j hess g_j`` in scaled variables from the rows ``Gh`` of the Hessian
+    stencil (:meth:`~dtcbf.engines.host.HostEvaluator.hessians`: the centre, ``+-e_i``, then
+    the four corners of each of the variable ``pairs``, ``hess_step`` wide); a non-finite
+    difference counts as zero."""
+    M = np.zeros((nz, nz))
+    s2 = hess_step * hess_step
+    base = 1 + 2 * nz
+    for r in range(Gh.shape[1]):
+        if lam[r] == 0.0:
+            continue
+        for i in range(nz):
+            v = (Gh[1 + 2 * i, r] + Gh[2 + 2 * i, r] - 2.0 * Gh[0, r]) / s2
+            M[i, i] -= lam[r] * (v if abs(v) < np.inf else 0.0)
+        for q in range(pairs.shape[0]):
+            i, j = pairs[q, 0], pairs[q, 1]
+            a_, b_ = Gh[base + 4 * q, r], Gh[base + 4 * q + 1, r]
+            c_, d_ = Gh[base + 4 * q + 2, r], Gh[base + 4 * q + 3, r]
+            v = (a_ - b_ - c_ + d_) / (4.0 * s2)
+            v = v if abs(v) < np.inf else 0.0
+            M[i, j] -= lam[r] * v
+            M[j, i] -= lam[r] * v
+    return M
+
+
+@numba.njit(error_model="numpy", cache=True)
+def lagrangian_hessian(  # type: ignore[no-untyped-def]
+    rows, x, k, aux, P, z, D, Hs, lam, curved, hess_step, offsets, pairs, Zh, Gh, xs
+):
+    """The QP's Hessian at ``z``: the cost's ``diag(Hs)``, plus, for ``curved`` rows with a
+    positive multiplier in ``lam``, the positive-semidefinite part of the rows' curvature
+    (:func:`row_curvature` on the Hessian stencil ``offsets``, evaluated into ``Zh``/``Gh``).
+    ``(ok, Hq)``: ``ok`` is ``False`` when the rows entry raised."""
+    nz = D.shape[0]
+    Hq = np.zeros((nz, nz))
+    for i in range(nz):
+        Hq[i, i] = Hs[i]
+    any_lam = False
+    for r in range(lam.shape[0]):
+        if lam[r] > 0:
+            any_lam = True
+    if not (curved and any_lam):
+        return True, Hq
+    for p in range(offsets.shape[0]):
+        for i in range(nz):
+            Zh[p, i] = z[i] + offsets[p, i] * D[i]
+    if not rows_ok(rows, x, k, Zh, aux, P, Gh, xs):
+        return False, Hq
+    Mp = psd(row_curvature(Gh, lam, hess_step, pairs, nz))
+    for i in range(nz):
+        for j in range(nz):
+            Hq[i, j] += Mp[i, j]
+    return True, Hq
+
+
+@numba.njit(error_model="numpy", cache=True)
+def shifted_qp(qp, settings, Hq, grad_f, zeta, A, b, lbs, ubs, shifts, first):  # type: ignore[no-untyped-def]
+    """The QP step's problem ``min 0.5 d'Hq d + grad_f'd`` in ``zeta + d`` with the rows
+    ``A zeta' >= b + shift``, for the ``shifts`` from index ``first`` on until one admits a
+    point (rows kept ``margin * tol`` inside; where that admits nothing -- rows tight
+    against each other, a feasible set that is a single point along some direction -- on the
+    boundary, then relaxed). ``(flag, zeta', lam, b + shift, first', qps)``: ``first'`` the
+    index of the shift an optimum needed (rows tight at one iteration stay tight, and
+    retrying the margin would double the QPs of every later iteration), else ``first``."""
+    nz = zeta.shape[0]
+    rhs0 = np.empty(nz)
+    for i in range(nz):
+        s = 0.0
+        for j in range(nz):
+            s += Hq[i, j] * zeta[j]
+        rhs0[i] = grad_f[i] - s
+    flag = -1
+    shift = 0.0
+    zs = zeta
+    lq = np.empty(0)
+    bs = np.empty(b.shape[0])
+    qps = 0
+    for si in range(first, shifts.shape[0]):
+        shift = shifts[si]
+        for j in range(b.shape[0]):
+            bs[j] = b[j] + shift
+        flag, zs, lq = daqp_solve(qp, settings, Hq, rhs0, A, bs, lbs, ubs)
+        qps += 1
+        if flag != -1:
+            break
+    if solved(flag):
+        for si in range(shifts.shape[0]):
+            if shifts[si] == shift:
+                first = si
+                break
+    return flag, zs, lq, bs, first, qps
+
+
+@numba.njit(error_model="numpy", cache=True)
+def multipliers(lq, live, norms, row_scale, nz, mu):  # type: ignore[no-untyped-def]
+    """The rows' multipliers from the QP's (``lq``: the bounds', then the live rows'), in the
+    rows' own units, and the penalty raised to twice the largest scaled one: ``(lam, mu)``."""
+    R = live.shape[0]
+    lam = np.zeros(R)
+    n_live = 0
+    top = 0.0
+    for r in range(R):
+        if live[r]:
+            lam[r] = abs(lq[nz + n_live]) / norms[r]
+            n_live += 1
+        top = max(top, lam[r] * row_scale[r])
+    return lam, max(mu, PENALTY_FACTOR * top)
+
+
+@numba.njit(error_model="numpy", cache=True)
+def line_search(g, Gt, Zt, zeta, D, Hs, fs, row_scale, mu, grad_f, d, alphas, restoring):  # type: ignore[no-untyped-def]
+    """The first step length ``alphas[a]`` whose rows ``Gt`` at ``Zt`` are accepted, ``a``
+    (``-1``: none). Restoring: the largest violation falls by Armijo's fraction. Otherwise
+    Armijo's test on the merit against the decrease the QP step ``d`` predicts; failing
+    every length, a second chance: a step that reduces the violation and does not raise the
+    merit."""
+    R, n = g.shape[0], alphas.shape[0]
+    one_g = np.empty((1, R))
+    for r in range(R):
+        one_g[0, r] = g[r]
+    one = np.empty(1)
+    vt = np.empty(n)
+    if restoring:
+        max_violation(one_g, row_scale, one)
+        max_violation(Gt, row_scale, vt)
+        for a in range(n):
+            if vt[a] < one[0] * (1 - ARMIJO * alphas[a]):
+                return a
+        return -1
+    z1 = np.empty((1, D.shape[0]))
+    for i in range(D.shape[0]):
+        z1[0, i] = zeta[i] * D[i]
+    merit(one_g, z1, D, Hs, fs, row_scale, mu, one)
+    phi0 = one[0]
+    phit = np.empty(n)
+    merit(Gt, Zt, D, Hs, fs, row_scale, mu, phit)
+    viol0 = 0.0
+    for r in range(R):
+        viol0 += max(0.0, -g[r]) / row_scale[r]
+    pred = 0.0
+    for i in range(D.shape[0]):
+        pred += grad_f[i] * d[i]
+    pred -= mu * viol0
+    for a in range(n):
+        if phit[a] <= phi0 + ARMIJO * alphas[a] * min(pred, 0.0):
+            return a
+    max_violation(Gt, row_scale, vt)
+    max_violation(one_g, row_scale, one)
+    for a in range(n):
+        if vt[a] <= one[0] and phit[a] <= phi0:
+            return a
+    return -1
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _start(z_start, D, lbs, ubs):  # type: ignore[no-untyped-def]
+    """The start in scaled variables, clipped into the bounds (a non-finite entry: 0)."""
+    zeta = np.empty(D.shape[0])
+    for i in range(D.shape[0]):
+        v = min(max(z_start[i] / D[i], lbs[i]), ubs[i])
+        zeta[i] = v if abs(v) < np.inf else 0.0
+    return zeta
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _finite_rows(Gs, g):  # type: ignore[no-untyped-def]
+    """The stencil's centre row ``Gs[0]`` into ``g``; whether it is finite."""
+    finite = True
+    for r in range(g.shape[0]):
+        g[r] = Gs[0, r]
+        if not abs(g[r]) < np.inf:
+            finite = False
+    return finite
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _prepare_rows(J, g, zeta, D, norms, live):  # type: ignore[no-untyped-def]
+    """The linearisation's rows ``A zeta' >= b`` (non-finite Jacobian entries zeroed first);
+    ``(A, b, stationary)``: ``stationary`` when a violated row has no gradient."""
+    for r in range(J.shape[0]):
+        for i in range(J.shape[1]):
+            if not abs(J[r, i]) < np.inf:
+                J[r, i] = 0.0
+    A, b = normalise_rows(g, J, _mul(zeta, D), D, norms, live)
+    stationary = False
+    for r in range(g.shape[0]):
+        if not live[r] and g[r] < 0:
+            stationary = True
+    return A, b, stationary
+
+
+@numba.njit(error_model="numpy", cache=True)
 def sqp_kernel(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, z_start, D, lbs, ubs, Hs, fs, row_scale, tol, margin, grad_step,
     hess_step, offsets, pairs, max_iter, curved, horizon, qp, settings,
 ):  # fmt: skip
-    """:func:`dtcbf.solvers.sqp.sqp` from ``z_start`` with the rows kernel at address
-    ``rows``; the Hessian stencil's ``offsets`` and variable ``pairs`` as
-    :meth:`~dtcbf.engines.host.HostEvaluator.hessians` builds them. Returns ``(z, converged,
-    iterations, reason, flag)``: ``reason`` an index into :data:`REASONS`, ``flag`` DAQP's
-    last exit flag (its message when the QP solver failed)."""
-    nz = D.shape[0]
-    nx = x.shape[0]
-    R = row_scale.shape[0]
-    xs = np.empty((horizon + 1, nx))
-    zeta = np.empty(nz)
-    for i in range(nz):
-        v = min(max(z_start[i] / D[i], lbs[i]), ubs[i])
-        zeta[i] = v if abs(v) < np.inf else 0.0
-    mu = 1.0
-    lam = np.zeros(R)
-    have_lam = False
-    iterations = 0
-    alphas = np.empty(10)
-    for a in range(10):
+    """SQP (module docstring) from ``z_start`` with the rows entry at address ``rows``
+    (its ``x``, ``k``, ``aux``, ``P``) and DAQP's at ``qp`` (with ``settings``); the Hessian
+    stencil's ``offsets`` and variable ``pairs`` as
+    :meth:`~dtcbf.engines.host.HostEvaluator.hessian_stencil_arrays` gives them. Returns ``(z,
+    converged, iterations, reason, flag)``: ``reason`` an index into :data:`REASONS`,
+    ``flag`` DAQP's last exit flag (its message when the QP solver failed)."""
+    nz, R = D.shape[0], row_scale.shape[0]
+    xs = np.empty((horizon + 1, x.shape[0]))  # the rows entry's prediction: not read here
+    zeta = _start(z_start, D, lbs, ubs)
+    mu, lam, iterations, flag, first = INITIAL_PENALTY, np.zeros(R), 0, 0, 0
+    alphas = np.empty(HALVINGS)
+    for a in range(HALVINGS):
         alphas[a] = 0.5**a
-    shifts = np.array([margin * tol, 0.0, -0.5 * tol])
-    first_shift = 0
+    shifts = np.array([margin * tol, 0.0, -RELAXATION * tol])
     h = grad_step * D
-    # the tangent at zeta
-    Zs = np.empty((1 + 2 * nz, nz))
-    Gs = np.empty((1 + 2 * nz, R))
-    J = np.empty((R, nz))
-    central_stencil(_mul(zeta, D), h, Zs)
-    if not _rows(rows, x, k, Zs, aux, P, Gs, xs):
-        return _mul(zeta, D), False, iterations, _RAISED, 0
-    _difference_jacobian(Gs, h, J)
-    g = Gs[0].copy()
-    flag = 0
-    for r in range(R):
-        if not abs(g[r]) < np.inf:
-            return _mul(zeta, D), False, 0, _NOT_FINITE, 0
-    Zh = np.empty((offsets.shape[0], nz))
-    Gh = np.empty((offsets.shape[0], R))
-    Zt = np.empty((10, nz))
-    Gt = np.empty((10, R))
-    phit = np.empty(10)
-    vt = np.empty(10)
-    one = np.empty(1)
-    norms = np.empty(R)
-    live = np.empty(R, dtype=np.bool_)
-    for _ in range(max_iter):
-        for r in range(R):
-            for i in range(nz):
-                if not abs(J[r, i]) < np.inf:
-                    J[r, i] = 0.0
-        A, b = normalise_rows(g, J, _mul(zeta, D), D, norms, live)
-        for r in range(R):
-            if not live[r] and g[r] < 0:
-                return _mul(zeta, D), False, iterations, _STATIONARY, flag
-        Hq = np.zeros((nz, nz))
-        for i in range(nz):
-            Hq[i, i] = Hs[i]
-        any_lam = False
-        for r in range(R):
-            if lam[r] > 0:
-                any_lam = True
-        if curved and have_lam and any_lam:
-            # the rows' Hessians in scaled variables (HostEvaluator.hessians)
-            z = _mul(zeta, D)
-            for p in range(offsets.shape[0]):
-                for i in range(nz):
-                    Zh[p, i] = z[i] + offsets[p, i] * D[i]
-            if not _rows(rows, x, k, Zh, aux, P, Gh, xs):
-                return _mul(zeta, D), False, iterations, _RAISED, 0
-            M = np.zeros((nz, nz))
-            s2 = hess_step * hess_step
-            for r in range(R):
-                if lam[r] == 0.0:
-                    continue
-                for i in range(nz):
-                    v = (Gh[1 + 2 * i, r] + Gh[2 + 2 * i, r] - 2.0 * Gh[0, r]) / s2
-                    M[i, i] -= lam[r] * (v if abs(v) < np.inf else 0.0)
-                base = 1 + 2 * nz
-                for q in range(pairs.shape[0]):
-                    i, j = pairs[q, 0], pairs[q, 1]
-                    a_, b_ = Gh[base + 4 * q, r], Gh[base + 4 * q + 1, r]
-                    c_, d_ = Gh[base + 4 * q + 2, r], Gh[base + 4 * q + 3, r]
-                    v = (a_ - b_ - c_ + d_) / (4.0 * s2)
-                    v = v if abs(v) < np.inf else 0.0
-                    M[i, j] -= lam[r] * v
-                    M[j, i] -= lam[r] * v
-            Mp = _psd(M)
-            for i in range(nz):
-                for j in range(nz):
-                    Hq[i, j] += Mp[i, j]
+    Zs, Gs = np.empty((1 + 2 * nz, nz)), np.empty((1 + 2 * nz, R))
+    J, g = np.empty((R, nz)), np.empty(R)
+    Zh, Gh = np.empty((offsets.shape[0], nz)), np.empty((offsets.shape[0], R))
+    Zt, Gt = np.empty((HALVINGS, nz)), np.empty((HALVINGS, R))
+    norms, live = np.empty(R), np.empty(R, dtype=np.bool_)
+    reason = _LIMIT  # one exit, after the loop (the kernel stays small enough to optimise)
+    for it in range(max_iter + 1):  # the tangent at the start, then after each step
+        if not tangent(rows, x, k, aux, P, _mul(zeta, D), h, Zs, Gs, J, xs):
+            reason, flag = _RAISED, 0
+            break
+        if not _finite_rows(Gs, g):
+            reason = _NOT_FINITE if it == 0 else _DOMAIN
+            break
+        if it == max_iter:
+            break
+        A, b, stationary = _prepare_rows(J, g, zeta, D, norms, live)
+        if stationary:
+            reason = _STATIONARY
+            break
+        ok, Hq = lagrangian_hessian(
+            rows, x, k, aux, P, _mul(zeta, D), D, Hs, lam, curved, hess_step, offsets, pairs,
+            Zh, Gh, xs,
+        )  # fmt: skip
+        if not ok:
+            reason, flag = _RAISED, 0
+            break
         grad_f = np.empty(nz)
         for i in range(nz):
             grad_f[i] = Hs[i] * zeta[i] + fs[i]
-        rhs0 = np.empty(nz)
-        for i in range(nz):
-            s = 0.0
-            for j in range(nz):
-                s += Hq[i, j] * zeta[j]
-            rhs0[i] = grad_f[i] - s
-        flag = -1
-        shift = 0.0
-        zs = zeta
-        lq = lam
-        bs = np.empty(b.shape[0])
-        for si in range(first_shift, 3):
-            shift = shifts[si]
-            for j in range(b.shape[0]):
-                bs[j] = b[j] + shift
-            flag, zs, lq = _solve(qp, settings, Hq, rhs0, A, bs, lbs, ubs)
-            iterations += 1
-            if flag != -1:
+        flag, target, lq, b, first, qps = shifted_qp(
+            qp, settings, Hq, grad_f, zeta, A, b, lbs, ubs, shifts, first
+        )
+        iterations += qps
+        restoring = flag == -1
+        if restoring:
+            ok, target = min_max_step(qp, settings, A, b, lbs, ubs, zeta)
+            if not ok:
+                reason = _QP_FAILURE
                 break
-        optimal = flag == 1 or flag == 2
-        if optimal:
-            for si in range(3):
-                if shifts[si] == shift:
-                    first_shift = si
-                    break
-        b = bs
-        restoring = False
-        if flag == -1:
-            ok_mm, target = _min_max_violation(qp, settings, A, b, lbs, ubs, zeta)
-            if not ok_mm:
-                return _mul(zeta, D), False, iterations, _QP_FAILURE, flag
-            restoring = True
-        elif not optimal:
-            return _mul(zeta, D), False, iterations, _SOLVER, flag
+        elif not solved(flag):
+            reason = _SOLVER
+            break
         else:
-            target = zs
-            lam = np.zeros(R)
-            n_live = 0
-            top = 0.0
-            for r in range(R):
-                if live[r]:
-                    lam[r] = abs(lq[nz + n_live]) / norms[r]
-                    n_live += 1
-                top = max(top, lam[r] * row_scale[r])
-            have_lam = True
-            mu = max(mu, 2.0 * top)
+            lam, mu = multipliers(lq, live, norms, row_scale, nz, mu)
         d = np.empty(nz)
-        for i in range(nz):
-            d[i] = target[i] - zeta[i]
         dmax = 0.0
         for i in range(nz):
+            d[i] = target[i] - zeta[i]
             dmax = max(dmax, abs(d[i]))
-        if dmax <= 1e-9 and not restoring:
-            return _mul(zeta, D), True, iterations, _CONVERGED, flag
-        for a in range(10):
+        if dmax <= CONVERGED_STEP and not restoring:
+            reason = _CONVERGED
+            break
+        for a in range(HALVINGS):
             for i in range(nz):
                 Zt[a, i] = (zeta[i] + alphas[a] * d[i]) * D[i]
-        if not _rows(rows, x, k, Zt, aux, P, Gt, xs):
-            return _mul(zeta, D), False, iterations, _RAISED, 0
-        first_ok = -1
-        one_g = np.empty((1, R))
-        for r in range(R):
-            one_g[0, r] = g[r]
-        if restoring:
-            _max_viol(one_g, row_scale, one)
-            v0 = one[0]
-            _max_viol(Gt, row_scale, vt)
-            for a in range(10):
-                if vt[a] < v0 * (1 - 1e-4 * alphas[a]):
-                    first_ok = a
-                    break
-        else:
-            z1 = np.empty((1, nz))
-            for i in range(nz):
-                z1[0, i] = zeta[i] * D[i]
-            _merit(one_g, z1, D, Hs, fs, row_scale, mu, one)
-            phi0 = one[0]
-            _merit(Gt, Zt, D, Hs, fs, row_scale, mu, phit)
-            viol0 = 0.0
-            for r in range(R):
-                viol0 += max(0.0, -g[r]) / row_scale[r]
-            pred = 0.0
-            for i in range(nz):
-                pred += grad_f[i] * d[i]
-            pred -= mu * viol0
-            for a in range(10):
-                if phit[a] <= phi0 + 1e-4 * alphas[a] * min(pred, 0.0):
-                    first_ok = a
-                    break
-            if first_ok < 0:
-                _max_viol(Gt, row_scale, vt)
-                _max_viol(one_g, row_scale, one)
-                for a in range(10):
-                    if vt[a] <= one[0] and phit[a] <= phi0:
-                        first_ok = a
-                        break
-        tiny = not restoring and dmax <= 1e-6
+        if not rows_ok(rows, x, k, Zt, aux, P, Gt, xs):
+            reason, flag = _RAISED, 0
+            break
+        first_ok = line_search(g, Gt, Zt, zeta, D, Hs, fs, row_scale, mu, grad_f, d, alphas,
+                               restoring)  # fmt: skip
+        tiny = not restoring and dmax <= TINY_STEP
         if first_ok < 0 or (tiny and first_ok > 0):
-            if tiny:
-                return _mul(zeta, D), True, iterations, _RESOLUTION, flag
-            why = _STALLED if restoring else _LINE_SEARCH
-            return _mul(zeta, D), False, iterations, why, flag
+            # tiny: the merit's change is rounding, a KKT point to the model's resolution
+            reason = _RESOLUTION if tiny else (_STALLED if restoring else _LINE_SEARCH)
+            break
         a = alphas[first_ok]
         step = 0.0
         for i in range(nz):
             zeta[i] = min(max(zeta[i] + a * d[i], lbs[i]), ubs[i])
             step = max(step, abs(a * d[i]))
-        if step <= 1e-12:
-            return _mul(zeta, D), False, iterations, _VANISHED, flag
-        central_stencil(_mul(zeta, D), h, Zs)
-        if not _rows(rows, x, k, Zs, aux, P, Gs, xs):
-            return _mul(zeta, D), False, iterations, _RAISED, 0
-        _difference_jacobian(Gs, h, J)
-        for r in range(R):
-            g[r] = Gs[0, r]
-            if not abs(g[r]) < np.inf:
-                return _mul(zeta, D), False, iterations, _DOMAIN, flag
-    return _mul(zeta, D), False, iterations, _LIMIT, flag
+        if step <= VANISHED_STEP:
+            reason = _VANISHED
+            break
+    return _mul(zeta, D), reason <= _RESOLUTION, iterations, reason, flag
 
 
 def load() -> None:

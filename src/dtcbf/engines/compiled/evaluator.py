@@ -55,8 +55,9 @@ class CompiledEvaluator(HostEvaluator):
         return self._agreed and self.fallback is None
 
     def make_entry(self) -> Any:
-        """The kernel's C entry (:mod:`dtcbf.engines.compiled.rows_abi`), compiled on first use (about 0.5 s
-        per structure); the compiled first pass and SQP call the kernel through it."""
+        """The kernel's C entry (:mod:`dtcbf.engines.compiled.rows_abi`), compiled on first use
+        (about 0.5 s per structure); the compiled first pass and the SQP kernel call the rows
+        kernel through it (:meth:`sqp_entry`)."""
         if self.entry is None:
             from ...solvers import sqp_compiled
             from . import first_pass
@@ -69,47 +70,34 @@ class CompiledEvaluator(HostEvaluator):
         return self.entry
 
     def hessian_stencil_arrays(self, step: float) -> tuple[np.ndarray, np.ndarray]:
-        """The Hessian stencil's offsets and its variable pairs as an ``(n, 2)`` int64 array,
-        as the compiled SQP takes them (built once per ``step``)."""
+        """:meth:`HostEvaluator.hessian_stencil_arrays`, the pairs' array built once per
+        ``step`` (the compiled first pass takes it every step)."""
         offsets, pairs = self._hessian_stencil(step)
         arr = self._pairs.get(step)
         if arr is None:
             arr = self._pairs[step] = np.array(pairs, dtype=np.int64).reshape(-1, 2)
         return offsets, arr
 
-    def compiled_sqp(
-        self, ctx: StepContext, z_start: np.ndarray, options: Any, row_scale: np.ndarray,
-        curved: bool,
-    ) -> Any:  # fmt: skip
-        """:func:`dtcbf.solvers.sqp.sqp` compiled (:mod:`dtcbf.solvers.sqp_compiled`), or
-        ``None``: the C entry not compiled yet (it is then wanted: :attr:`entry_wanted`), the
-        rows not checked yet, the native QP off, or the kernel raised (the Python SQP repeats
-        the start on the host and reports it)."""
+    def sqp_entry(self, ctx: StepContext) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """What the SQP kernel (:func:`dtcbf.solvers.sqp.sqp`) reads the rows through: the
+        kernel's C entry's address, the flat auxiliary states and the kernel's parameters;
+        ``None`` while the rows are not checked against the host's, or while the entry is not
+        made (it is then wanted, :attr:`entry_wanted`, when DAQP's C entry is on: the filter
+        makes it once steps have paid for it) -- the SQP then reads the rows through
+        :meth:`rows`."""
         from ...solvers.daqp_native import native
-        from ...solvers.qp import _FLAGS
-        from ...solvers.sqp import SQPResult
-        from ...solvers.sqp_compiled import RAISED, REASONS, SOLVER_FAILED, sqp_kernel
 
         if not self.kernel_ready:
             return None
-        nat = native()
-        if self.entry is None or nat is None:
-            self.entry_wanted = nat is not None
+        if self.entry is None:
+            self.entry_wanted = native() is not None
             return None
-        offsets, pairs = self.hessian_stencil_arrays(options.hess_step)
-        z, converged, its, reason, flag = sqp_kernel(
-            self.entry.address, ctx.x, ctx.k, self._flat(ctx.aux), self.kernel.P,
-            np.ascontiguousarray(z_start, dtype=float), ctx.D, ctx.lbs, ctx.ubs, ctx.Hs, ctx.fs,
-            np.ascontiguousarray(row_scale, dtype=float), options.tol, options.margin,
-            options.grad_step, options.hess_step, offsets, pairs, options.max_iter,
-            bool(curved), self.horizon, nat.address, nat.settings,
-        )  # fmt: skip
-        if reason == RAISED:
-            return None
-        text = REASONS[reason]
-        if reason == SOLVER_FAILED:
-            text = f"DAQP: {_FLAGS.get(int(flag), f'exit flag {int(flag)}')}"
-        return SQPResult(z, bool(converged), int(its), text)
+        return self.entry.address, self._flat(ctx.aux), self.kernel.P
+
+    def flat_aux(self, aux: tuple[Any, ...]) -> np.ndarray:
+        """The blocks' auxiliary states flattened as the kernel reads them (kept for the
+        last ``aux`` seen: a filter's steps mostly pass the same tuple)."""
+        return self._flat(aux)
 
     def _flat(self, aux: tuple[Any, ...]) -> np.ndarray:
         if aux is not self._aux_key:

@@ -1,6 +1,6 @@
 """A filter's rows kernel behind a C entry, so generic compiled code can call it.
 
-The compiled step (:mod:`dtcbf.engines.compiled.first_pass`) and the compiled SQP
+The compiled step (:mod:`dtcbf.engines.compiled.first_pass`) and the SQP kernel
 (:mod:`dtcbf.solvers.sqp_compiled`) are the same for every filter; only the rows kernel
 (:mod:`dtcbf.engines.compiled`) is generated per structure. Linking a kernel into them would make
 Numba optimise them anew for every structure (seconds each); instead each kernel gets a small C
@@ -14,8 +14,10 @@ The adapter's C signature::
                double *P, int64 n_P, double *G, double *xs)
 
 It returns 0, or 1 when the kernel raised (a user's index past the state, a step returning
-a state of another size): the caller then hands the step to the Python path, which repeats
-the evaluation on the host and reports the error.
+a state of another size): the caller then repeats the evaluation on the host, which reports
+the error (the first pass hands the step to the Python path; the SQP repeats its start on
+the Python rows entry of the same signature, :mod:`dtcbf.solvers.entries`, which is also how
+it reads the host engine's rows).
 """
 
 from __future__ import annotations
