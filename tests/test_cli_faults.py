@@ -363,16 +363,18 @@ def _interrupt_reported_as(kind):
     return call
 
 
-def test_an_interrupt_inside_the_compiled_first_pass_is_not_a_failure():
+def test_an_interrupt_inside_the_compiled_first_pass_is_not_a_failure(monkeypatch):
     """Numba's compiled code calls Python to unpickle its constants; an interrupt raised there
     comes out as another exception. The filter's fallback for a first pass that failed must not
     take it for one (it did: a Sec. V-D run finished with exit 0 after its Ctrl-C)."""
+    from dtcbf.filter import fast_path
+
     spec = hocbf.run_specs(hocbf.Config())[0]
     f = spec.filter  # on the compiled engine, whichever the test runs on
     flt = dtcbf.SafetyFilter(f.system, f.blocks, u_min=f.u_min, u_max=f.u_max, engine="compiled")
     flt.prepare(spec.x0)
-    assert flt._fp is not None
-    flt._fp = _interrupt_reported_as(SystemError)
+    assert flt.fast_path == "ready"
+    monkeypatch.setattr(fast_path, "first_pass", _interrupt_reported_as(SystemError))
     with pytest.raises(KeyboardInterrupt):
         flt.solve(spec.x0, np.zeros(3))
 

@@ -114,8 +114,9 @@ def test_compiled_rows_equal_the_hosts(monkeypatch, name, rng):
     assert flt_c.engine == "compiled" and flt_h.engine == "host"
     x = case.x0
     for _ in range(5):
-        lo = np.where(np.isfinite(flt_c._lower), flt_c._lower, -1.0)
-        hi = np.where(np.isfinite(flt_c._upper), flt_c._upper, 1.0)
+        box = flt_c.build(x, np.zeros(flt_c.system.nu))  # the bounds of z = (u, extras)
+        lo = np.where(np.isfinite(box.lower), box.lower, -1.0)
+        hi = np.where(np.isfinite(box.upper), box.upper, 1.0)
         z = rng.uniform(lo, hi)
         gc, gh = flt_c.rows_at(x, z), flt_h.rows_at(x, z)
         np.testing.assert_allclose(gc, gh, rtol=1e-12, atol=1e-12 * np.abs(gh).max())
@@ -206,15 +207,22 @@ def test_reproduced_adaptive_counts_are_the_same_on_both_engines(monkeypatch):
 
 
 def test_prepare_does_the_one_time_work(no_default):
-    """After prepare(x0) the first real step costs what the others cost (no compilation, no
-    first-rows check), and prepare changed no state."""
+    """After prepare(x0) the first real step is decided by the compiled first pass (nothing
+    left to compile, the compiled rows already checked against the host's), the relative
+    degrees are not checked again, and prepare changed no state."""
     case = CASES["example1"]()
     flt = case.filter
     flt.prepare(case.x0)
-    assert flt._ev is not None and flt._ev._agreed and flt._rd_checked
+    assert flt.engine == "compiled" and flt.fast_path == "ready"
     assert flt.aux == (None,)
+    before = dict(flt.paths)
+
+    def checked_again(*args, **kw):
+        raise AssertionError("the relative degree was checked again")
+
+    flt.check_relative_degree = checked_again
     res = flt.solve(case.x0, case.nominal(0, case.x0), 0)
-    assert res.feasible and res.solve_time < 0.05
+    assert res.feasible and flt.paths["first-pass"] == before["first-pass"] + 1
 
 
 @pytest.mark.parametrize("engine", ["compiled", "host"])

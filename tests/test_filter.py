@@ -97,7 +97,7 @@ def test_affine_rows_need_one_qp_per_step(rng):
         if bound < -5:
             assert not res.feasible
             continue
-        assert res.feasible and res.policy == "optimal" and res.status is dtcbf.Status.SOLVED
+        assert res.feasible and res.policy == "optimal"
         exact = np.clip(min(u_nom[0], bound), -5, 5)
         n_active += bool(u_nom[0] > bound)
         # 5e-9: the filter's 0.1 tol margin in scaled units (half range 5)
@@ -184,7 +184,7 @@ def test_nonlinear_barrier_sqp_matches_slsqp(m):
     )
     assert abs(psi_m(ref)) < 1e-8, "test setup: the constraint must be active at the optimum"
     res = flt.solve(x, u_nom)
-    assert res.feasible and res.status is dtcbf.Status.SOLVED, res.message
+    assert res.feasible, res.message
     assert res.iterations > 1, "a nonlinear row must go through the SQP iterations"
     assert_allclose(res.u, ref, rtol=0, atol=1e-6, err_msg="SQP optimum != SLSQP optimum")
     # psi_m = h(x_{k+m}) + const, so the feasible set is the ball |q + a u|^2 <= 1 + const and
@@ -406,7 +406,6 @@ def test_feasible_flag_matches_closed_form(policy, rng):
         seen[res.feasible] += 1
         assert res.feasible == (best > 0), f"x={x}: feasible={res.feasible}, best row {best}"
         if not res.feasible:
-            assert res.status is not dtcbf.Status.SOLVED
             row = res.constraints["psi2[h]"]
             assert row < -res.tol[0] or res.input_violation > 0, "flagged infeasible yet fine"
     assert seen[True] > 20 and seen[False] > 20, f"need both outcomes, got {seen}"

@@ -4,6 +4,7 @@ the Python path, bit for bit, whatever decides the step."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import daqp
 import numpy as np
@@ -15,7 +16,7 @@ import dtcbf
 from conftest import unicycle_system
 from dtcbf.bench import CASES
 from dtcbf.engines.compiled import first_pass as fused
-from dtcbf.filter import FilterResult, Status
+from dtcbf.filter import FilterResult, Status, fast_path
 from dtcbf.solvers import daqp_native, qp
 
 BOTH_ENGINES = False  # the first pass is the compiled engine's; each test picks its engine
@@ -131,12 +132,12 @@ def test_first_pass_gives_the_python_paths_steps_bit_for_bit(monkeypatch, name):
     for on in (True, False):
         case = CASES[name]()
         assert case.filter.engine == "compiled"
-        case.filter._fp_off = not on
+        case.filter.options = replace(case.filter.options, first_pass=on)
         case.filter.prepare(case.x0)  # compiles the paths the dry step wants
         steps = min(case.steps, 120)
         runs.append(_closed_loop(case.filter, case.system, case.x0, case.nominal, steps))
         # in use once a step was decided by the exact QP or by the search's first start
-        assert (case.filter._fp is not None) == on
+        assert (case.filter.paths["first-pass"] > 0) == on
     _same(*runs)
 
 
@@ -166,7 +167,7 @@ def test_first_pass_on_random_linear_systems_is_the_python_path(seed, nu, m):
             system, cbfs, u_min=-u_max, u_max=u_max, engine="compiled",
             check_relative_degree=False,  # the degree does not matter here: the same rows
         )  # fmt: skip
-        flt._fp_off = not on
+        flt.options = replace(flt.options, first_pass=on)
         flt.prepare(np.zeros(nx))  # compiles the paths the dry step wants
         r2 = np.random.default_rng(seed + 7)
         out = []
@@ -209,39 +210,75 @@ def test_result_built_directly_equals_the_dataclass():
         delta=z[:0], constraints={"h": 1.0}, violation=0.0, input_violation=0.0, tol=z,
         solve_time=1e-5, iterations=1, diagnosis=None, aux=(None,), aux_next=(None,),
     )  # fmt: skip
-    fast, slow = FilterResult._of(**fields), FilterResult(**fields)
+    fast, slow = FilterResult.from_fields(**fields), FilterResult(**fields)
     assert repr(fast) == repr(slow)
     assert fast.starts == 0 and fast.search_budget_hit is False and fast.report == {}
     with pytest.raises(AttributeError):
         fast.u = z  # still frozen
 
 
-# -- the compiled SQP -------------------------------------------------------------------------
+# -- the SQP kernel, on either engine ---------------------------------------------------------
 
 
-def _with_python_sqp(flt):
-    """The filter's SQP in Python: the kernel's C entry never made."""
+def _without_the_entry(flt):
+    """The compiled engine with its kernel's C entry never made and the first pass off: the
+    SQP kernel reads the rows through the Python rows entry (``CompiledEvaluator.rows``)."""
     flt.engine  # noqa: B018
     flt._ev.make_entry = lambda: None
-    flt._fp_off = True
+    flt.options = replace(flt.options, first_pass=False)
     return flt
 
 
+def _record_sqp(monkeypatch):
+    """Every call of :func:`dtcbf.solvers.sqp.sqp` from the filter, as ``(ctx, z_start,
+    row_scale, curved, result)``."""
+    import sys
+
+    import dtcbf.solvers.sqp as sqp_module
+
+    real, calls = sqp_module.sqp, []
+
+    def spy(ctx, ev, z, options, row_scale, *, curved=True):
+        r = real(ctx, ev, z, options, row_scale, curved=curved)
+        calls.append((ctx, np.array(z), np.array(row_scale), curved, r))
+        return r
+
+    for name, mod in list(sys.modules.items()):
+        if (name == "dtcbf" or name.startswith("dtcbf.")) and getattr(mod, "sqp", None) is real:
+            monkeypatch.setattr(mod, "sqp", spy)
+    return real, calls
+
+
 @pytest.mark.parametrize("name", ["adaptive", "unicycle"])
-def test_compiled_sqp_takes_the_python_sqps_steps(monkeypatch, name):
-    """Curved rows (the gain CLF, the obstacle): the compiled SQP takes the same iterations to
-    the same points as the Python SQP (to rounding: its sums run in a fixed order)."""
+def test_host_and_compiled_engines_take_the_same_sqp_steps(monkeypatch, name):
+    """Curved rows (the gain CLF, the obstacle): every SQP call of a compiled closed loop
+    (the rows kernel's C entry) repeated on the host engine's rows (the Python rows entry)
+    takes the same iterations to the same point and stops for the same reason -- one SQP, so
+    the points differ only where the host's rows differ from the kernel's in rounding (to
+    1e-12 scaled units: measured 1.5e-12 at worst, most calls bit for bit); and through the
+    compiled evaluator's rows in Python (the entry hidden), bit for bit."""
+    from dtcbf.engines.host import HostEvaluator
+
     monkeypatch.setenv("DTCBF_ENGINE", "compiled")
-    runs = []
-    for compiled_sqp in (True, False):
-        case = CASES[name]()
-        flt = case.filter if compiled_sqp else _with_python_sqp(case.filter)
-        flt.prepare(case.x0)
-        assert (flt._ev.entry is not None) == compiled_sqp
-        runs.append(_closed_loop(flt, case.system, case.x0, case.nominal, 150))
-    for a, b in zip(*runs):
-        np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-12)
-        assert a[1:5] == b[1:5]
+    sqp, calls = _record_sqp(monkeypatch)
+    case = CASES[name]()
+    flt = case.filter
+    flt.options = replace(flt.options, first_pass=False)  # every start through sqp()
+    flt.prepare(case.x0)
+    ev = flt._ev
+    assert ev.entry is not None
+    _closed_loop(flt, case.system, case.x0, case.nominal, 150)
+    assert len(calls) >= 150
+    host = HostEvaluator(flt.system, flt.blocks)
+    for ctx, z, row_scale, curved, r in calls:
+        h = sqp(ctx, host, z, flt.options, row_scale, curved=curved)
+        assert (h.iterations, h.converged, h.reason) == (r.iterations, r.converged, r.reason)
+        np.testing.assert_allclose(h.z / ctx.D, r.z / ctx.D, rtol=0, atol=1e-11)
+    monkeypatch.setattr(ev, "sqp_entry", lambda ctx: None)
+    for ctx, z, row_scale, curved, r in calls:
+        p = sqp(ctx, ev, z, flt.options, row_scale, curved=curved)
+        np.testing.assert_array_equal(p.z, r.z)
+        assert (p.iterations, p.converged, p.reason) == (r.iterations, r.converged, r.reason)
 
 
 _OBSTACLE = dtcbf.Barrier(lambda x: (x[0] - 1.0) ** 2 + (x[1] - 0.2) ** 2 - 0.25, name="obs")
@@ -254,37 +291,39 @@ _UNICYCLE = unicycle_system()  # one structure for every example: compiled once
     v=st.floats(0.0, 2.0), u1=st.floats(-5.0, 5.0), u2=st.floats(-5.0, 5.0),
     g1=st.floats(0.05, 0.95), g2=st.floats(0.05, 0.95), bound=st.floats(0.2, 4.0),
 )  # fmt: skip
-def test_compiled_sqp_verdicts_equal_the_python_sqps(px, py, th, v, u1, u2, g1, g2, bound):
+def test_sqp_verdicts_equal_whatever_entry_reads_the_rows(px, py, th, v, u1, u2, g1, g2, bound):
     """Random states, nominal inputs, gains and bounds of one structure (curved rows): with
-    the first pass, the same result as the compiled SQP alone, bit for bit; with the Python
-    SQP, the same verdict, status and policy, and the input to SQP's resolution."""
+    the first pass, the same result as the SQP alone on the rows kernel's C entry, bit for
+    bit; and that the same as the SQP on the Python rows entry (the entry never made)."""
     x, un = np.array([px, py, th, v]), np.array([u1, u2])
     out = []
-    for mode in ("first pass", "compiled SQP", "Python SQP"):
+    for mode in ("first pass", "rows kernel's entry", "Python rows entry"):
         flt = dtcbf.SafetyFilter(
             _UNICYCLE, [dtcbf.HighOrderCBF(_OBSTACLE, gammas=(g1, g2))],
             u_min=[-bound, -bound], u_max=[bound, bound], engine="compiled",
         )  # fmt: skip
-        if mode == "Python SQP":
-            _with_python_sqp(flt)
+        if mode == "Python rows entry":
+            _without_the_entry(flt)
         flt.prepare(x)
-        flt._fp_off = mode != "first pass"
+        flt.options = replace(flt.options, first_pass=mode == "first pass")
         r = flt.solve(x, un)
         out.append((r.u, r.feasible, r.status, r.policy, r.iterations, r.starts))
-    # the first pass takes the Python path's decisions bit for bit; the compiled SQP's sums
-    # run in another order, so its iterates equal the Python SQP's to rounding, which near
-    # the end of a search can change where it stops within its resolution (1e-6 scaled)
+    assert flt._ev.entry is None  # the last filter read the rows through the Python entry
+    # the first pass takes the Python path's decisions bit for bit, and the SQP is one
+    # kernel whichever entry gives it the (same) rows
     np.testing.assert_array_equal(out[0][0], out[1][0])
     assert out[0][1:] == out[1][1:]
-    np.testing.assert_allclose(out[1][0], out[2][0], rtol=0, atol=1e-6 * bound)
-    assert out[1][1:4] == out[2][1:4]
+    np.testing.assert_array_equal(out[1][0], out[2][0])
+    assert out[1][1:] == out[2][1:]
 
 
-def test_a_kernel_raising_inside_the_compiled_sqp_is_reported():
-    """An index past the state inside the compiled SQP: the kernel's C entry returns a
-    status, the compiled SQP gives the start back, and the Python SQP repeats it on the host,
-    whose error names the barrier."""
-    from dtcbf.solvers.sqp import sqp
+@pytest.mark.parametrize("engine", ["host", "compiled"])
+def test_a_users_error_inside_the_sqp_is_raised_as_on_the_host(monkeypatch, engine):
+    """An index past the state inside the SQP: the library's error naming the barrier, as the
+    host raises it. On the host engine the Python rows entry keeps the exception and the SQP
+    re-raises it; on the compiled engine the kernel's C entry returns a status, and the SQP
+    repeats the start on the Python rows entry, which raises it."""
+    import dtcbf.solvers.sqp as sqp_module
 
     def h(x):
         i = 0 if x[3] < 5.0 else 7  # index 7 of a 4-state vector past a speed of 5
@@ -292,21 +331,103 @@ def test_a_kernel_raising_inside_the_compiled_sqp_is_reported():
 
     flt = dtcbf.SafetyFilter(
         unicycle_system(), [dtcbf.HighOrderCBF(dtcbf.Barrier(h, name="bad"), gammas=(0.3, 0.3))],
-        u_min=[-2.0, -20.0], u_max=[2.0, 20.0], engine="compiled", check_relative_degree=False,
+        u_min=[-2.0, -20.0], u_max=[2.0, 20.0], engine=engine, check_relative_degree=False,
     )  # fmt: skip
+    sqp, calls = _record_sqp(monkeypatch)
     x = np.array([0.0, 0.0, 0.0, 1.0])
+    flt.options = replace(flt.options, first_pass=False)
     flt.prepare(x)
-    ev = flt._ev
-    assert ev.entry is not None  # the dry step ran SQP: the compiled SQP is in use
     assert flt.solve(x, np.array([0.0, 0.0])).feasible
-    bad = flt._context(np.array([0.0, 0.0, 0.0, 4.99]), 0, flt.aux, np.array([0.0, 20.0]))
-    scale = np.ones(flt.n_rows)
-    assert ev.compiled_sqp(bad, bad.z0, flt.options, scale, True) is None
+    assert calls and (flt._ev.entry is not None) == (engine == "compiled")
+    kernel, entries = sqp_module.sqp_kernel, []
+
+    def spy(*args):
+        entries.append(args[0])  # the rows entry's address
+        return kernel(*args)
+
+    monkeypatch.setattr(sqp_module, "sqp_kernel", spy)
+    ctx, _, row_scale, _, _ = calls[-1]
+    bad = replace(ctx, x=np.array([0.0, 0.0, 0.0, 4.99]))  # 5.99 one step on at u = (0, 20)
     with pytest.raises(dtcbf.DTCBFError, match="barrier 'bad' failed.*IndexError"):
-        sqp(bad, ev, bad.z0, flt.options, scale)
+        sqp(bad, flt._ev, np.array([0.0, 20.0]), flt.options, row_scale)
+    assert len(set(entries)) == len(entries) == (2 if engine == "compiled" else 1)
 
 
-def test_short_lived_filters_do_not_compile_the_paths_long_runs_do():
+def test_an_interrupt_inside_the_sqp_is_an_interrupt(monkeypatch):
+    """A Ctrl-C while the Python rows entry runs a user's function (the host engine) comes out
+    of the step as :class:`KeyboardInterrupt` (not a status, not a library error); and so
+    does another exception raised after the command line's handler counted an interrupt."""
+    import dtcbf.solvers.sqp as sqp_module
+    from dtcbf import _interrupts
+
+    failing = []  # what the barrier raises, once set
+
+    def h(x):
+        if failing:
+            raise failing[0]
+        return (x[0] - 1.0) ** 2 + (x[1] - 0.2) ** 2 - 0.25
+
+    flt = dtcbf.SafetyFilter(
+        unicycle_system(), [dtcbf.HighOrderCBF(dtcbf.Barrier(h, name="bad"), gammas=(0.3, 0.3))],
+        u_min=[-2.0, -20.0], u_max=[2.0, 20.0], engine="host", check_relative_degree=False,
+    )  # fmt: skip
+    x, un = np.array([0.0, 0.0, 0.0, 1.0]), np.array([0.0, 0.0])
+    assert flt.solve(x, un).feasible
+    kernel = sqp_module.sqp_kernel
+
+    def arm(*args):  # the barrier fails once the SQP has started (its probe done)
+        failing.append(make())
+        return kernel(*args)
+
+    monkeypatch.setattr(sqp_module, "sqp_kernel", arm)
+    make: type[BaseException] = KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        flt.solve(x, un)
+    failing.clear()
+    monkeypatch.setattr(_interrupts, "_INTERRUPTS", [0])
+
+    class Counted(RuntimeError):
+        def __init__(self) -> None:
+            _interrupts.note_interrupt()  # the handler counted a Ctrl-C meanwhile
+            super().__init__("cut short")
+
+    make = Counted
+    with pytest.raises(KeyboardInterrupt):
+        flt.solve(x, un)
+    failing.clear()
+    monkeypatch.setattr(sqp_module, "sqp_kernel", kernel)
+    assert flt.solve(x, un).feasible  # nothing left behind
+
+
+@pytest.mark.parametrize("engine", ["host", "compiled"])
+def test_the_sqp_runs_with_daqps_c_entry_off(monkeypatch, engine):
+    """An unverified DAQP version (``native()`` off): the SQP kernel solves its QPs through
+    the Python QP entry (``daqp.solve``), taking the same steps as through DAQP's C entry,
+    bit for bit (one solver; the self-test checks the two agree exactly)."""
+    from dtcbf.solvers import entries
+
+    monkeypatch.setenv("DTCBF_ENGINE", engine)
+    made = []
+    real = entries.PythonEntries.daqp
+
+    def daqp_entry(self):
+        made.append(True)
+        return real(self)
+
+    runs = []
+    for off in (False, True):
+        if off:
+            monkeypatch.setattr(daqp_native, "_STATE", [None])
+            monkeypatch.setattr(entries.PythonEntries, "daqp", daqp_entry)
+        case = CASES["unicycle"]()
+        case.filter.prepare(case.x0)
+        runs.append(_closed_loop(case.filter, case.system, case.x0, case.nominal, 60))
+        assert (case.filter._ev.entry is None) == (off or engine == "host")
+    assert made  # the SQP ran on the Python QP entry
+    _same(*runs)
+
+
+def test_short_lived_filters_do_not_compile_the_paths_long_runs_do(monkeypatch):
     """The compiled paths cost about 0.5 s to make: a filter compiles them once its steps
     that want them have spent that long on the Python path, or when prepare() asks."""
     system = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
@@ -317,15 +438,20 @@ def test_short_lived_filters_do_not_compile_the_paths_long_runs_do():
     short = make()
     for k in range(5):
         short.solve(np.zeros(2), np.ones(1), k)
-    assert short._fp is None  # 5 steps of ~0.1 ms: not worth 0.5 s
+    # 5 steps of ~0.1 ms: not worth 0.5 s; the first pass is wanted, not made
+    assert short.fast_path == "wanted" and short.paths == {"first-pass": 0, "python": 5}
+    monkeypatch.setattr(fast_path, "PAYBACK_S", 1e-4)  # a payback time a few steps reach
     long = make()
-    long._wanting_s = 0.49
     for k in range(200):
         long.solve(np.zeros(2), np.ones(1), k)
-    assert long._fp is not None  # past the payback time
+    assert long.fast_path == "ready"  # past the payback time: the later steps took it
+    assert long.paths["first-pass"] > 0 and long.paths["python"] < 200
+    monkeypatch.undo()
     asked = make()
     asked.prepare(np.zeros(2))
-    assert asked._fp is not None
+    assert asked.fast_path == "ready"
+    asked.solve(np.zeros(2), np.ones(1))
+    assert asked.paths["first-pass"] == 1
     lazy = make()
     lazy.prepare(np.zeros(2), compiled_paths=False)
-    assert lazy._fp is None
+    assert lazy.fast_path == "wanted"

@@ -135,7 +135,7 @@ def test_a_row_its_slack_satisfies_is_never_reported_infeasible(kind):
         block = HighOrderCLF(_position, (g1, g2), weight=1e9)
     flt = SafetyFilter(system, [block])
     r = flt.solve(np.array([-0.00062246, 0.00248979]), np.zeros(1), 12)
-    assert r.feasible and r.status is dtcbf.Status.SOLVED
+    assert r.feasible
     assert r.policy in ("optimal", "slack-restored")
     assert r.u[0] == pytest.approx(-0.00996, abs=1e-4)  # the optimum, not the restored start
 

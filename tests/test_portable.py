@@ -28,8 +28,7 @@ def test_the_experiments_filters_pickle_and_solve_alike(name):
     case = CASES[name]()
     x, un = case.x0, case.nominal(0, case.x0.copy())
     ref = case.filter.solve(x, un)
-    copy = pickle.loads(pickle.dumps(case.filter))
-    assert copy._ev is None  # no engine travels: it is built where the filter lands
+    copy = pickle.loads(pickle.dumps(case.filter))  # without its engine: built where it lands
     r = copy.solve(x, un)
     np.testing.assert_array_equal(r.z, ref.z)
     assert r.feasible == ref.feasible and copy.engine == case.filter.engine

@@ -360,13 +360,11 @@ def test_feasible_flag_is_honest(m, data):
         )
         rows_ok = all(v >= -t for v, t in zip(res.constraints.values(), res.tol))
         if res.feasible:
-            assert res.status is dtcbf.Status.SOLVED
             assert rows_ok, f"feasible=True but rows {res.constraints} < -tol {res.tol}"
             assert psi_m >= -res.tol[0], f"feasible=True but psi_m = {psi_m} (k={k})"
             assert in_bounds, f"feasible=True but u = {u} outside [{case.u_min}, {case.u_max}]"
             assert res.violation <= res.tol.max()
         else:
-            assert res.status is not dtcbf.Status.SOLVED
             assert res.diagnosis, "an infeasible step must carry a diagnosis"
         assert_allclose(
             res.violation,

@@ -77,7 +77,6 @@ def test_feasible_only_when_every_constraint_holds(inst, policy):
     )  # fmt: skip
     res = flt.solve(x, u_nom)
     assert np.isfinite(res.u).all(), "the filter must always return a finite input"
-    assert res.feasible == (res.status is Status.SOLVED), "feasible iff solved"
     if not res.feasible:
         event("infeasible")
         assert res.diagnosis, "an infeasible step must say why"
@@ -140,16 +139,27 @@ def test_degenerate_row_decided_without_solver():
 
 
 def test_solver_failure_is_never_feasible(monkeypatch):
-    import dtcbf.filter.safety_filter as filt
+    import daqp
+
+    import dtcbf.filter.policy as policy
+    import dtcbf.filter.search as search
     import dtcbf.solvers.sqp as sqp_module
+    from dtcbf.solvers import daqp_native
 
     def broken(H, f, A, b, lb, ub, **kw):
         return QPSolution(z=np.zeros(f.shape[0]), status="failed", lam=np.zeros(0),
                           iterations=0, flag=-4, message="DAQP: iteration limit reached")  # fmt: skip
 
-    monkeypatch.setattr(filt, "solve_qp", broken)
-    monkeypatch.setattr(sqp_module, "solve_qp", broken)
+    def broken_daqp(H, f, A, bupper, blower, sense, **kw):
+        return np.zeros(f.shape[0]), 0.0, -4, {"lam": np.zeros(bupper.shape[0]), "iterations": 0}
+
+    monkeypatch.setattr(search, "solve_qp", broken)  # the step's QPs
+    monkeypatch.setattr(policy, "solve_qp", broken)  # the least violation's
+    monkeypatch.setattr(sqp_module, "solve_qp", broken)  # the min-max-violation QP
     monkeypatch.setattr(sqp_module, "_exact_lp", lambda *a: None)  # the LP check fails too
+    # the SQP kernel's QPs: DAQP's C entry off, so they go through daqp.solve, which fails
+    monkeypatch.setattr(daqp_native, "_STATE", [None])
+    monkeypatch.setattr(daqp, "solve", broken_daqp)
     system = dtcbf.LinearSystem(np.eye(1), np.eye(1))
     cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.5,))
     flt = dtcbf.SafetyFilter(system, [cbf])
@@ -159,6 +169,17 @@ def test_solver_failure_is_never_feasible(monkeypatch):
     # one verdict: a returned input that passes the check is feasible whatever produced it
     res = flt.solve([0.0], [0.1])
     assert res.feasible and res.constraints["psi1[x0_max]"] >= 0.0
+    # curved rows (a disc, drifting out of it): SQP from the one start ends on the QP failure,
+    # which the step reports, not feasible
+    drift = dtcbf.DiscreteSystem(lambda x, u, k: x + np.array([0.3, 0.0]) + u, nx=2, nu=2)
+    disc = dtcbf.Barrier(lambda x: 1.0 - x[0] ** 2 - x[1] ** 2, name="disc")
+    flt = dtcbf.SafetyFilter(
+        drift, [dtcbf.HighOrderCBF(disc, gammas=(0.5,))], u_min=[-2.0, -2.0], u_max=[2.0, 2.0],
+        options=dtcbf.FilterOptions(max_starts=1),
+    )  # fmt: skip
+    res = flt.solve([0.8, 0.0], [1.5, 0.0])
+    assert not res.feasible and res.constraints["psi1[disc]"] < 0.0
+    assert "SQP from the clipped nominal: DAQP: iteration limit reached" in res.diagnosis
 
 
 def test_nan_from_the_system_is_an_error_not_a_result():

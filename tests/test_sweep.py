@@ -13,9 +13,9 @@ import pandas as pd
 import pytest
 
 from dtcbf import ConfigError
-from dtcbf.sim import sweeps
 from dtcbf.experiments import example1
 from dtcbf.experiments.common import apply_overrides, run_summary
+from dtcbf.sim import sweeps
 from dtcbf.sim.simulation import simulate
 
 BOTH_ENGINES = False  # the sweep's workers choose their engine as a user's would

@@ -193,18 +193,31 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     systems and filters); 1 when a run fails while running (``ExperimentFailed``: its partial
     results are kept) or anything else goes wrong; 130 on Ctrl-C. Every message is one line.
     """
-    import time
-    import warnings
+    code = _check_reproduce_output(out)
+    if code is not None:
+        return code
+    configs = _reproduce_configs(names, overrides)
+    if isinstance(configs, int):
+        return configs
+    problem = _check_writable(out)
+    if problem is not None:
+        print(
+            f"dtcbf: error: --out {one_line(out, 80)}: cannot create or write to it ({problem})",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    status = EXIT_OK
+    for name in names:
+        code = _reproduce_one(name, out, configs[name], fmt)
+        if code == EXIT_FAILED:  # the next experiment still runs
+            status = EXIT_FAILED
+        elif code != EXIT_OK:
+            return code
+    return status
 
-    from .errors import ConfigError, DTCBFError, ValidationError
-    from .experiments import get
-    from .experiments.common import (
-        ExperimentFailed,
-        ExperimentInterrupted,
-        apply_overrides,
-        format_table,
-    )
 
+def _check_reproduce_output(out: Path) -> int | None:
+    """Matplotlib installed and ``--out`` not a file; else the message printed, the exit code."""
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -221,6 +234,16 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     if not_a_folder:
         print(f"dtcbf: error: --out {out} exists and is not a folder", file=sys.stderr)
         return EXIT_USAGE
+    return None
+
+
+def _reproduce_configs(names: Sequence[str], overrides: dict) -> dict[str, Any] | int:
+    """Each experiment's configuration with ``overrides`` applied; or, at the first that fails,
+    its message printed and the exit code."""
+    from .errors import ConfigError
+    from .experiments import get
+    from .experiments.common import apply_overrides
+
     configs = {}
     for name in names:
         module = get(name)
@@ -234,69 +257,68 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
         except Exception as exc:  # not a diagnosed configuration error: still one line
             print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
             return EXIT_FAILED
-    problem = _check_writable(out)
-    if problem is not None:
-        print(
-            f"dtcbf: error: --out {one_line(out, 80)}: cannot create or write to it ({problem})",
-            file=sys.stderr,
-        )
-        return EXIT_USAGE
-    status = EXIT_OK
-    for name in names:
-        t0 = time.perf_counter()
-        # Numerical warnings of a diverging run would break the one-line report: the failure,
-        # if any, says what went wrong; a run that succeeds reports its warnings on one line each.
-        with warnings.catch_warnings(record=True) as caught:
-            try:
-                result = get(name).run(out, config=configs[name], fmt=fmt)
-            except ExperimentInterrupted as exc:
-                print(
-                    f"\ndtcbf: {name} interrupted; partial results kept in {out / name}"
-                    + _acknowledged(),
-                    file=sys.stderr,
-                )
-                for f in exc.files:
-                    print(f"  {f}", file=sys.stderr)
-                return EXIT_INTERRUPTED
-            except KeyboardInterrupt:
+    return configs
+
+
+def _reproduce_one(name: str, out: Path, config: Any, fmt: str) -> int:
+    """Run the experiment ``name``, print its report (or its failure, on one line); the exit
+    code (:func:`_reproduce`)."""
+    import time
+    import warnings
+
+    from .errors import DTCBFError, ValidationError
+    from .experiments import get
+    from .experiments.common import ExperimentFailed, ExperimentInterrupted, format_table
+
+    t0 = time.perf_counter()
+    # Numerical warnings of a diverging run would break the one-line report: the failure,
+    # if any, says what went wrong; a run that succeeds reports its warnings on one line each.
+    with warnings.catch_warnings(record=True) as caught:
+        try:
+            result = get(name).run(out, config=config, fmt=fmt)
+        except ExperimentInterrupted as exc:
+            print(
+                f"\ndtcbf: {name} interrupted; partial results kept in {out / name}"
+                + _acknowledged(),
+                file=sys.stderr,
+            )
+            for f in exc.files:
+                print(f"  {f}", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except KeyboardInterrupt:
+            print(f"\ndtcbf: {name} interrupted" + _acknowledged(), file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except ExperimentFailed as exc:
+            kept = f"; partial results kept in {out / name}" if exc.files else ""
+            where = f"run {exc.run!r}" if exc.run is not None else "concluding"
+            print(f"dtcbf: {name} failed: {where}: {_reason(exc.error)}{kept}", file=sys.stderr)
+            return EXIT_FAILED
+        except ValidationError as exc:  # raised while building, before any step
+            print(f"dtcbf: error: {name}: invalid configuration: {one_line(exc)}", file=sys.stderr)
+            return EXIT_USAGE
+        except (DTCBFError, OSError, ValueError, ArithmeticError) as exc:
+            print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
+            return EXIT_FAILED
+        except Exception as exc:  # anything else: still one line, no traceback
+            if _io.interrupts():  # an interrupt re-raised as another error (an import)
                 print(f"\ndtcbf: {name} interrupted" + _acknowledged(), file=sys.stderr)
                 return EXIT_INTERRUPTED
-            except ExperimentFailed as exc:
-                kept = f"; partial results kept in {out / name}" if exc.files else ""
-                where = f"run {exc.run!r}" if exc.run is not None else "concluding"
-                print(f"dtcbf: {name} failed: {where}: {_reason(exc.error)}{kept}", file=sys.stderr)
-                status = EXIT_FAILED
-                continue
-            except ValidationError as exc:  # raised while building, before any step
-                print(
-                    f"dtcbf: error: {name}: invalid configuration: {one_line(exc)}", file=sys.stderr
-                )
-                return EXIT_USAGE
-            except (DTCBFError, OSError, ValueError, ArithmeticError) as exc:
-                print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
-                status = EXIT_FAILED
-                continue
-            except Exception as exc:  # anything else: still one line, no traceback
-                if _io.interrupts():  # an interrupt re-raised as another error (an import)
-                    print(f"\ndtcbf: {name} interrupted" + _acknowledged(), file=sys.stderr)
-                    return EXIT_INTERRUPTED
-                print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
-                status = EXIT_FAILED
-                continue
-        seen = set()
-        for w in caught:
-            text = one_line(f"{w.category.__name__}: {w.message}")
-            if text not in seen:
-                seen.add(text)
-                print(f"dtcbf: warning: {name}: {text}", file=sys.stderr)
-        s = result.summary
-        print(f"== {name} ({time.perf_counter() - t0:.1f} s) -> {out / name}")
-        print(format_table(s["runs"]))
-        for c in s["claims"]:
-            print(f"claim {c['id']}: {'HELD' if c['held'] else 'NOT HELD'} - {c['text']}")
-            print(f"    {c['evidence']}")
-        print()
-    return status
+            print(f"dtcbf: {name} failed: {_reason(exc)}", file=sys.stderr)
+            return EXIT_FAILED
+    seen = set()
+    for w in caught:
+        text = one_line(f"{w.category.__name__}: {w.message}")
+        if text not in seen:
+            seen.add(text)
+            print(f"dtcbf: warning: {name}: {text}", file=sys.stderr)
+    s = result.summary
+    print(f"== {name} ({time.perf_counter() - t0:.1f} s) -> {out / name}")
+    print(format_table(s["runs"]))
+    for c in s["claims"]:
+        print(f"claim {c['id']}: {'HELD' if c['held'] else 'NOT HELD'} - {c['text']}")
+        print(f"    {c['evidence']}")
+    print()
+    return EXIT_OK
 
 
 _SWEEP_KEYS = ("experiment", "grid", "sample", "n", "seed", "runs", "settings")

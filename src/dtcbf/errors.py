@@ -145,7 +145,7 @@ class SolverError(DTCBFError):
     """A numerical solver failed for a reason other than infeasibility."""
 
 
-def _short(value: Any, limit: int = 80) -> str:
+def short_repr(value: Any, limit: int = 80) -> str:
     """``repr(value)``, cut to ``limit`` characters (a long array stays readable in a message)."""
     try:
         text = repr(value)
@@ -155,12 +155,12 @@ def _short(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _is_float_array(value: Any) -> bool:
+def is_float_array(value: Any) -> bool:
     """Whether ``value`` is a float64 array: real numbers, nothing to convert or check."""
     return isinstance(value, np.ndarray) and value.dtype == np.float64
 
 
-class _NotReal(Exception):
+class NotReal(Exception):
     """Internal: ``value`` cannot be read as real numbers; ``reason`` says why."""
 
     def __init__(self, reason: str):
@@ -168,7 +168,7 @@ class _NotReal(Exception):
         self.reason = reason
 
 
-def _float_array(value: Any, *, strings: bool = True) -> np.ndarray:
+def float_array(value: Any, *, strings: bool = True) -> np.ndarray:
     """``np.asarray(value, dtype=float)`` without its silent conversions.
 
     NumPy casts complex numbers to their real part (with only a warning) and ``None`` to NaN;
@@ -176,12 +176,12 @@ def _float_array(value: Any, *, strings: bool = True) -> np.ndarray:
     returns ``"1.5"`` is broken even though the text reads as a number).
 
     Raises:
-        _NotReal: with ``reason`` one of ``"complex"``, ``"string"``, ``"none"``, ``"masked"``,
+        NotReal: with ``reason`` one of ``"complex"``, ``"string"``, ``"none"``, ``"masked"``,
             ``"overflow"`` (an integer beyond the float range), ``"other"``.
     """
     if isinstance(value, np.ndarray):  # the common cases first: they are on hot paths
         if type(value) is not np.ndarray and isinstance(value, np.ma.MaskedArray):
-            raise _NotReal("masked")  # np.asarray would drop the mask silently
+            raise NotReal("masked")  # np.asarray would drop the mask silently
         if value.dtype == np.float64:
             return value
         if value.dtype.kind in "iub":
@@ -190,32 +190,32 @@ def _float_array(value: Any, *, strings: bool = True) -> np.ndarray:
         try:
             return np.asarray(value, dtype=float)
         except OverflowError as exc:  # a Python int beyond the float range (10**400)
-            raise _NotReal("overflow") from exc
+            raise NotReal("overflow") from exc
     try:
         arr = np.asarray(value)
     except OverflowError as exc:
-        raise _NotReal("overflow") from exc
+        raise NotReal("overflow") from exc
     except (TypeError, ValueError) as exc:  # ragged nesting, odd objects
-        raise _NotReal("other") from exc
+        raise NotReal("other") from exc
     kind = arr.dtype.kind
     if kind == "c":
-        raise _NotReal("complex")
+        raise NotReal("complex")
     if kind in "US" and not strings:
-        raise _NotReal("string")
+        raise NotReal("string")
     if kind == "O":
         items = list(arr.flat)
         if any(v is None for v in items):
-            raise _NotReal("none")
+            raise NotReal("none")
         if any(isinstance(v, (str, bytes)) for v in items) and not strings:
-            raise _NotReal("string")
+            raise NotReal("string")
         if any(np.iscomplexobj(v) for v in items):
-            raise _NotReal("complex")
+            raise NotReal("complex")
     try:
         return arr.astype(float)
     except OverflowError as exc:
-        raise _NotReal("overflow") from exc
+        raise NotReal("overflow") from exc
     except (TypeError, ValueError) as exc:
-        raise _NotReal("other") from exc
+        raise NotReal("other") from exc
 
 
 _COMPLEX_FIX = "imaginary parts are never dropped silently: pass np.real(...) if they are zero"
@@ -230,23 +230,23 @@ def real_array(value: Any, name: str, *, what: str = "an array of numbers") -> n
             number. Nothing else is checked (shape and finiteness are the caller's).
     """
     try:
-        return _float_array(value)
-    except _NotReal as exc:
+        return float_array(value)
+    except NotReal as exc:
         if exc.reason == "complex":
             raise ValidationError(
-                f"{name} holds complex values ({_short(value)}); {name} must be real "
+                f"{name} holds complex values ({short_repr(value)}); {name} must be real "
                 f"({_COMPLEX_FIX})"
             ) from None
         if exc.reason == "masked":
             raise ValidationError(
-                f"{name} is a masked array ({_short(value)}); pass {name}.filled(value) or a "
+                f"{name} is a masked array ({short_repr(value)}); pass {name}.filled(value) or a "
                 "plain array (masks are never dropped silently)"
             ) from None
         if exc.reason == "overflow":
             raise ValidationError(
-                f"{name} = {_short(value)} holds {_OVERFLOW}; {name} must be {what}"
+                f"{name} = {short_repr(value)} holds {_OVERFLOW}; {name} must be {what}"
             ) from exc.__cause__
-        raise ValidationError(f"{name} must be {what}, got {_short(value)}") from exc.__cause__
+        raise ValidationError(f"{name} must be {what}, got {short_repr(value)}") from exc.__cause__
 
 
 def returned_array(value: Any, source: str, expected: str) -> np.ndarray:
@@ -263,8 +263,8 @@ def returned_array(value: Any, source: str, expected: str) -> np.ndarray:
             else that is not real numbers. Shape and finiteness are the caller's to check.
     """
     try:
-        return _float_array(value, strings=False)
-    except _NotReal as exc:
+        return float_array(value, strings=False)
+    except NotReal as exc:
         what = {
             "complex": "complex values",
             "string": "a string",
@@ -274,7 +274,7 @@ def returned_array(value: Any, source: str, expected: str) -> np.ndarray:
         }.get(exc.reason, f"a {type(value).__name__}, not numbers")
         fix = f" ({_COMPLEX_FIX})" if exc.reason == "complex" else ""
         raise ValidationError(
-            f"{source} returned {what}: {_short(value)}; it must return {expected}{fix}"
+            f"{source} returned {what}: {short_repr(value)}; it must return {expected}{fix}"
         ) from exc.__cause__
 
 
@@ -290,13 +290,13 @@ def as_real(value: Any, name: str, *, error: type[ValidationError] | None = None
         isinstance(value, np.ndarray) and value.dtype.kind == "c"
     ):
         raise cls(
-            f"{name} = {_short(value)} is complex; {name} must be a real number ({_COMPLEX_FIX})"
+            f"{name} = {short_repr(value)} is complex; {name} must be a real number ({_COMPLEX_FIX})"
         )
     if value is None or isinstance(value, (bytes, bytearray)):
-        raise cls(f"{name} must be a number, got {_short(value)}")
+        raise cls(f"{name} must be a number, got {short_repr(value)}")
     if isinstance(value, np.ma.MaskedArray):
         raise cls(
-            f"{name} is a masked array ({_short(value)}); pass {name}.filled(value) or a plain "
+            f"{name} is a masked array ({short_repr(value)}); pass {name}.filled(value) or a plain "
             "number"
         )
     try:
@@ -306,10 +306,10 @@ def as_real(value: Any, name: str, *, error: type[ValidationError] | None = None
         return float(arr) if arr.dtype.kind in "fiub" else float(value)
     except OverflowError as exc:
         raise cls(
-            f"{name} = {_short(value)} is {_OVERFLOW}; {name} must be a finite number"
+            f"{name} = {short_repr(value)} is {_OVERFLOW}; {name} must be a finite number"
         ) from exc
     except (TypeError, ValueError) as exc:
-        raise cls(f"{name} must be a number, got {_short(value)}") from exc
+        raise cls(f"{name} must be a number, got {short_repr(value)}") from exc
 
 
 def as_flag(value: Any, name: str) -> bool:
@@ -326,7 +326,7 @@ def as_flag(value: Any, name: str) -> bool:
     if isinstance(value, (int, np.integer)) and value in (0, 1):
         return bool(value)
     raise ValidationError(
-        f"{name} = {_short(value)} ({type(value).__name__}); {name} must be True or False"
+        f"{name} = {short_repr(value)} ({type(value).__name__}); {name} must be True or False"
     )
 
 
@@ -339,7 +339,7 @@ def as_priority(value: Any, name: str = "priority") -> int:
     if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
         return int(value)
     raise ValidationError(
-        f"{name} = {_short(value)} ({type(value).__name__}); {name} must be an integer "
+        f"{name} = {short_repr(value)} ({type(value).__name__}); {name} must be an integer "
         "(higher: kept longer when rows conflict; the default is 0), e.g. priority=1"
     )
 
@@ -354,7 +354,7 @@ def as_name(value: Any, name: str = "name", *, default: str | None = None) -> st
         return default
     if not isinstance(value, str):
         raise ValidationError(
-            f"{name} = {_short(value)} ({type(value).__name__}); {name} must be a str, "
+            f"{name} = {short_repr(value)} ({type(value).__name__}); {name} must be a str, "
             f"e.g. {name}='h1'"
         )
     return str(value)

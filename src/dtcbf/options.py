@@ -40,6 +40,10 @@ class FilterOptions:
         search_time: wall-time budget [s] of that search; the first start always runs.
         probes: random points of the affinity test (each also probed at its midpoint).
         seed: seed of the random probes and starts (a filter step is deterministic).
+        first_pass: on the compiled engine, decide the steps it can in the compiled first pass
+            (:mod:`dtcbf.filter.fast_path`; the same arithmetic as the Python path, so the same
+            ``u`` bit for bit). ``False`` runs every step on the Python path (to compare the
+            two; slower). :attr:`dtcbf.SafetyFilter.paths` counts the steps each path decided.
     """
 
     tol: float = 1e-9
@@ -52,6 +56,7 @@ class FilterOptions:
     search_time: float = 0.25
     probes: int = 2
     seed: int = 0
+    first_pass: bool = True
 
     def __post_init__(self) -> None:
         for name in ("tol", "margin", "grad_step", "hess_step", "affine_tol", "search_time"):
@@ -76,3 +81,6 @@ class FilterOptions:
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not low <= v <= high:
                 raise ValidationError(f"{name} = {v!r}; it must be an integer in [{low}, {high}]")
             object.__setattr__(self, name, int(v))
+        if not isinstance(self.first_pass, (bool, np.bool_)):
+            raise ValidationError(f"first_pass = {self.first_pass!r}; it must be True or False")
+        object.__setattr__(self, "first_pass", bool(self.first_pass))

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..constraints.blocks import ConstraintBlock
+from ..constraints.blocks import ConstraintBlock, evaluate_rows
 from ..errors import ValidationError
 from ..filter.problem import StepContext
 from ..systems.discrete import DiscreteSystem
@@ -25,6 +25,9 @@ class HostEvaluator:
     """Rows ``g(z)`` of every block, for one candidate or a batch (see the module docstring)."""
 
     name = "host"
+    #: the compiled engine's C entry is wanted (never on the host: see CompiledEvaluator)
+    entry_wanted = False
+    entry: Any = None  # the rows kernel's C entry (the compiled engine's)
 
     @property
     def engine(self) -> str:
@@ -35,6 +38,15 @@ class HostEvaluator:
     def kernel_ready(self) -> bool:
         """A compiled rows kernel is in use (the compiled engine's first pass applies)."""
         return False
+
+    def make_entry(self) -> Any:
+        """The rows kernel's C entry: none on the host (:attr:`entry_wanted` is never set)."""
+        return None
+
+    def sqp_entry(self, ctx: StepContext) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """The compiled rows entry the SQP kernel reads the rows through: none on the host
+        (the SQP reads :meth:`rows` through a callback, :mod:`dtcbf.solvers.entries`)."""
+        return None
 
     def __init__(self, system: DiscreteSystem, blocks: Sequence[ConstraintBlock]) -> None:
         self.system = system
@@ -51,6 +63,7 @@ class HostEvaluator:
         self.nz = off
         self.n_rows = r
         self.row_names = [n for b in self.blocks for n in b.row_names]
+        self.described = [b.describes_rows for b in self.blocks]  # rows from emit_rows
         self.horizon = max([b.horizon for b in self.blocks], default=0)
         self._batch_checked = False
         self._stencils: dict[float, tuple[np.ndarray, list[tuple[int, int]]]] = {}
@@ -58,10 +71,15 @@ class HostEvaluator:
     def _block_rows(
         self, xs: np.ndarray, Z: np.ndarray, aux: tuple[Any, ...], k: int
     ) -> np.ndarray:
+        """Every block's rows (:func:`~dtcbf.constraints.blocks.evaluate_rows`: its
+        description, evaluated with NumPy, or its own ``rows``), ``(B, n_rows)``."""
         out = np.empty((Z.shape[0], self.n_rows))
-        for b, sl, rs, a in zip(self.blocks, self.slices, self.row_slices, aux):
-            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-                out[:, rs] = b.rows(xs[: b.horizon + 1], Z[:, sl], a, k)
+        U = Z[:, : self.system.nu]
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            for b, sl, rs, a, d in zip(
+                self.blocks, self.slices, self.row_slices, aux, self.described
+            ):
+                evaluate_rows(b, out, xs[: b.horizon + 1], U, Z[:, sl], a, k, rs, d)
         return out
 
     def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:
@@ -144,6 +162,13 @@ class HostEvaluator:
                 "compute the same map as step"
             )
         self._batch_checked = True
+
+    def hessian_stencil_arrays(self, step: float) -> tuple[np.ndarray, np.ndarray]:
+        """The Hessian stencil of :meth:`hessians` as the SQP kernel takes it
+        (:func:`dtcbf.solvers.sqp_compiled.sqp_kernel`): its offsets (scaled) and its
+        variable pairs as an ``(n, 2)`` int64 array."""
+        offsets, pairs = self._hessian_stencil(step)
+        return offsets, np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 
 def difference_jacobian(

@@ -66,10 +66,10 @@ class Config:
                     f"u1_mins[{i}] = {u!r}; each u1_min must be a finite number below "
                     f"u1_max = {self.u1_max!r}"
                 )
-        labels = Counter(_label(u) for u in self.u1_mins)
+        labels = Counter(run_label(u) for u in self.u1_mins)
         dup = {lab for lab, n in labels.items() if n > 1}
         if dup:
-            same = [f"{u!r}" for u in self.u1_mins if _label(u) in dup]
+            same = [f"{u!r}" for u in self.u1_mins if run_label(u) in dup]
             raise ConfigError(
                 f"u1_mins = {list(self.u1_mins)!r}: {', '.join(same)} give the same run name "
                 f"({', '.join(f'fixed-{lab}' for lab in sorted(dup))}); runs are named by "
@@ -114,8 +114,9 @@ def _finite_number(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and isfinite(v)
 
 
-def _label(u1_min: float) -> str:
-    """The run-name suffix of a lower bound: ``-400.0`` -> ``"400"``."""
+def run_label(u1_min: float) -> str:
+    """The run-name suffix of a lower bound: ``-400.0`` -> ``"400"`` (the runs are
+    ``fixed-<label>`` and ``adaptive-<label>``; the feasibility maps select them by it)."""
     return f"{abs(int(round(u1_min)))}"
 
 
@@ -136,7 +137,7 @@ def run_specs(cfg: Config) -> list[RunSpec]:
             lo, hi = _bounds(cfg, u1)
             specs.append(
                 RunSpec(
-                    f"{kind}-{_label(u1)}",
+                    f"{kind}-{run_label(u1)}",
                     system,
                     make(cfg, system, u1),
                     x0,
@@ -155,8 +156,8 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     specs = run_specs(cfg)
 
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
-        fixed = {u: trajs[f"fixed-{_label(u)}"] for u in cfg.u1_mins}
-        adapt = {u: trajs[f"adaptive-{_label(u)}"] for u in cfg.u1_mins}
+        fixed = {u: trajs[f"fixed-{run_label(u)}"] for u in cfg.u1_mins}
+        adapt = {u: trajs[f"adaptive-{run_label(u)}"] for u in cfg.u1_mins}
         u400 = min(cfg.u1_mins)
         f400 = fixed[u400]
         claims = [

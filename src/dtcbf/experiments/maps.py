@@ -81,9 +81,9 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
-    from ..sim.sweeps import _write_table, sweep
+    from ..sim.sweeps import sweep, write_table
     from .adaptive import Config as AdaptiveConfig
-    from .adaptive import _label
+    from .adaptive import run_label
 
     cfg = config or Config()
     folder = Path(out) / "maps"
@@ -100,12 +100,12 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     grid_u = [[u] for u in us]
     fixed = sweep(
         "adaptive", grid={"u1_mins": grid_u, "fixed_gammas": [[g1_star, g] for g in gs]},
-        runs=[f"fixed-{_label(u)}" for u in us], settings={"arm.steps": cfg.steps},
+        runs=[f"fixed-{run_label(u)}" for u in us], settings={"arm.steps": cfg.steps},
         workers=workers,
     )  # fmt: skip
     adapt = sweep(
         "adaptive", grid={"u1_mins": grid_u, "gamma2_star": list(gs)},
-        runs=[f"adaptive-{_label(u)}" for u in us], settings={"arm.steps": cfg.steps},
+        runs=[f"adaptive-{run_label(u)}" for u in us], settings={"arm.steps": cfg.steps},
         workers=workers,
     )  # fmt: skip
     for r in fixed.rows:
@@ -115,7 +115,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
         r["gamma2"] = r["gamma2_star"]
     tables = {"vd_h1_gammas": vd.rows, "ve_fixed": fixed.rows, "ve_adaptive": adapt.rows}
     rows = [{"map": m, **r} for m, rs in tables.items() for r in rs]
-    files = [_write_table(folder, rows, stem="maps")]
+    files = [write_table(folder, rows, stem="maps")]
 
     V = _grid(vd.rows, "gamma1", "gamma2", g1s, g2s, "infeasible_steps")
     fig = Figure(figsize=(5.2, 4.2))

@@ -210,7 +210,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
     def conclude(trajs: dict[str, Trajectory], out_dir: Path):
         from matplotlib.figure import Figure
 
-        from ..sim.sweeps import _write_table
+        from ..sim.sweeps import write_table
 
         arm = [_row(_mass_label(e), trajs[_mass_label(e)], mass_error=e) for e in cfg.mass_errors]
         uni = [
@@ -218,8 +218,8 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
             for dt in cfg.unicycle_dts
             for kind in ("euler", "rk4")
         ]
-        files = [_write_table(out_dir, [{"part": "arm", **r} for r in arm]
-                              + [{"part": "unicycle", **r} for r in uni], stem="robustness")]  # fmt: skip
+        files = [write_table(out_dir, [{"part": "arm", **r} for r in arm]
+                             + [{"part": "unicycle", **r} for r in uni], stem="robustness")]  # fmt: skip
         fig = Figure(figsize=(9.0, 3.6))
         a1, a2 = fig.subplots(1, 2)
         es = [100 * e for e in cfg.mass_errors]

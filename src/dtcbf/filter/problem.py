@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["StepContext", "StepProblem", "scaled_cost", "row_norms"]
+__all__ = ["StepContext", "StepConstants", "StepProblem", "scaled_cost", "row_norms"]
 
 
 def row_norms(M: np.ndarray, axis: int = 1) -> np.ndarray:
@@ -108,3 +108,53 @@ class StepProblem:
     scale: np.ndarray
     row_names: list[str]
     var_names: list[str]
+
+
+@dataclass(frozen=True)
+class StepConstants:
+    """What every step's :class:`StepContext` of one filter shares, computed once: the bounds
+    on ``z``, the cost's weights and the extras' targets, the scaling ``D``, the scaled cost's
+    curvature ``Hs`` (``H = diag(Hs)``) and gradient ratios ``cost_r`` (:func:`scaled_cost`),
+    the box widened by 1e6 scaled units (``far_lower``, ``far_upper``), and the uniforms of
+    the random probes (seeded, ``(probes, nz)``)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    weight: np.ndarray
+    x_target: np.ndarray
+    D: np.ndarray
+    Hs: np.ndarray
+    cost_r: np.ndarray
+    H: np.ndarray
+    far_lower: np.ndarray
+    far_upper: np.ndarray
+    probe_R: np.ndarray
+
+    @classmethod
+    def of(
+        cls, lower: np.ndarray, upper: np.ndarray, weight: np.ndarray, x_target: np.ndarray,
+        D: np.ndarray, probe_R: np.ndarray,
+    ) -> StepConstants:  # fmt: skip
+        Hs, cost_r = scaled_cost(weight, D)
+        with np.errstate(invalid="ignore", over="ignore"):
+            far_lower, far_upper = lower - 1e6 * D, upper + 1e6 * D
+        return cls(
+            lower=lower, upper=upper, weight=weight, x_target=x_target, D=D, Hs=Hs,
+            cost_r=cost_r, H=np.diag(Hs), far_lower=far_lower, far_upper=far_upper,
+            probe_R=probe_R,
+        )  # fmt: skip
+
+    def context(
+        self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray
+    ) -> StepContext:
+        """The context of the step at ``x`` (time ``k``) for the nominal input ``u_nom``."""
+        lower, upper, D = self.lower, self.upper, self.D
+        target = np.concatenate([u_nom, self.x_target])
+        z0 = np.minimum(np.maximum(target, lower), upper)
+        # a target beyond 1e6 scaled units of the box is moved there (the minimiser over the
+        # box is the same to ~1e-6 relative, and the scaled cost stays finite for u_nom = 1e308)
+        target = np.minimum(np.maximum(target, self.far_lower), self.far_upper)
+        return StepContext(
+            x=x, k=k, aux=aux, lower=lower, upper=upper, weight=self.weight, target=target,
+            D=D, z0=z0, Hs=self.Hs, fs=-self.cost_r * (target / D),
+        )  # fmt: skip

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..engines.host import HostEvaluator, difference_jacobian
+from ..engines.host import difference_jacobian
+from ..engines.protocol import Evaluator
 from ..numerics import clip_to_box, rows_hold
 from ..options import FilterOptions
 from .problem import StepContext, row_norms
@@ -63,7 +64,7 @@ class Verdict:
 
 def verify(
     ctx: StepContext,
-    evaluator: HostEvaluator,
+    evaluator: Evaluator,
     z: np.ndarray,
     options: FilterOptions,
     *,

@@ -36,10 +36,10 @@ from ..errors import (
     DTCBFError,
     ShapeError,
     ValidationError,
-    _short,
     as_name,
     as_vector,
     known_kwargs,
+    short_repr,
 )
 from .manipulator import ManipulatorModel
 
@@ -87,7 +87,7 @@ def import_pinocchio() -> Any:
 # -- the functions of the model ---------------------------------------------------------------
 
 
-class _PinFunction:
+class PinFunction:
     """A function of a Pinocchio model, with one ``pinocchio.Data`` per thread.
 
     ``Data`` is Pinocchio's scratch space: two threads sharing one would overwrite each other's
@@ -130,7 +130,7 @@ class _PinFunction:
         self._setup()
 
 
-class _Inertia(_PinFunction):
+class _Inertia(PinFunction):
     """``q (n,) -> M(q) (n, n)``: ``pinocchio.crba``'s upper triangle, mirrored below."""
 
     def __init__(self, model: Any) -> None:
@@ -149,7 +149,7 @@ class _Inertia(_PinFunction):
         return B
 
 
-class _Force(_PinFunction):
+class _Force(PinFunction):
     """``(q, qd) -> C(q, qd)^T qd - g(q) (n,)``, which is ``dL/dq``."""
 
     def __call__(self, q: Any, qd: Any) -> np.ndarray:
@@ -300,7 +300,7 @@ def _load(model_or_urdf: Any) -> Any:
                 f"({type(exc).__name__}: {exc}); give a valid URDF file"
             ) from exc
     raise ValidationError(
-        f"model_or_urdf = {_short(model_or_urdf)} ({type(model_or_urdf).__name__}); give a "
+        f"model_or_urdf = {short_repr(model_or_urdf)} ({type(model_or_urdf).__name__}); give a "
         "pinocchio.Model or the path of a URDF file (str or os.PathLike)"
     )
 
@@ -320,7 +320,7 @@ def _lock(model: Any, lock: Any) -> tuple[Any, tuple[tuple[str, tuple[float, ...
             items = [(n, None) for n in lock]
         except TypeError:
             raise ValidationError(
-                f"lock = {_short(lock)}; give a sequence of joint names or a mapping "
+                f"lock = {short_repr(lock)}; give a sequence of joint names or a mapping "
                 "{name: position}"
             ) from None
     if not items:
@@ -331,7 +331,7 @@ def _lock(model: Any, lock: Any) -> tuple[Any, tuple[tuple[str, tuple[float, ...
     done: list[tuple[str, tuple[float, ...]]] = []
     for name, value in items:
         if not isinstance(name, str):
-            raise ValidationError(f"lock holds {_short(name)}; joint names must be str")
+            raise ValidationError(f"lock holds {short_repr(name)}; joint names must be str")
         if name not in names:
             raise ValidationError(
                 f"lock: the model {model.name!r} has no joint {name!r}; {_close(name, names)}"
@@ -433,7 +433,7 @@ def as_pin_model(model: Any, what: str = "model") -> Any:
         check_joints(model, what)
         return model
     raise ValidationError(
-        f"{what} = {_short(model)} ({type(model).__name__}); give a PinocchioModel (from "
+        f"{what} = {short_repr(model)} ({type(model).__name__}); give a PinocchioModel (from "
         "dtcbf.models.pinocchio_model) or a pinocchio.Model"
     )
 

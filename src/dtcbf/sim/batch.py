@@ -44,10 +44,11 @@ from ..filter.safety_filter import SafetyFilter
 from .simulation import (
     SimulationInterrupted,
     Trajectory,
-    _barriers_of,
-    _check_memory,
-    _recorded_barriers,
+    barriers_of,
+    build_trajectory,
+    check_memory,
     nominal_input,
+    recorded_barriers,
     simulate,
 )
 
@@ -120,6 +121,29 @@ def simulate_batch(
             attribute holds every scenario's partial run.
         BatchInterrupted: Ctrl-C, with the partial runs.
     """
+    X0 = _checked_filters_and_states(filters, steps, x0)
+    S, N = len(filters), int(steps)
+    nominals = _nominals(nominal, S)
+    bars = recorded_barriers(barriers) if barriers is not None else None
+    if meta is not None and not isinstance(meta, dict):
+        raise ValidationError(f"meta must be a dict or None, got {type(meta).__name__}")
+    groups, single = _prepared(filters, X0)
+    out: list[Trajectory | None] = [None] * S
+    base = dict(meta or {})
+    try:
+        for members in groups.values():
+            _run_group(members, filters, X0, nominals, N, bars, base, out)
+        for s in single:
+            _run_single(s, filters[s], X0[s], nominals[s], N, bars, base, out)
+    except DTCBFError as exc:
+        exc.trajectories = _partial_runs(out)  # type: ignore[attr-defined]
+        raise
+    return [t for t in out if t is not None]
+
+
+def _checked_filters_and_states(filters: Any, steps: Any, x0: Any) -> np.ndarray:
+    """:func:`simulate_batch`'s ``filters``, ``steps`` and ``x0`` checked (in that order); the
+    initial states ``(S, nx)``."""
     if isinstance(filters, SafetyFilter) or not isinstance(filters, Sequence):
         raise ValidationError(
             f"filters = {filters!r}; give a sequence of dtcbf.SafetyFilter, one per scenario"
@@ -147,12 +171,16 @@ def simulate_batch(
     if not np.all(np.isfinite(X0)):
         s = int(np.flatnonzero(~np.isfinite(X0).all(axis=1))[0])
         raise ValidationError(f"x0[{s}] = {X0[s]} is not finite; give finite initial states")
-    nominals = _nominals(nominal, S)
-    bars = _recorded_barriers(barriers) if barriers is not None else None
-    if meta is not None and not isinstance(meta, dict):
-        raise ValidationError(f"meta must be a dict or None, got {type(meta).__name__}")
-    N = int(steps)
+    return X0
 
+
+def _prepared(
+    filters: Sequence[SafetyFilter], X0: np.ndarray
+) -> tuple[dict[Any, list[tuple[int, dict[str, Any]]]], list[int]]:
+    """Each filter reset and prepared at its initial state, then sorted: the groups of
+    scenarios that share a structure (``{structure: [(scenario, its data)]}``) and the
+    scenarios run one at a time."""
+    nx = filters[0].system.nx
     groups: dict[Any, list[tuple[int, dict[str, Any]]]] = {}
     single: list[int] = []
     for s, f in enumerate(filters):
@@ -164,53 +192,60 @@ def simulate_batch(
         f.reset()
         with contextlib.suppress(DTCBFError):  # the run's first step reports any error itself
             f.prepare(X0[s], compiled_paths=True)
-        spec = f._batch_spec()
+        spec = f.batch_spec()
         if isinstance(spec, str):
             single.append(s)
         else:
             groups.setdefault(spec[0], []).append((s, spec[1]))
-    out: list[Trajectory | None] = [None] * S
-    base = dict(meta or {})
+    return groups, single
 
-    def partial_runs() -> list[Trajectory]:
-        return [t for t in out if t is not None]
 
-    try:
-        for members in groups.values():
-            idx = [s for s, _ in members]
-            group = _Group(
-                [filters[s] for s in idx], X0[idx], [d for _, d in members],
-                [nominals[s] for s in idx], N, bars,
-            )  # fmt: skip
-            cause: BaseException | None = None
-            try:
-                runs = group.run()
-            except _GroupStopped as stop:
-                runs, cause = stop.runs, stop.cause
-            for s, tr in zip(idx, runs):
-                tr.meta.update(base, batched=True, scenario=s)
-                out[s] = tr
-            if isinstance(cause, KeyboardInterrupt):
-                raise BatchInterrupted(partial_runs()) from cause
-            if cause is not None:  # raised as it was, with its own cause (outside the handler)
-                raise cause
-        for s in single:
-            f = filters[s]
-            try:
-                out[s] = simulate(
-                    f.system, f, X0[s], steps=N, nominal=nominals[s], barriers=bars,
-                    meta=dict(base, batched=False, scenario=s),
-                )  # fmt: skip
-            except SimulationInterrupted as exc:
-                out[s] = exc.trajectory
-                raise BatchInterrupted(partial_runs()) from exc
-            except DTCBFError as exc:
-                out[s] = getattr(exc, "trajectory", None)
-                raise
-    except DTCBFError as exc:
-        exc.trajectories = partial_runs()  # type: ignore[attr-defined]
-        raise
+def _partial_runs(out: list[Trajectory | None]) -> list[Trajectory]:
     return [t for t in out if t is not None]
+
+
+def _run_group(
+    members: list[tuple[int, dict[str, Any]]], filters: Sequence[SafetyFilter], X0: np.ndarray,
+    nominals: list[Callable[..., Any]], N: int, bars: list[Barrier] | None,
+    base: dict[str, Any], out: list[Trajectory | None],
+) -> None:  # fmt: skip
+    """Advance one group's scenarios together; their runs (partial if stopped) into ``out``."""
+    idx = [s for s, _ in members]
+    group = _Group(
+        [filters[s] for s in idx], X0[idx], [d for _, d in members],
+        [nominals[s] for s in idx], N, bars,
+    )  # fmt: skip
+    cause: BaseException | None = None
+    try:
+        runs = group.run()
+    except _GroupStopped as stop:
+        runs, cause = stop.runs, stop.cause
+    for s, tr in zip(idx, runs):
+        tr.meta.update(base, batched=True, scenario=s)
+        out[s] = tr
+    if isinstance(cause, KeyboardInterrupt):
+        raise BatchInterrupted(_partial_runs(out)) from cause
+    if cause is not None:  # raised as it was, with its own cause (outside the handler)
+        raise cause
+
+
+def _run_single(
+    s: int, f: SafetyFilter, x0: np.ndarray, nominal: Callable[..., Any], N: int,
+    bars: list[Barrier] | None, base: dict[str, Any], out: list[Trajectory | None],
+) -> None:  # fmt: skip
+    """Scenario ``s`` run alone by :func:`~dtcbf.simulate`; its run (partial if stopped) into
+    ``out``."""
+    try:
+        out[s] = simulate(
+            f.system, f, x0, steps=N, nominal=nominal, barriers=bars,
+            meta=dict(base, batched=False, scenario=s),
+        )  # fmt: skip
+    except SimulationInterrupted as exc:
+        out[s] = exc.trajectory
+        raise BatchInterrupted(_partial_runs(out)) from exc
+    except DTCBFError as exc:
+        out[s] = getattr(exc, "trajectory", None)
+        raise
 
 
 class _GroupStopped(Exception):
@@ -244,9 +279,9 @@ class _Group:
             name: np.ascontiguousarray(np.stack([d[name] for d in data]))
             for name in ("AUX", "P", "XT", "LO", "UP", "FLO", "FUP", "D", "CR", "H", "R", "Hs")
         }
-        self.bars = [bars if bars is not None else _barriers_of(f) for f in filters]
+        self.bars = [bars if bars is not None else barriers_of(f) for f in filters]
         for f, b in zip(filters, self.bars):
-            _check_memory(N, self.nx, self.nu, f, len(b))
+            check_memory(N, self.nx, self.nu, f, len(b))
             for bar in b:
                 bar.check_state_size(
                     self.nx, f"a barrier recorded by simulate_batch, system {f.system.name!r}"
@@ -272,7 +307,7 @@ class _Group:
         from ..engines.compiled.first_pass import SOLVED, batch_step
 
         f0, S, N, nu = self.filters[0], self.S, self.N, self.nu
-        L = f0._layout
+        L = f0.first_pass_layout
         n_rows, n_extra = f0.n_rows, f0.nz - nu
         st = self.stack
         (margin, tol, affine_tol, nrows, horizon, qp, settings, grad_step, hess_step, offsets,
@@ -326,7 +361,7 @@ class _Group:
         T[k, s] = res.solve_time
         VIN[k, s] = res.input_violation
         G[k, s] = [res.constraints.get(n, np.nan) for n in f.row_names]
-        EX[k, s] = [res.extras.get(n, np.nan) for n in f._extra_names] if f._extra_names else []
+        EX[k, s] = [res.extras.get(n, np.nan) for n in f.extra_names] if f.extra_names else []
         notes[(k, s)] = (res.status.value, res.policy, res.diagnosis or "", ", ".join(res.gave_way))
         self.X[k + 1, s] = f.system.step(x, res.u, k)
 
@@ -344,26 +379,15 @@ class _Group:
             for (k, s2), (st, po, di, gw) in notes.items():
                 if s2 == s and k < n:
                     status[k], policy[k], diag[k], gave[k] = st, po, di, gw
-            xs = self.X[: n + 1, s]
-            names = f._extra_names or []
-            out.append(
-                Trajectory(
-                    t=np.arange(n + 1) * dt,
-                    x=xs.copy(),
-                    u=U[:n, s].copy(),
-                    u_nom=UN[:n, s].copy(),
-                    feasible=feas[:n, s].copy(),
-                    status=status.astype(str),
-                    policy=policy.astype(str),
-                    solve_time=T[:n, s].copy(),
-                    diagnosis=diag.astype(str),
-                    gave_way=gave.astype(str),
-                    barriers={b.name: b.batch(xs, k=np.arange(n + 1)) for b in self.bars[s]},
-                    values={"input_violation": VIN[:n, s].copy()},
-                    constraints={r: G[:n, s, i].copy() for i, r in enumerate(f.row_names)},
-                    extras={e: EX[:n, s, i].copy() for i, e in enumerate(names)},
-                    partial=partial,
-                    meta={"steps_requested": self.N},
-                )  # fmt: skip
-            )
+            names = f.extra_names or []
+            tr = build_trajectory(
+                n, dt, x=self.X[: n + 1, s].copy(), u=U[:n, s].copy(), u_nom=UN[:n, s].copy(),
+                feasible=feas[:n, s].copy(), status=status, policy=policy,
+                solve_time=T[:n, s].copy(), diagnosis=diag, gave_way=gave, barriers=self.bars[s],
+                values={"input_violation": VIN[:n, s].copy()},
+                constraints={r: G[:n, s, i].copy() for i, r in enumerate(f.row_names)},
+                extras={e: EX[:n, s, i].copy() for i, e in enumerate(names)},
+                partial=partial, meta={"steps_requested": self.N},
+            )  # fmt: skip
+            out.append(tr)
         return out

@@ -18,11 +18,11 @@ from ..errors import (
     DTCBFError,
     ShapeError,
     ValidationError,
-    _short,
     as_vector,
     call_user,
     known_kwargs,
     returned_array,
+    short_repr,
 )
 from ..filter.safety_filter import SafetyFilter
 from ..io import atomic_write
@@ -132,7 +132,7 @@ class Trajectory:
             return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))  # type: ignore[arg-type]
         except RecursionError as exc:  # creating the parents of a path nested too deeply
             raise ValidationError(
-                f"path = {_short(path)} is nested too deeply ({len(Path(path).parts)} parts) to "
+                f"path = {short_repr(path)} is nested too deeply ({len(Path(path).parts)} parts) to "
                 "create its folders; save to a shallower path"
             ) from exc
 
@@ -235,12 +235,8 @@ class Trajectory:
         for i in range(self.u.shape[1]):
             cols[f"u{i + 1}"] = self.u[:, i]
             cols[f"u_nom{i + 1}"] = self.u_nom[:, i]
-        cols["feasible"] = self.feasible
-        cols["status"] = self.status
-        cols["policy"] = self.policy
-        cols["solve_time"] = self.solve_time
-        cols["diagnosis"] = self.diagnosis
-        cols["gave_way"] = self.gave_way
+        for name in ("feasible", "status", "policy", "solve_time", "diagnosis", "gave_way"):
+            cols[name] = getattr(self, name)
         for g in self._GROUPS:
             for name, arr in getattr(self, g).items():
                 cols[name if g != "constraints" else f"row:{name}"] = arr[:n]
@@ -255,15 +251,18 @@ class SimulationInterrupted(KeyboardInterrupt):
         self.trajectory = trajectory
 
 
-def _barriers_of(flt: SafetyFilter | None) -> list[Barrier]:
+def barriers_of(flt: SafetyFilter | None) -> list[Barrier]:
+    """The barriers a run records by default: those of the filter's CBF blocks (none without
+    a filter); shared by :func:`simulate` and :func:`~dtcbf.simulate_batch`."""
     if flt is None:
         return []
     bars = [getattr(b, "barrier", None) for b in flt.blocks]
     return [b for b in bars if isinstance(b, Barrier)]
 
 
-def _recorded_barriers(barriers: Any) -> list[Barrier]:
-    """``simulate(barriers=...)``: one Barrier or a sequence of them."""
+def recorded_barriers(barriers: Any) -> list[Barrier]:
+    """``simulate(barriers=...)`` (and :func:`~dtcbf.simulate_batch`'s) checked: one Barrier
+    or a sequence of them, as a list."""
     if isinstance(barriers, Barrier):
         return [barriers]
     if isinstance(barriers, (str, bytes)):
@@ -275,13 +274,13 @@ def _recorded_barriers(barriers: Any) -> list[Barrier]:
             items = None
     if items is None:
         raise ValidationError(
-            f"barriers = {_short(barriers)}; give a sequence of dtcbf.Barrier to record, e.g. "
+            f"barriers = {short_repr(barriers)}; give a sequence of dtcbf.Barrier to record, e.g. "
             "barriers=[dtcbf.upper_limit(0, 1.0)], or None for the filter's barriers"
         )
     for i, b in enumerate(items):
         if not isinstance(b, Barrier):
             raise ValidationError(
-                f"barriers[{i}] is {_short(b)} ({type(b).__name__}); every recorded barrier must "
+                f"barriers[{i}] is {short_repr(b)} ({type(b).__name__}); every recorded barrier must "
                 "be a dtcbf.Barrier (e.g. dtcbf.Barrier(lambda x: 1.0 - x[0], name='h'))"
             )
     return items
@@ -328,7 +327,7 @@ def _path(path: Any, what: str) -> str | os.PathLike[str]:
     ok = isinstance(path, str) or (isinstance(path, os.PathLike) and isinstance(_fspath(path), str))
     if not ok or path == "":
         raise ValidationError(
-            f"path = {_short(path)} ({type(path).__name__}); {what} needs a file path as a str "
+            f"path = {short_repr(path)} ({type(path).__name__}); {what} needs a file path as a str "
             "or a pathlib.Path, e.g. 'run.npz'"
         )
     return path  # type: ignore[no-any-return]
@@ -379,7 +378,10 @@ def _trajectory_bytes(N: int, nx: int, nu: int, filter: Any, n_barriers: int) ->
     return 8 * floats + N * (1 + 3 * 8)
 
 
-def _check_memory(N: int, nx: int, nu: int, filter: Any, n_barriers: int) -> None:
+def check_memory(N: int, nx: int, nu: int, filter: Any, n_barriers: int) -> None:
+    """Refuse (a :class:`ValidationError` naming ``steps``) a run of ``N`` steps whose
+    trajectory cannot fit in the memory available now; shared by :func:`simulate` and
+    :func:`~dtcbf.simulate_batch`."""
     need = _trajectory_bytes(N, nx, nu, filter, n_barriers)
     if need < 64 * 2**20:  # small runs: not worth reading /proc
         return
@@ -390,6 +392,129 @@ def _check_memory(N: int, nx: int, nu: int, filter: Any, n_barriers: int) -> Non
             f"the {_format_bytes(have)} of memory available; simulate fewer steps (e.g. in "
             "chunks: pass the last state as x0)"
         )
+
+
+def build_trajectory(
+    n: int, dt: float, *, x: np.ndarray, u: np.ndarray, u_nom: np.ndarray,
+    feasible: np.ndarray, status: np.ndarray, policy: np.ndarray, solve_time: np.ndarray,
+    diagnosis: np.ndarray, gave_way: np.ndarray, barriers: Sequence[Barrier],
+    values: dict[str, np.ndarray], constraints: dict[str, np.ndarray],
+    extras: dict[str, np.ndarray], partial: bool, meta: dict[str, Any],
+) -> Trajectory:  # fmt: skip
+    """The first ``n`` steps of a run as a :class:`Trajectory` (the one builder of
+    :func:`simulate` and :func:`~dtcbf.simulate_batch`): longer arrays are cut to ``n`` steps
+    (``n + 1`` states; views, not copies), with the times ``k * dt`` [s], the text columns as
+    ``str`` and ``h(x_k)`` of each of ``barriers``."""
+    xs = x[: n + 1]
+    ks = np.arange(n + 1)
+    return Trajectory(
+        t=ks * dt, x=xs, u=u[:n], u_nom=u_nom[:n], feasible=feasible[:n],
+        status=status[:n].astype(str), policy=policy[:n].astype(str), solve_time=solve_time[:n],
+        diagnosis=diagnosis[:n].astype(str), gave_way=gave_way[:n].astype(str),
+        barriers={b.name: b.batch(xs, k=ks) for b in barriers},
+        values={name: v[:n] for name, v in values.items()},
+        constraints={name: v[:n] for name, v in constraints.items()},
+        extras={name: v[:n] for name, v in extras.items()},
+        partial=partial, meta=meta,
+    )  # fmt: skip
+
+
+def _checked_arguments(
+    system: Any, filter: Any, steps: Any, nominal: Any, progress: Any, meta: Any
+) -> DiscreteSystem:
+    """:func:`simulate`'s arguments checked, in the order they are given; the filter's model
+    (``system`` itself without a filter)."""
+    if not isinstance(system, DiscreteSystem):
+        raise ValidationError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    if filter is not None and not isinstance(filter, SafetyFilter):
+        raise ValidationError(f"filter must be a SafetyFilter or None, got {type(filter).__name__}")
+    model: DiscreteSystem = filter.system if filter is not None else system
+    if model is not system and (model.nx, model.nu) != (system.nx, system.nu):
+        raise ShapeError(
+            f"the plant {system.name!r} has nx = {system.nx}, nu = {system.nu} but the filter's "
+            f"model {model.name!r} has nx = {model.nx}, nu = {model.nu}; a plant that differs "
+            "from the filter's model must have the same state and input sizes"
+        )
+    if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 0:
+        raise ValidationError(f"steps = {short_repr(steps)}; it must be a non-negative integer")
+    if int(steps) > _MAX_STEPS:  # compared as Python ints: no float conversion can overflow
+        raise ValidationError(
+            f"steps = {short_repr(steps)} is more than any trajectory can hold (at most "
+            f"{_MAX_STEPS}); simulate fewer steps (e.g. in chunks: pass the last state as x0)"
+        )
+    if not callable(nominal):
+        raise ValidationError(f"nominal must be callable (k, x) -> u_nom, got {nominal!r}")
+    if progress is not None and not callable(progress):
+        raise ValidationError(
+            f"progress must be callable (k_done, N) -> None or None, got {short_repr(progress)}"
+        )
+    if meta is not None and not isinstance(meta, dict):
+        raise ValidationError(
+            f"meta must be a dict (JSON-serialisable) or None, got {type(meta).__name__}"
+        )
+    return model
+
+
+class _Run:
+    """One closed loop of ``N`` steps, its arrays filled step by step (``done`` so far);
+    ``model``: the filter's model where it is not the plant (its error is recorded), or None."""
+
+    def __init__(
+        self, system: DiscreteSystem, model: DiscreteSystem | None, filter: SafetyFilter | None,
+        nominal: NominalFn, N: int, x0: np.ndarray,
+    ) -> None:  # fmt: skip
+        self.system, self.model, self.filter, self.nominal = system, model, filter, nominal
+        self.N, self.done, nu = N, 0, system.nu
+        self.X = np.full((N + 1, x0.shape[0]), np.nan)
+        self.X[0] = x0
+        self.U, self.Un = np.full((N, nu), np.nan), np.full((N, nu), np.nan)
+        self.feas, self.times = np.ones(N, dtype=bool), np.zeros(N)
+        self.status, self.policy, self.notes, self.gave = (
+            np.full(N, "", dtype=object) for _ in range(4)
+        )
+        self.values: dict[str, np.ndarray] = {}
+        self.rows: dict[str, np.ndarray] = {}
+        self.extras: dict[str, np.ndarray] = {}
+
+    def record(self, store: dict[str, np.ndarray], k: int, items: dict[str, float]) -> None:
+        for name, v in items.items():
+            if name not in store:
+                store[name] = np.full(self.N, np.nan)
+            store[name][k] = v
+
+    def step(self, k: int) -> None:
+        """Step ``k``: the nominal, the filter's input (or the nominal), the plant's step."""
+        x = self.X[k]
+        un = nominal_input(self.nominal, k, x, self.system.nu)
+        self.Un[k] = un
+        if self.filter is None:
+            u = un
+            self.status[k], self.policy[k] = "unfiltered", "nominal"
+        else:
+            res = self.filter.solve(x, un, k)
+            u = res.u
+            self.feas[k], self.times[k] = res.feasible, res.solve_time
+            self.status[k], self.policy[k] = res.status.value, res.policy
+            self.notes[k], self.gave[k] = res.diagnosis or "", ", ".join(res.gave_way)
+            self.record(self.values, k, {**res.report, "input_violation": res.input_violation})
+            self.record(self.rows, k, res.constraints)
+            self.record(self.extras, k, res.extras)
+        self.U[k] = u
+        self.X[k + 1] = self.system.step(x, u, k)
+        if self.model is not None:
+            error = float(np.linalg.norm(self.X[k + 1] - self.model.step(x, u, k)))
+            self.record(self.values, k, {"model_error": error})
+        self.done = k + 1
+
+    def trajectory(self, bars: list[Barrier], partial: bool, meta: dict[str, Any]) -> Trajectory:
+        """The ``done`` steps so far."""
+        dt = self.system.dt if self.system.dt is not None else 1.0
+        return build_trajectory(
+            self.done, dt, x=self.X, u=self.U, u_nom=self.Un, feasible=self.feas,
+            status=self.status, policy=self.policy, solve_time=self.times, diagnosis=self.notes,
+            gave_way=self.gave, barriers=bars, values=self.values, constraints=self.rows,
+            extras=self.extras, partial=partial, meta=meta,
+        )  # fmt: skip
 
 
 @known_kwargs
@@ -425,130 +550,46 @@ def simulate(
     raised by a step (e.g. :class:`InfeasibleError` under the ``"raise"`` policy) carries it as
     its ``trajectory`` attribute.
     """
-    if not isinstance(system, DiscreteSystem):
-        raise ValidationError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-    if filter is not None and not isinstance(filter, SafetyFilter):
-        raise ValidationError(f"filter must be a SafetyFilter or None, got {type(filter).__name__}")
-    model = filter.system if filter is not None else system
+    model = _checked_arguments(system, filter, steps, nominal, progress, meta)
     mismatch = model is not system
-    if mismatch and (model.nx, model.nu) != (system.nx, system.nu):
-        raise ShapeError(
-            f"the plant {system.name!r} has nx = {system.nx}, nu = {system.nu} but the filter's "
-            f"model {model.name!r} has nx = {model.nx}, nu = {model.nu}; a plant that differs "
-            "from the filter's model must have the same state and input sizes"
-        )
-    if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 0:
-        raise ValidationError(f"steps = {_short(steps)}; it must be a non-negative integer")
-    if int(steps) > _MAX_STEPS:  # compared as Python ints: no float conversion can overflow
-        raise ValidationError(
-            f"steps = {_short(steps)} is more than any trajectory can hold (at most "
-            f"{_MAX_STEPS}); simulate fewer steps (e.g. in chunks: pass the last state as x0)"
-        )
-    if not callable(nominal):
-        raise ValidationError(f"nominal must be callable (k, x) -> u_nom, got {nominal!r}")
-    if progress is not None and not callable(progress):
-        raise ValidationError(
-            f"progress must be callable (k_done, N) -> None or None, got {_short(progress)}"
-        )
-    if meta is not None and not isinstance(meta, dict):
-        raise ValidationError(
-            f"meta must be a dict (JSON-serialisable) or None, got {type(meta).__name__}"
-        )
     x0 = as_vector(x0, "x0", system.nx)
     if barriers is not None:
-        bars = _recorded_barriers(barriers)
+        bars = recorded_barriers(barriers)
         where = "simulate(barriers=...)"
     else:
-        bars = _barriers_of(filter)
+        bars = barriers_of(filter)
         where = "a barrier of the filter, recorded by simulate"
-    nx, nu, N = system.nx, system.nu, int(steps)
+    N = int(steps)
     dt = system.dt if system.dt is not None else 1.0
     if not math.isfinite(N * dt):  # the last time N * dt must be a float
         raise ValidationError(
             f"dt = {dt!r} and steps = {N} give a final time N * dt beyond the float range "
             "(+-1.8e308); use a smaller dt (e.g. seconds instead of a huge unit) or fewer steps"
         )
-    _check_memory(N, nx, nu, filter, len(bars))
+    check_memory(N, system.nx, system.nu, filter, len(bars))
     for b in bars:
-        b.check_state_size(nx, f"{where}, system {system.name!r}")
+        b.check_state_size(system.nx, f"{where}, system {system.name!r}")
         # fail before the run, not when the trajectory is assembled (the scalar form: the
         # one-time check of fn_batch against fn is left to a batch with more than one state)
         b(x0)
-    X = np.full((N + 1, nx), np.nan)
-    X[0] = x0
-    U = np.full((N, nu), np.nan)
-    Un = np.full((N, nu), np.nan)
-    feas = np.ones(N, dtype=bool)
-    status = np.full(N, "", dtype=object)
-    policy = np.full(N, "", dtype=object)
-    notes = np.full(N, "", dtype=object)
-    gave = np.full(N, "", dtype=object)
-    times = np.zeros(N)
-    values: dict[str, np.ndarray] = {}
-    rows: dict[str, np.ndarray] = {}
-    extras: dict[str, np.ndarray] = {}
-
-    def record(store: dict[str, np.ndarray], k: int, items: dict[str, float]) -> None:
-        for name, v in items.items():
-            if name not in store:
-                store[name] = np.full(N, np.nan)
-            store[name][k] = v
-
-    done = 0
+    run = _Run(system, model if mismatch else None, filter, nominal, N, x0)
     names = {"plant": system.name, "model": model.name, "model_mismatch": True} if mismatch else {}
 
-    def build(partial: bool) -> Trajectory:
-        n = done
-        xs = X[: n + 1]
-        return Trajectory(
-            t=np.arange(n + 1) * dt, x=xs, u=U[:n], u_nom=Un[:n], feasible=feas[:n],
-            status=status[:n].astype(str), policy=policy[:n].astype(str), solve_time=times[:n],
-            diagnosis=notes[:n].astype(str), gave_way=gave[:n].astype(str),
-            barriers={b.name: b.batch(xs, k=np.arange(n + 1)) for b in bars},
-            values={k_: v[:n] for k_, v in values.items()},
-            constraints={k_: v[:n] for k_, v in rows.items()},
-            extras={k_: v[:n] for k_, v in extras.items()},
-            partial=partial, meta=dict(meta or {}, steps_requested=N, **names),
-        )  # fmt: skip
+    def finish(partial: bool) -> Trajectory:
+        return run.trajectory(bars, partial, dict(meta or {}, steps_requested=N, **names))
 
     if filter is not None:
         filter.reset()
         with contextlib.suppress(DTCBFError):  # the run's first step reports any error itself
-            filter.prepare(X[0], compiled_paths=False)  # compiles the kernel now, not in a step
+            filter.prepare(run.X[0], compiled_paths=False)  # compiles the kernel now, not in a step
     try:
         for k in range(N):
-            x = X[k]
-            un = nominal_input(nominal, k, x, nu)
-            Un[k] = un
-            if filter is None:
-                u = un
-                status[k], policy[k] = "unfiltered", "nominal"
-            else:
-                res = filter.solve(x, un, k)
-                u = res.u
-                feas[k] = res.feasible
-                status[k], policy[k] = res.status.value, res.policy
-                times[k] = res.solve_time
-                notes[k] = res.diagnosis or ""
-                gave[k] = ", ".join(res.gave_way)
-                record(values, k, res.report)
-                record(values, k, {"input_violation": res.input_violation})
-                record(rows, k, res.constraints)
-                record(extras, k, res.extras)
-            U[k] = u
-            X[k + 1] = system.step(x, u, k)
-            if mismatch:
-                record(
-                    values,
-                    k,
-                    {"model_error": float(np.linalg.norm(X[k + 1] - model.step(x, u, k)))},
-                )
-            done = k + 1
+            run.step(k)
             if progress is not None:
-                call_user(progress, (done, N), _progress_failed, done, N)
+                call_user(progress, (run.done, N), _progress_failed, run.done, N)
     except KeyboardInterrupt as exc:
-        raise SimulationInterrupted(build(partial=True)) from exc
+        raise SimulationInterrupted(finish(partial=True)) from exc
     except DTCBFError as exc:
-        exc.trajectory = build(partial=True)  # type: ignore[attr-defined]
+        exc.trajectory = finish(partial=True)  # type: ignore[attr-defined]
         raise
-    return build(partial=False)
+    return finish(partial=False)

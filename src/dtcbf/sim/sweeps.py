@@ -240,8 +240,35 @@ def sweep(
     Raises:
         ConfigError: a bad spec or point, before any run starts (names it).
     """
+    _check_arguments(experiment, seed, workers, runs)
+    pts = points(grid, sample, n, seed)
+    base = _nested(dict(settings or {}))
+    if runs is not None:
+        runs = list(runs)
+    overrides = _checked_points(experiment, pts, base, runs)
+    folder = Path(out) if out is not None else None
+    done = _resumed_rows(experiment, pts, folder, resume) if folder is not None else {}
+    todo = [i for i in range(len(pts)) if i not in done]
+    from ..experiments.common import progress_bar
+
+    bar = progress_bar(f"sweep {experiment}", len(pts), unit="point") if progress else None
+    record = _Recorder(experiment, pts, folder, done, bar)
+    try:
+        if client is not None:
+            _execute_dask(client, experiment, overrides, runs, todo, folder, record, batch)
+        else:
+            _execute(experiment, overrides, runs, todo, workers, folder, record, batch)
+    finally:
+        if bar is not None:
+            bar(len(pts), len(pts))
+    rows = [r for i in range(len(pts)) for r in record.rows_of[i]]
+    table = write_table(folder, rows) if folder is not None else None
+    return SweepResult(rows, table, len(todo))
+
+
+def _check_arguments(experiment: Any, seed: Any, workers: Any, runs: Any) -> None:
+    """:func:`sweep`'s ``experiment``, ``seed``, ``workers`` and ``runs`` checked."""
     from ..experiments import REGISTRY
-    from ..experiments.common import merge_settings
 
     if experiment not in REGISTRY:
         raise ConfigError(f"experiment {experiment!r}; choose one of {', '.join(REGISTRY)}")
@@ -252,10 +279,15 @@ def sweep(
             raise ConfigError(f"{label} = {value!r}; give an integer >= {low}")
     if runs is not None and (isinstance(runs, str) or not all(isinstance(r, str) for r in runs)):
         raise ConfigError(f'runs = {runs!r}; give a list of run names, e.g. ["hocbf"]')
-    pts = points(grid, sample, n, seed)
-    base = _nested(dict(settings or {}))
-    if runs is not None:
-        runs = list(runs)
+
+
+def _checked_points(
+    experiment: str, pts: list[dict[str, Any]], base: dict[str, Any], runs: list[str] | None
+) -> list[dict[str, Any]]:
+    """Each point's overrides (``base`` and the point merged), every point's configuration and
+    filters built once to check them, and ``runs`` checked against the runs they have."""
+    from ..experiments.common import merge_settings
+
     overrides = []
     seen: list[str] = []
     for i, p in enumerate(pts):
@@ -276,61 +308,57 @@ def sweep(
                 f"runs {unknown} are not runs of {experiment} at any point of the sweep; its "
                 f"runs: {', '.join(seen)}"
             )
-    folder = Path(out) if out is not None else None
+    return overrides
+
+
+def _resumed_rows(
+    experiment: str, pts: list[dict[str, Any]], folder: Path, resume: bool
+) -> dict[int, list[dict]]:
+    """``folder/rows/`` created, and the rows of the points already there (refused unless
+    ``resume``, and when they are another sweep's)."""
     done: dict[int, list[dict]] = {}
-    if folder is not None:
-        (folder / "rows").mkdir(parents=True, exist_ok=True)
-        for i, p in enumerate(pts):
-            path = _row_path(folder, i)
-            if not path.exists():
-                continue
-            if not resume:
-                raise ConfigError(
-                    f"{path} exists (a previous sweep's row); pass resume=True (--resume) to "
-                    "keep it, or a new folder"
-                )
-            saved = json.loads(path.read_text())
-            if (
-                saved.get("point") != {k: _label(v) for k, v in p.items()}
-                or saved.get("experiment") != experiment
-            ):
-                raise ConfigError(
-                    f"{path} is a row of another sweep; use a new folder to run this one"
-                )
-            done[i] = saved["rows"]
-    todo = [i for i in range(len(pts)) if i not in done]
-    rows_of = dict(done)
+    (folder / "rows").mkdir(parents=True, exist_ok=True)
+    for i, p in enumerate(pts):
+        path = _row_path(folder, i)
+        if not path.exists():
+            continue
+        if not resume:
+            raise ConfigError(
+                f"{path} exists (a previous sweep's row); pass resume=True (--resume) to "
+                "keep it, or a new folder"
+            )
+        saved = json.loads(path.read_text())
+        if (
+            saved.get("point") != {k: _label(v) for k, v in p.items()}
+            or saved.get("experiment") != experiment
+        ):
+            raise ConfigError(f"{path} is a row of another sweep; use a new folder to run this one")
+        done[i] = saved["rows"]
+    return done
 
-    def finish(i: int, rows: list[dict]) -> None:
-        cells = {k: _label(v) for k, v in pts[i].items()}
+
+class _Recorder:
+    """``record(i, rows)`` as point ``i`` finishes: its rows (with the point's cells) kept in
+    ``rows_of`` and written atomically to ``folder/rows/``, and the progress bar advanced."""
+
+    def __init__(
+        self, experiment: str, pts: list[dict[str, Any]], folder: Path | None,
+        done: dict[int, list[dict]], bar: Any,
+    ) -> None:  # fmt: skip
+        self.experiment, self.pts, self.folder, self.bar = experiment, pts, folder, bar
+        self.rows_of = dict(done)
+        self.finished = len(done)
+
+    def __call__(self, i: int, rows: list[dict]) -> None:
+        cells = {k: _label(v) for k, v in self.pts[i].items()}
         full = [{"point": i, **cells, **r} for r in rows]
-        rows_of[i] = full
-        if folder is not None:
-            text = json.dumps({"experiment": experiment, "point": cells, "rows": full})
-            atomic_write(_row_path(folder, i), lambda fh: fh.write(text.encode()))
-
-    from ..experiments.common import progress_bar
-
-    bar = progress_bar(f"sweep {experiment}", len(pts), unit="point") if progress else None
-    finished = [len(done)]
-
-    def record(i: int, rows: list[dict]) -> None:
-        finish(i, rows)
-        finished[0] += 1
-        if bar is not None:
-            bar(finished[0], len(pts))
-
-    try:
-        if client is not None:
-            _execute_dask(client, experiment, overrides, runs, todo, folder, record, batch)
-        else:
-            _execute(experiment, overrides, runs, todo, workers, folder, record, batch)
-    finally:
-        if bar is not None:
-            bar(len(pts), len(pts))
-    rows = [r for i in range(len(pts)) for r in rows_of[i]]
-    table = _write_table(folder, rows) if folder is not None else None
-    return SweepResult(rows, table, len(todo))
+        self.rows_of[i] = full
+        if self.folder is not None:
+            text = json.dumps({"experiment": self.experiment, "point": cells, "rows": full})
+            atomic_write(_row_path(self.folder, i), lambda fh: fh.write(text.encode()))
+        self.finished += 1
+        if self.bar is not None:
+            self.bar(self.finished, len(self.pts))
 
 
 def _execute_dask(
@@ -411,8 +439,10 @@ def _execute(
                 ) from exc
 
 
-def _write_table(folder: Path, rows: list[dict[str, Any]], stem: str = "sweep") -> Path:
-    """``<stem>.parquet`` (pyarrow) or ``<stem>.csv``, written atomically."""
+def write_table(folder: Path, rows: list[dict[str, Any]], stem: str = "sweep") -> Path:
+    """The ``rows`` as a table ``folder/<stem>.parquet`` (pyarrow) or, without pyarrow,
+    ``folder/<stem>.csv``, written atomically (the columns in order of first appearance); its
+    path. Shared with the experiments that write tables (maps, robustness)."""
     columns: list[str] = []
     for r in rows:
         columns += [k for k in r if k not in columns]

@@ -21,16 +21,16 @@ import numpy as np
 from ..errors import (
     ShapeError,
     ValidationError,
-    _is_float_array,
-    _short,
     as_matrix,
     as_name,
     as_real,
     as_vector,
     call_user,
+    is_float_array,
     known_kwargs,
     real_array,
     returned_array,
+    short_repr,
 )
 
 __all__ = ["DiscreteSystem", "LinearSystem"]
@@ -90,7 +90,7 @@ class DiscreteSystem:
                 dt_f = as_real(dt, "dt")
             except ValidationError as exc:
                 raise ValidationError(
-                    f"dt = {_short(dt)}; the sampling time must be a finite number > 0 in "
+                    f"dt = {short_repr(dt)}; the sampling time must be a finite number > 0 in "
                     "seconds (or None for unitless steps)"
                 ) from exc
             if not np.isfinite(dt_f) or dt_f <= 0:
@@ -123,7 +123,7 @@ class DiscreteSystem:
 
     def _checked_state(self, value: Any, label: str) -> np.ndarray:
         """What ``step`` returned: real numbers of shape ``(nx,)`` (finiteness not checked)."""
-        if _is_float_array(value):
+        if is_float_array(value):
             out = value
         else:
             out = returned_array(
@@ -145,6 +145,17 @@ class DiscreteSystem:
         if arr.shape != shape:
             raise ShapeError(f"{name} has shape {arr.shape}, expected {shape}")
         return arr
+
+    @property
+    def step_function(self) -> StepFn:
+        """The user's ``step(x, u, k)`` as given (what the compiled engine compiles)."""
+        return self._step
+
+    @classmethod
+    def evaluates_as_given(cls) -> bool:
+        """Whether this class predicts with the user's ``step`` / ``step_batch`` as given
+        (a subclass overriding the evaluation is run on the host)."""
+        return cls.step is DiscreteSystem.step and cls._batch is DiscreteSystem._batch
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
         """Return ``x_{k+1}`` of shape ``(nx,)``, checked for shape and finiteness.
@@ -183,7 +194,7 @@ class DiscreteSystem:
         """:meth:`step_batch` on arguments already checked."""
         if self._step_batch is not None:
             out = self._call(self._step_batch, "step_batch", X, U, k)
-            if not _is_float_array(out):
+            if not is_float_array(out):
                 out = returned_array(
                     out,
                     f"{self.name}.step_batch",
@@ -207,7 +218,7 @@ class DiscreteSystem:
         out = self._call(self._control_affine, "control_affine", x, k)
         if not isinstance(out, (tuple, list)) or len(out) != 2:
             raise ValidationError(
-                f"{self.name}.control_affine returned {_short(out)}; it must return a pair "
+                f"{self.name}.control_affine returned {short_repr(out)}; it must return a pair "
                 f"(f0, G) with f0 of shape ({self.nx},) and G of shape ({self.nx}, {self.nu})"
             )
         f0, G = out
@@ -221,8 +232,8 @@ class DiscreteSystem:
             f"real numbers, f0 of shape ({self.nx},) and G of shape ({self.nx}, {self.nu}), "
             "with x_(k+1) = f0 + G u"
         )
-        f0_ = f0 if _is_float_array(f0) else returned_array(f0, f"{label} (f0)", want)
-        G_ = G if _is_float_array(G) else returned_array(G, f"{label} (G)", want)
+        f0_ = f0 if is_float_array(f0) else returned_array(f0, f"{label} (f0)", want)
+        G_ = G if is_float_array(G) else returned_array(G, f"{label} (G)", want)
         if G_.ndim == 1 and self.nu == 1:
             G_ = G_.reshape(-1, 1)
         if f0_.shape != (self.nx,):

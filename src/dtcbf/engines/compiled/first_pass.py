@@ -40,10 +40,10 @@ from ...numerics import (
     rows_hold,
     stencil_jacobian,
 )
-from ...solvers.sqp_compiled import RAISED, _difference_jacobian, _solve, sqp_kernel
+from ...solvers.sqp_compiled import RAISED, daqp_solve, sqp_kernel, tangent_jacobian
 from .rows_abi import rows_ok as _rows
 
-__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "first_pass", "batch_step", "load"]
+__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "spans", "first_pass", "batch_step", "load"]
 
 SOLVED, PROBED, REDO = 0, 1, 2
 
@@ -75,12 +75,10 @@ class Layout:
 
     def __init__(self, nz: int, nrows: int, horizon: int, nx: int, nu: int) -> None:
         self.nz, self.nrows, self.horizon, self.nx = nz, nrows, horizon, nx
-        sizes = [nz] * 5 + [nrows] * 8 + [nrows * nz, (horizon + 1) * nx, 4]
-        off = 0
-        for name, size in zip(self.NAMES, sizes):
-            setattr(self, name, slice(off, off + size))
-            off += size
-        self.size = off
+        off = spans.py_func(nz, nrows, horizon, nx).tolist()
+        for i, name in enumerate(self.NAMES):
+            setattr(self, name, slice(off[i], off[i + 1]))
+        self.size = off[-1]
 
     def probe(self, out: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(g0, J, affine, curvature, scales)`` as :meth:`SafetyFilter._probe` returns them."""
@@ -95,20 +93,28 @@ _CURVED = 4  # decide: a curved row, and no constant one violated: the search's 
 
 
 @numba.njit(error_model="numpy", cache=True)
+def spans(nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
+    """Where each output of :class:`Layout`'s ``NAMES`` starts in the buffer, and its end
+    (``17`` offsets): the one description of the buffer, read by :class:`Layout` (Python),
+    :func:`_views` and :func:`batch_step` (compiled)."""
+    sizes = (nz, nz, nz, nz, nz, nrows, nrows, nrows, nrows, nrows, nrows, nrows, nrows,
+             nrows * nz, (horizon + 1) * nx, 4)  # fmt: skip
+    off = np.zeros(len(sizes) + 1, dtype=np.int64)
+    for i in range(len(sizes)):
+        off[i + 1] = off[i] + sizes[i]
+    return off
+
+
+@numba.njit(error_model="numpy", cache=True)
 def _views(out, nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
-    """The outputs' views into ``out``, in :class:`Layout`'s order."""
-    R = nrows
-    o = 5 * nz
+    """The outputs' views into ``out``, in :class:`Layout`'s order (at :func:`spans`)."""
+    o = spans(nz, nrows, horizon, nx)
     return (
-        out[0:nz], out[nz : 2 * nz], out[2 * nz : 3 * nz], out[3 * nz : 4 * nz],
-        out[4 * nz : 5 * nz], out[o : o + R], out[o + R : o + 2 * R],
-        out[o + 2 * R : o + 3 * R], out[o + 3 * R : o + 4 * R], out[o + 4 * R : o + 5 * R],
-        out[o + 5 * R : o + 6 * R], out[o + 6 * R : o + 7 * R], out[o + 7 * R : o + 8 * R],
-        out[o + 8 * R : o + 8 * R + R * nz].reshape((R, nz)),
-        out[o + 8 * R + R * nz : o + 8 * R + R * nz + (horizon + 1) * nx].reshape(
-            (horizon + 1, nx)
-        ),
-        out[out.shape[0] - 4 :],
+        out[o[0] : o[1]], out[o[1] : o[2]], out[o[2] : o[3]], out[o[3] : o[4]],
+        out[o[4] : o[5]], out[o[5] : o[6]], out[o[6] : o[7]], out[o[7] : o[8]],
+        out[o[8] : o[9]], out[o[9] : o[10]], out[o[10] : o[11]], out[o[11] : o[12]],
+        out[o[12] : o[13]], out[o[13] : o[14]].reshape((nrows, nz)),
+        out[o[14] : o[15]].reshape((horizon + 1, nx)), out[o[15] : o[16]],
     )  # fmt: skip
 
 
@@ -120,7 +126,7 @@ def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, 
     nz = D.shape[0]
     nu = u_nom.shape[0]
     nx = x.shape[0]
-    out = np.zeros(5 * nz + 8 * nrows + nrows * nz + (horizon + 1) * nx + 4)
+    out = np.zeros(spans(nz, nrows, horizon, nx)[-1])
     Z = np.empty((1 + 2 * nz + 2 * R.shape[0], nz))
     G = np.empty((Z.shape[0], nrows))
     xs = np.empty((horizon + 1, nx))
@@ -179,7 +185,7 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     for i in range(nz):
         lbs[i] = lower[i] / D[i]
         ubs[i] = upper[i] / D[i]
-    flag, zeta, _ = _solve(qp, settings, H, fs, A, b + margin, lbs, ubs)
+    flag, zeta, _ = daqp_solve(qp, settings, H, fs, A, b + margin, lbs, ubs)
     if flag != 1 and flag != 2:
         return PROBED, Z1, xs
     # the check's first half (verify): the candidate clipped into the box
@@ -221,6 +227,91 @@ def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
+def _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs, tol):  # type: ignore[no-untyped-def]
+    """The QP of the live affine rows alone (``A zeta >= b`` relaxed by ``tol``), when some
+    but not all live rows are affine: ``(admit, qps)``, ``admit`` ``False`` when DAQP finds
+    those rows infeasible (the Python path decides the proof)."""
+    nz = lbs.shape[0]
+    n_flat, n_live = 0, 0
+    for r in range(live.shape[0]):
+        if live[r]:
+            n_live += 1
+            if affine_f[r] > 0.5:
+                n_flat += 1
+    if not 0 < n_flat < n_live:
+        return True, 0
+    A_f = np.empty((n_flat, nz))
+    b_f = np.empty(n_flat)
+    i_live, i_f = 0, 0
+    for r in range(live.shape[0]):
+        if live[r]:
+            if affine_f[r] > 0.5:
+                A_f[i_f] = A[i_live]
+                b_f[i_f] = b[i_live] - tol
+                i_f += 1
+            i_live += 1
+    flag, _, _ = daqp_solve(qp, settings, H, fs, A_f, b_f, lbs, ubs)
+    return flag != -1, 1
+
+
+@numba.njit(error_model="numpy", cache=True)
+def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok, xs):  # type: ignore[no-untyped-def]
+    """The full check of :func:`dtcbf.filter.verify.verify` at ``zc`` (the rows, their
+    prediction into ``xs``, the tangent stencil's gradients and noise), writing ``g``,
+    ``norms``, ``tols`` and ``rows_ok``: :data:`REDO` (the rows kernel raised, or the
+    prediction is not finite: the host's step names it), else :data:`SOLVED` when every row
+    holds and :data:`PROBED` when one does not."""
+    nz, nx, nrows = D.shape[0], x.shape[0], g.shape[0]
+    Z1 = np.empty((1, nz))
+    Z1[0] = zc
+    G1 = np.empty((1, nrows))
+    if not _rows(rows, x, k, Z1, aux, P, G1, xs):
+        return REDO
+    for i in range(xs.shape[0]):
+        for c in range(nx):
+            if not abs(xs[i, c]) < np.inf:
+                return REDO
+    h = np.empty(nz)
+    for i in range(nz):
+        h[i] = grad_step * D[i]
+    Zt = np.empty((2 * nz, nz))
+    for p in range(2 * nz):
+        for c in range(nz):
+            Zt[p, c] = zc[c]
+    for i in range(nz):
+        Zt[i, i] = zc[i] + h[i]
+        Zt[nz + i, i] = zc[i] - h[i]
+    Gt = np.empty((2 * nz, nrows))
+    if not _rows(rows, x, k, Zt, aux, P, Gt, np.empty(xs.shape)):
+        return REDO
+    Gs = np.empty((1 + 2 * nz, nrows))
+    mag = np.empty(nrows)
+    noise = np.zeros(nrows)
+    for r in range(nrows):
+        g[r] = G1[0, r]
+        Gs[0, r] = g[r]
+        mag[r] = abs(g[r])
+        for p in range(2 * nz):
+            v = Gt[p, r]
+            Gs[1 + p, r] = v
+            if abs(v) < np.inf:
+                mag[r] = max(mag[r], abs(v))
+        for p in range(nz):
+            second = abs(Gt[p, r] + Gt[nz + p, r] - 2.0 * g[r])
+            if abs(second) < np.inf:
+                noise[r] = max(noise[r], second)
+        noise[r] = 4.0 * noise[r]
+    Jz = np.empty((nrows, nz))
+    tangent_jacobian(Gs, h, Jz)
+    for r in range(nrows):
+        for i in range(nz):
+            v = Jz[r, i] * D[i]
+            Jz[r, i] = v if abs(v) < np.inf else 0.0
+    row_norms_kernel(Jz, norms)
+    return SOLVED if rows_hold(g, norms, mag, noise, tol, tols, rows_ok) else PROBED
+
+
+@numba.njit(error_model="numpy", cache=True)
 def _curved(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, out, nu, nrows, lower, upper, D, H, Hs, tol, margin, grad_step,
     hess_step, offsets, pairs, max_iter, horizon, qp, settings,
@@ -242,28 +333,10 @@ def _curved(  # type: ignore[no-untyped-def]
         ubs[i] = upper[i] / D[i]
     live = np.empty(nrows, dtype=np.bool_)
     A, b = normalise_rows(g0, J, z0, D, norms, live)
-    iterations = 0
-    n_flat, n_live = 0, 0
-    for r in range(nrows):
-        if live[r]:
-            n_live += 1
-            if affine_f[r] > 0.5:
-                n_flat += 1
-    if 0 < n_flat < n_live:
-        A_f = np.empty((n_flat, nz))
-        b_f = np.empty(n_flat)
-        i_live, i_f = 0, 0
-        for r in range(nrows):
-            if live[r]:
-                if affine_f[r] > 0.5:
-                    A_f[i_f] = A[i_live]
-                    b_f[i_f] = b[i_live] - tol
-                    i_f += 1
-                i_live += 1
-        flag, _, _ = _solve(qp, settings, H, fs, A_f, b_f, lbs, ubs)
-        iterations += 1
-        if flag == -1:
-            return PROBED
+    admit, iterations = _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs,
+                                           tol)  # fmt: skip
+    if not admit:
+        return PROBED
     z, converged, its, reason, _ = sqp_kernel(
         rows, x, k, aux, P, z0, D, lbs, ubs, Hs, fs, scales, tol, margin, grad_step, hess_step,
         offsets, pairs, max_iter, True, horizon, qp, settings,
@@ -274,56 +347,12 @@ def _curved(  # type: ignore[no-untyped-def]
     if not converged:
         return PROBED
     bounds_ok = clip_to_box(z, lower, upper, tol, D, excess, zc)
-    Z1 = np.empty((1, nz))
-    Z1[0] = zc
-    G1 = np.empty((1, nrows))
-    if not _rows(rows, x, k, Z1, aux, P, G1, xs):
-        return REDO
-    for i in range(horizon + 1):
-        for c in range(nx):
-            if not abs(xs[i, c]) < np.inf:
-                return REDO  # the host's step names a non-finite prediction
-    h = np.empty(nz)
-    for i in range(nz):
-        h[i] = grad_step * D[i]
-    Gs = np.empty((1 + 2 * nz, nrows))
-    Zt = np.empty((2 * nz, nz))
-    for p in range(2 * nz):
-        for c in range(nz):
-            Zt[p, c] = zc[c]
-    for i in range(nz):
-        Zt[i, i] = zc[i] + h[i]
-        Zt[nz + i, i] = zc[i] - h[i]
-    Gt = np.empty((2 * nz, nrows))
-    xs_t = np.empty((horizon + 1, nx))
-    if not _rows(rows, x, k, Zt, aux, P, Gt, xs_t):
-        return REDO
-    mag = np.empty(nrows)
-    noise = np.zeros(nrows)
-    for r in range(nrows):
-        g[r] = G1[0, r]
-        Gs[0, r] = g[r]
-        mag[r] = abs(g[r])
-        for p in range(2 * nz):
-            v = Gt[p, r]
-            Gs[1 + p, r] = v
-            if abs(v) < np.inf:
-                mag[r] = max(mag[r], abs(v))
-        for p in range(nz):
-            second = abs(Gt[p, r] + Gt[nz + p, r] - 2.0 * g[r])
-            if abs(second) < np.inf:
-                noise[r] = max(noise[r], second)
-        noise[r] = 4.0 * noise[r]
-    Jz = np.empty((nrows, nz))
-    _difference_jacobian(Gs, h, Jz)
-    for r in range(nrows):
-        for i in range(nz):
-            v = Jz[r, i] * D[i]
-            Jz[r, i] = v if abs(v) < np.inf else 0.0
-    row_norms_kernel(Jz, norms)
     rows_ok = np.empty(nrows, dtype=np.bool_)
-    every = rows_hold(g, norms, mag, noise, tol, tols, rows_ok)
-    if not (bounds_ok and every):
+    verdict = _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok,
+                             xs)  # fmt: skip
+    if verdict == REDO:
+        return REDO
+    if not (bounds_ok and verdict == SOLVED):
         return PROBED
     violation, input_violation = 0.0, 0.0
     for r in range(nrows):
@@ -383,7 +412,7 @@ def batch_step(  # type: ignore[no-untyped-def]
     second row of ``xs``) in ``XN[s]``. The scenarios' arithmetic is each one's own: a
     scenario's results do not depend on the others in the batch."""
     nx = X.shape[1]
-    base = OUT.shape[1] - 4 - (horizon + 1) * nx + nx  # xs[1] in the Layout
+    base = spans(D.shape[1], nrows, horizon, nx)[14] + nx  # xs[1] in the Layout
     for s in range(X.shape[0]):
         o, out = first_pass(
             rows, X[s], k, AUX[s], P[s], UN[s], XT[s], LO[s], UP[s], FLO[s], FUP[s], D[s], CR[s],

@@ -1,0 +1,233 @@
+"""The compiled fast path of a filter: when to use the compiled first pass, and with what data.
+
+On the compiled engine the first part of every step -- the context, the probe, the exact QP
+and its check, or SQP from the clipped nominal and the check of its end point -- can run as one
+compiled call (:func:`dtcbf.engines.compiled.first_pass.first_pass`), with the same arithmetic
+in the same order as the filter's Python path. :class:`FastPath` decides when that call is
+made:
+
+* :attr:`FastPathState.IDLE`: no step it would decide has been seen;
+* :attr:`FastPathState.WANTED`: such a step was seen (:meth:`FastPath.want`); the first pass
+  (and the rows kernel's C entry, about 0.5 s per structure) is compiled once the filter's
+  steps have spent :data:`PAYBACK_S` on the Python path -- a filter used for a few steps never
+  pays for it -- or at once (:meth:`~dtcbf.filter.SafetyFilter.prepare`);
+* :attr:`FastPathState.READY`: compiled; every step is offered to it first;
+* :attr:`FastPathState.UNAVAILABLE`: not for this filter (the host engine, or DAQP's C entry
+  off).
+
+``FilterOptions(first_pass=False)`` keeps every step on the Python path.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .._interrupts import interrupts, reraise_interrupt, saving
+from ..engines.compiled.first_pass import Layout, first_pass
+from ..engines.protocol import Evaluator
+from ..options import FilterOptions
+from ..solvers.daqp_native import native
+from .layout import ProblemLayout
+from .problem import StepConstants
+
+__all__ = ["PAYBACK_S", "FastPathState", "FirstPassData", "BatchSpec", "FastPath", "buffer_outcome"]
+
+#: Python-path time [s] after which a filter compiles the paths its steps want (about the cost
+#: of compiling them): short-lived filters never do, long runs gain at once.
+PAYBACK_S = 0.5
+
+
+class FastPathState(enum.Enum):
+    """Where a filter's fast path stands (module docstring)."""
+
+    IDLE = "idle"
+    WANTED = "wanted"
+    READY = "ready"
+    UNAVAILABLE = "unavailable"
+
+
+class FirstPassData(NamedTuple):
+    """The compiled first pass's arguments that do not change from step to step, in the order
+    :func:`~dtcbf.engines.compiled.first_pass.first_pass` takes them after the step's own."""
+
+    x_target: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    far_lower: np.ndarray
+    far_upper: np.ndarray
+    D: np.ndarray
+    cost_r: np.ndarray
+    H: np.ndarray
+    probe_R: np.ndarray
+    margin: float  # the QPs' margin, margin * tol
+    tol: float
+    affine_tol: float
+    n_rows: int
+    horizon: int
+    qp: int  # DAQP's C entry
+    settings: np.ndarray
+    Hs: np.ndarray
+    grad_step: float
+    hess_step: float
+    offsets: np.ndarray  # the Hessian stencil
+    pairs: np.ndarray
+    max_iter: int
+    sqp_margin: float
+
+    def shared(self) -> tuple[Any, ...]:
+        """The numbers scenarios of a batch share (the options', the sizes, the QP, the
+        stencils), in :func:`~dtcbf.engines.compiled.first_pass.batch_step`'s order."""
+        return (
+            self.margin, self.tol, self.affine_tol, self.n_rows, self.horizon, self.qp,
+            self.settings, self.grad_step, self.hess_step, self.offsets, self.pairs,
+            self.max_iter, self.sqp_margin,
+        )  # fmt: skip
+
+
+class BatchSpec(NamedTuple):
+    """What :func:`dtcbf.simulate_batch` needs to advance a filter with others in one compiled
+    call: scenarios with equal ``key`` share a rows kernel, its C entry and every number but
+    the stacked ``data``."""
+
+    key: tuple[Any, ...]
+    data: dict[str, Any]
+
+
+class FastPath:
+    """The fast path of one filter (module docstring), for its ``layout`` and ``constants``."""
+
+    def __init__(self, layout: ProblemLayout, constants: StepConstants) -> None:
+        self.layout, self.constants = layout, constants
+        self.state = FastPathState.IDLE
+        self.wanting_s = 0.0  # time of Python-path steps a compiled path would have taken
+        self.buffer: Layout | None = None  # where the first pass writes its outputs
+        self._data: tuple[Any, FirstPassData | None] = (None, None)
+
+    def want(self) -> None:
+        """A step the first pass would have decided was seen on the compiled engine."""
+        if self.state is FastPathState.IDLE:
+            self.state = FastPathState.WANTED
+
+    def due(self, ev: Evaluator, options: FilterOptions, now: bool) -> bool:
+        """Whether the compiled paths a filter's steps want are to be compiled now."""
+        wanted = (self.state is FastPathState.WANTED and options.first_pass) or ev.entry_wanted
+        return wanted and (now or self.wanting_s >= PAYBACK_S)
+
+    def compile(self, ev: Evaluator, options: FilterOptions) -> None:
+        """Compile what is wanted: the first pass (once a step it decides was seen, on the
+        compiled engine with the native QP on) and the evaluator's C entry (for its compiled
+        SQP)."""
+        if self.state is FastPathState.WANTED and options.first_pass:
+            if ev.kernel_ready and native() is not None:
+                with saving():  # a Ctrl-C during Numba's compilation waits for its end
+                    ev.make_entry()
+                L = self.layout
+                self.buffer = Layout(L.nz, L.n_rows, L.horizon, L.nx, L.nu)
+                self.state = FastPathState.READY
+            else:
+                self.state = FastPathState.UNAVAILABLE
+        if ev.entry_wanted:
+            with saving():
+                ev.make_entry()
+            ev.entry_wanted = False
+
+    def ready(self, options: FilterOptions) -> bool:
+        """The first pass is compiled and not turned off."""
+        return self.state is FastPathState.READY and options.first_pass
+
+    def count(self, ev: Evaluator, solve_time: float) -> None:
+        """After a step on the Python path: its time counts towards :data:`PAYBACK_S` while
+        a compiled path is wanted."""
+        if self.state is FastPathState.WANTED or ev.entry_wanted:
+            self.wanting_s += solve_time
+
+    def data(self, ev: Evaluator, options: FilterOptions) -> FirstPassData:
+        """The first pass's unchanging arguments, for ``options`` (built once per options)."""
+        if self._data[0] is options and self._data[1] is not None:
+            return self._data[1]
+        c, nat = self.constants, native()
+        assert nat is not None  # READY implies the native QP
+        cev: Any = ev  # a CompiledEvaluator (kernel_ready)
+        offsets, pairs = cev.hessian_stencil_arrays(options.hess_step)
+        d = FirstPassData(
+            x_target=c.x_target, lower=c.lower, upper=c.upper, far_lower=c.far_lower,
+            far_upper=c.far_upper, D=c.D, cost_r=c.cost_r, H=c.H, probe_R=c.probe_R,
+            margin=options.margin * options.tol, tol=options.tol, affine_tol=options.affine_tol,
+            n_rows=self.layout.n_rows, horizon=self.layout.horizon, qp=nat.address,
+            settings=nat.settings, Hs=c.Hs, grad_step=options.grad_step,
+            hess_step=options.hess_step, offsets=offsets, pairs=pairs,
+            max_iter=options.max_iter, sqp_margin=options.margin,
+        )  # fmt: skip
+        self._data = (options, d)
+        return d
+
+    def run(
+        self, ev: Evaluator, options: FilterOptions, x: np.ndarray, k: int, aux: tuple[Any, ...],
+        u_nom: np.ndarray,
+    ) -> tuple[int, np.ndarray] | None:  # fmt: skip
+        """The first pass of the step: ``(outcome, buffer)``, or ``None`` where it does not
+        apply (not ready, the rows not yet checked against the host's) or when the rows
+        kernel raised (the Python path raises the library's error)."""
+        if not self.ready(options) or not ev.kernel_ready:
+            return None
+        d = self.data(ev, options)
+        cev: Any = ev  # a CompiledEvaluator (kernel_ready)
+        before = interrupts()
+        try:
+            return first_pass(  # type: ignore[no-any-return]
+                cev.entry.address, x if x.flags.c_contiguous else np.ascontiguousarray(x), k,
+                cev.flat_aux(aux), cev.kernel.P,
+                u_nom if u_nom.flags.c_contiguous else np.ascontiguousarray(u_nom), *d,
+            )  # fmt: skip
+        except Exception as exc:  # noqa: BLE001 - decided again on the Python path, which
+            reraise_interrupt(exc, before)  # reports it; an interrupt is not such a failure
+            return None
+
+    def batch_spec(
+        self, ev: Evaluator, options: FilterOptions, aux: tuple[Any, ...]
+    ) -> BatchSpec | str:
+        """This filter's :class:`BatchSpec`, or why it cannot be batched."""
+        if not ev.kernel_ready:
+            return f"its engine is {ev.engine!r}, not the compiled engine"
+        if self.layout.stateful:
+            return "its blocks have auxiliary states that move (adaptive gains)"
+        if native() is None:
+            return "DAQP's C entry is not available to compiled code"
+        if self.state in (FastPathState.IDLE, FastPathState.WANTED):
+            self.state = FastPathState.WANTED
+            self.compile(ev, options)
+        if not self.ready(options):
+            return "its compiled first pass is off"
+        d = self.data(ev, options)
+        shared = d.shared()
+        L = self.layout
+        cev: Any = ev  # a CompiledEvaluator (kernel_ready)
+        key = (
+            cev.entry.address, cev.kernel.fn, L.nx, L.nu, L.nz, cev.kernel.P.shape,
+            d.probe_R.shape, d.x_target.shape,
+            tuple(a.tobytes() if isinstance(a, np.ndarray) else a for a in shared),
+        )  # fmt: skip
+        data = dict(
+            rows=cev.entry.address, AUX=cev.flat_aux(aux), P=cev.kernel.P, XT=d.x_target,
+            LO=d.lower, UP=d.upper, FLO=d.far_lower, FUP=d.far_upper, D=d.D, CR=d.cost_r,
+            H=d.H, R=d.probe_R, Hs=d.Hs, shared=shared,
+        )  # fmt: skip
+        return BatchSpec(key, data)
+
+
+def buffer_outcome(out: np.ndarray, L: Layout) -> Any:
+    """The :class:`~dtcbf.filter.result.Outcome` of a step the first pass decided, read from
+    its buffer ``out`` (laid out by ``L``)."""
+    from .result import Outcome, Status
+    from .verify import Verdict
+
+    v = Verdict(
+        z=out[L.zc], feasible=True, g=out[L.g], tol=out[L.tols], grad_norm=out[L.norms],
+        bound_excess=out[L.excess], xs=out[L.xs].reshape(L.horizon + 1, 1, L.nx),
+        rows_ok=out[L.rows_ok] > 0.5,
+    )  # fmt: skip
+    _, _, qps, starts = out[L.summary].tolist()
+    return Outcome(v, Status.SOLVED, "optimal", int(qps), None, starts=int(starts))

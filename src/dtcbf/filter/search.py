@@ -1,0 +1,328 @@
+"""How a step finds a verified feasible input, or proves there is none.
+
+:class:`StepSolver` decides one step from its probe (:mod:`dtcbf.filter.probe`):
+
+1. a row proven constant (affine with no gradient) and negative: nothing can fix it;
+2. every row affine: the QP is the exact problem, one solve decides it (its solution checked
+   by :func:`~dtcbf.filter.verify.verify`; DAQP's "infeasible" of the rows relaxed by ``tol``
+   is a proof once :meth:`StepSolver.certified` confirms the rows' affinity further);
+3. curved rows: the affine rows alone relaxed by ``tol`` admitting no point is a proof; else
+   SQP from several starts (:meth:`StepSolver.starts`), the first verified feasible end point
+   returned; else each slack row restored (a soft CBF's slack, a relaxed CLF's delta);
+4. otherwise the infeasibility policy (:mod:`dtcbf.filter.policy`) decides what is returned.
+
+Whatever produced an input, only :func:`~dtcbf.filter.verify.verify` declares it feasible.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+
+import numpy as np
+
+from ..engines.host import affinity, box_vertices, probe_points
+from ..engines.protocol import Evaluator
+from ..options import FilterOptions
+from ..solvers.qp import solve_qp
+from ..solvers.sqp import min_max_violation, sqp
+from .infeasibility import best_over_box
+from .layout import ProblemLayout
+from .policy import InfeasibilityPolicy
+from .probe import LinearModel, Probe, linear_model
+from .problem import StepContext
+from .result import Outcome, SearchLog, Status
+from .verify import Verdict, verify
+
+__all__ = ["StepSolver"]
+
+
+class StepSolver:
+    """Decides the steps of one filter (module docstring).
+
+    Args:
+        evaluator: the engine's evaluator of the rows.
+        options: the filter's :class:`~dtcbf.options.FilterOptions`.
+        layout: the filter's :class:`~dtcbf.filter.layout.ProblemLayout`.
+        H: the scaled cost's Hessian ``diag(Hs)``.
+        policy: what a step without a verified feasible input returns.
+    """
+
+    def __init__(
+        self, evaluator: Evaluator, options: FilterOptions, layout: ProblemLayout, H: np.ndarray,
+        policy: InfeasibilityPolicy,
+    ) -> None:  # fmt: skip
+        self.ev, self.options, self.layout, self.H, self.policy = (
+            evaluator, options, layout, H, policy
+        )  # fmt: skip
+
+    def solve(self, ctx: StepContext, t0: float, probe: Probe) -> Outcome:
+        """The step's :class:`~dtcbf.filter.result.Outcome` (``t0``: when the step started,
+        for the search's time budget)."""
+        log = SearchLog()
+        out = self._decide(ctx, t0, log, probe)
+        return replace(out, starts=log.starts, budget_hit=log.budget_hit)
+
+    def _decide(self, ctx: StepContext, t0: float, log: SearchLog, probe: Probe) -> Outcome:
+        lin = linear_model(probe, ctx)
+        g0, J, affine = lin.g0, lin.J, lin.affine
+        iterations = 0
+        evaluated: list[Verdict] = []
+        tried: list[str] = []
+        proven = False
+        failure: str | None = None
+        constant_bad = affine & ~lin.live & (g0 < 0)
+        if constant_bad.any() and self.certified(ctx, g0, J, constant_bad):
+            proven = True
+        elif affine.all() and not constant_bad.any():
+            found, proven, failure, its = self._exact(ctx, lin, evaluated)
+            iterations += its
+            if found is not None:
+                decides = self.ev.kernel_ready  # the first pass decides such a step
+                return Outcome(found, Status.SOLVED, "optimal", iterations, None,
+                               first_pass_decides=decides)  # fmt: skip
+            if not proven:
+                tried.append("the exact QP's solution failed the final check")
+        if not proven and not affine.all():
+            its, proven = self._affine_rows_infeasible(ctx, lin)
+            iterations += its
+        if not proven and failure is None:
+            found, its, first = self._search(ctx, lin, probe.scales, t0, evaluated, tried, log)
+            iterations += its
+            if found is not None:
+                return Outcome(found, Status.SOLVED, "optimal", iterations, None,
+                               first_pass_decides=first)  # fmt: skip
+            found, its = self._restored(ctx, evaluated, probe.scales)
+            iterations += its
+            if found is not None:
+                return Outcome(found, Status.SOLVED, "slack-restored", iterations, None)
+        status = (
+            Status.INFEASIBLE if proven
+            else Status.SOLVER_FAILURE if failure is not None
+            else Status.NO_FEASIBLE_FOUND
+        )  # fmt: skip
+        return self.policy.apply(
+            ctx, self.ev, self.options, status, failure, iterations, lin, probe.scales,
+            evaluated, tried,
+        )  # fmt: skip
+
+    def _exact(
+        self, ctx: StepContext, lin: LinearModel, evaluated: list[Verdict]
+    ) -> tuple[Verdict | None, bool, str | None, int]:
+        """Every row affine: the exact QP (rows kept ``margin`` inside, then relaxed by
+        ``tol``). Returns the verified feasible point (or ``None``), whether infeasibility is
+        proven, a solver failure's text, and the QPs solved."""
+        opts, ev, D = self.options, self.ev, ctx.D
+        margin, tol = opts.margin * opts.tol, opts.tol
+        iterations = 0
+        for shift in (margin, -tol):
+            sol = solve_qp(self.H, ctx.fs, lin.A, lin.b + shift, ctx.lbs, ctx.ubs)
+            iterations += 1
+            if sol.status == "optimal":
+                v = verify(ctx, ev, sol.z * D, opts, affine_grad=lin.J, grad_norms=lin.norms)
+                evaluated.append(v)
+                v, its = self._move_inwards(ctx, lin, lin.b + shift, v, evaluated)
+                iterations += its
+                if v.feasible:
+                    return v, False, None, iterations
+            elif sol.status == "infeasible":
+                if shift < 0:  # even the rows relaxed by tol admit no point: proven
+                    proven = self._qp_proof_holds(ctx, lin, lin.b) and self.certified(
+                        ctx, lin.g0, lin.J, np.ones(self.layout.n_rows, dtype=bool)
+                    )
+                    return None, proven, None, iterations
+            else:
+                return None, False, f"{sol.message} while solving the step's QP", iterations
+        return None, False, None, iterations
+
+    def _move_inwards(
+        self, ctx: StepContext, lin: LinearModel, rhs: np.ndarray, v: Verdict,
+        evaluated: list[Verdict],
+    ) -> tuple[Verdict, int]:  # fmt: skip
+        """Far from ``z0`` (an unbounded input moved by 1e3 scaled units) a row affine to the
+        probes' resolution can differ from its model by more than the margin: move each such
+        row inwards by twice the difference seen at the solution, and solve the same model
+        again (up to three times)."""
+        opts, D, iterations = self.options, ctx.D, 0
+        live, norms = lin.live, lin.norms
+        for _ in range(3):
+            if v.feasible:
+                break
+            pred = lin.g0 + lin.J @ (v.z - ctx.z0)
+            with np.errstate(invalid="ignore", over="ignore"):
+                seen = (pred - v.g)[live] / norms[live]
+            seen = np.where(np.isfinite(seen), np.maximum(seen, 0.0), 0.0)
+            if not np.any(seen > 0):
+                break
+            rhs = rhs + 2.0 * seen
+            sol = solve_qp(self.H, ctx.fs, lin.A, rhs, ctx.lbs, ctx.ubs)
+            iterations += 1
+            if sol.status != "optimal":
+                break
+            v = verify(ctx, self.ev, sol.z * D, opts, affine_grad=lin.J, grad_norms=norms)
+            evaluated.append(v)
+        return v, iterations
+
+    def _affine_rows_infeasible(self, ctx: StepContext, lin: LinearModel) -> tuple[int, bool]:
+        """Curved rows present: the affine rows alone are exact; if they (relaxed by ``tol``)
+        admit no point, infeasibility is proven. Returns the QPs solved and the proof."""
+        flat = lin.affine[lin.live]
+        if not (flat.any() and not flat.all()):
+            return 0, False
+        sol = solve_qp(
+            self.H, ctx.fs, lin.A[flat], lin.b[flat] - self.options.tol, ctx.lbs, ctx.ubs
+        )
+        proven = (
+            sol.status == "infeasible"
+            and self._qp_proof_holds(ctx, lin, lin.b[flat])
+            and self.certified(ctx, lin.g0, lin.J, lin.affine & lin.live)
+        )
+        return 1, proven
+
+    def certified(self, ctx: StepContext, g0: np.ndarray, J: np.ndarray, rows: np.ndarray) -> bool:
+        """Before a claim of infeasibility: the ``rows`` equal their linear model at further
+        points — the vertices of the box (all of them up to 10 bounded variables, else 256
+        drawn at random), 16 more random points, and along every unbounded variable
+        ``z0 +- 10^j D`` for ``j = 1..300`` — so that a kink or a curve the first probes
+        missed (near an edge of the box, far along an unbounded input) voids the proof."""
+        D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
+        finite = np.isfinite(lower) & np.isfinite(upper)
+        pts = [
+            probe_points(ctx, 16, self.options.seed + 3),
+            box_vertices(ctx, 10, 256, self.options.seed + 4),
+        ]
+        for i in np.flatnonzero(~finite):
+            far = []
+            for e in range(1, 301):
+                for sign in (1.0, -1.0):
+                    with np.errstate(over="ignore"):
+                        v = z0[i] + sign * 10.0**e * D[i]
+                    if np.isfinite(v) and lower[i] <= v <= upper[i]:
+                        p = z0.copy()
+                        p[i] = v
+                        far.append(p)
+            if far:
+                pts.append(np.array(far))
+        Z = np.vstack(pts)
+        G = self.ev.rows(ctx, Z)
+        ok, _ = affinity(g0[rows], J[rows], z0, D, Z, G[:, rows], self.options.affine_tol)
+        return bool(ok.all())
+
+    def _qp_proof_holds(self, ctx: StepContext, lin: LinearModel, b: np.ndarray) -> bool:
+        """Whether DAQP's "infeasible" on the (exact) affine rows is a proof.
+
+        It is, while the rows ask for moves DAQP can represent (``|b| <= 1e12`` scaled units;
+        beyond, its arithmetic overflows and it reports infeasibility it has not shown), or
+        when one affine row is unsatisfiable over the box by interval arithmetic alone.
+        """
+        if np.max(np.abs(b), initial=0.0) <= 1e12:
+            return True
+        best = best_over_box(lin.g0, lin.J, ctx.z0, ctx.lower, ctx.upper)
+        return bool(np.any(np.isfinite(best) & (best < 0)))
+
+    def starts(self, ctx: StepContext, lin: LinearModel) -> Iterator[tuple[str, np.ndarray]]:
+        """Starting points of the search, the clipped nominal first (see FilterOptions),
+        produced lazily: a step whose first start succeeds builds no other."""
+        D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
+        seen: set[bytes] = set()
+        count = 0
+        max_starts = self.options.max_starts
+
+        def fresh(s: np.ndarray) -> bool:
+            nonlocal count
+            key = np.ascontiguousarray(s, dtype=float).tobytes()
+            if key in seen or count >= max_starts:
+                return False
+            seen.add(key)
+            count += 1
+            return True
+
+        if fresh(z0):
+            yield "the clipped nominal", z0
+        all_rows = np.ones(lin.A.shape[0], dtype=bool)
+        mm = min_max_violation(lin.A, lin.b, all_rows, ctx.lbs, ctx.ubs, z0 / D)
+        if mm is not None and fresh(mm[0] * D):
+            yield "the least linearised violation", mm[0] * D
+        finite = np.isfinite(lower) & np.isfinite(upper)
+        with np.errstate(invalid="ignore"):
+            centre = np.where(finite, 0.5 * (lower + upper), z0)
+        if fresh(centre):
+            yield "the box centre", centre
+        corners = box_vertices(ctx, 6, 32, self.options.seed + 1)
+        if corners.shape[0]:
+            order = np.argsort(np.linalg.norm((corners - z0[None, :]) / D[None, :], axis=1))
+            for c in corners[order]:
+                if fresh(c):
+                    yield "a corner of the box", c
+        for p in probe_points(ctx, max_starts, self.options.seed + 2):
+            if fresh(p):
+                yield "a random point", p
+
+    def _search(
+        self, ctx: StepContext, lin: LinearModel, row_scale: np.ndarray, t0: float,
+        evaluated: list[Verdict], tried: list[str], log: SearchLog,
+    ) -> tuple[Verdict | None, int, bool]:  # fmt: skip
+        """SQP from several starts; the first verified feasible end point is returned, with
+        the SQP iterations and whether the first start converged to it (what the compiled
+        first pass decides too)."""
+        ev, opts = self.ev, self.options
+        iterations = 0
+        curved = not bool(lin.affine.all())
+        for i, (label, start) in enumerate(self.starts(ctx, lin)):
+            if i > 0 and time.perf_counter() - t0 > opts.search_time:
+                tried.append(f"search time {opts.search_time:g} s used up")
+                log.budget_hit = True
+                break
+            log.starts += 1
+            r = sqp(ctx, ev, start, opts, row_scale, curved=curved)
+            iterations += r.iterations
+            v = verify(ctx, ev, r.z, opts)
+            evaluated.append(v)
+            for _ in range(2):
+                # a feasible end point that is not a KKT point (a restoration step that
+                # stalled, a failed line search): SQP again from there, where the
+                # linearisation admits a point, towards the optimum; kept if no worse
+                if r.converged or not v.feasible:
+                    break
+                r = sqp(ctx, ev, v.z, opts, row_scale, curved=curved)
+                iterations += r.iterations
+                w = verify(ctx, ev, r.z, opts)
+                if not (w.feasible and ctx.cost(w.z[None, :])[0] <= ctx.cost(v.z[None, :])[0]):
+                    break
+                v = w
+            if v.feasible:
+                return v, iterations, i == 0 and r.converged and ev.kernel_ready
+            tried.append(f"SQP from {label}: {r.reason}")
+        return None, iterations, False
+
+    def _restored(
+        self, ctx: StepContext, evaluated: list[Verdict], row_scale: np.ndarray
+    ) -> tuple[Verdict | None, int]:
+        """After a search without a feasible input: the inputs it evaluated (and the clipped
+        nominal) with each slack row's extra raised by the row's shortfall (a soft CBF's
+        slack, a relaxed CLF's delta: the row then holds exactly), the cheapest that passes
+        the check, then SQP from it, kept if feasible and cheaper. ``(None, QPs)`` when no
+        row has such a slack or none passes (a hard row is violated there)."""
+        pairs = self.layout.slack_pairs
+        if not pairs.size:
+            return None, 0
+        ev, opts = self.ev, self.options
+        best, best_cost = None, np.inf
+        for v in [verify(ctx, ev, ctx.z0, opts), *evaluated]:
+            z = v.z.copy()
+            short = np.maximum(0.0, -v.g[pairs[:, 0]])
+            if not (np.isfinite(short).all() and short.any()):
+                continue
+            z[pairs[:, 1]] = np.minimum(z[pairs[:, 1]] + short, ctx.upper[pairs[:, 1]])
+            w = verify(ctx, ev, z, opts)
+            cost = ctx.cost(w.z[None, :])[0]
+            if w.feasible and cost < best_cost:
+                best, best_cost = w, cost
+        if best is None:
+            return None, 0
+        r = sqp(ctx, ev, best.z, opts, row_scale)
+        w = verify(ctx, ev, r.z, opts)
+        if w.feasible and ctx.cost(w.z[None, :])[0] <= best_cost:
+            best = w
+        return best, r.iterations
