@@ -171,9 +171,12 @@ class FastPath:
         """The first pass of the step: ``(outcome, buffer)``, or ``None`` where it does not
         apply (not ready, the rows not yet checked against the host's) or when the rows
         kernel raised (the Python path raises the library's error)."""
-        if not self.ready(options) or not ev.kernel_ready:
+        if self.state is not FastPathState.READY or not options.first_pass:
             return None
-        d = self.data(ev, options)
+        if not ev.kernel_ready:
+            return None
+        cached = self._data  # the data for these options, else built
+        d = cached[1] if cached[0] is options and cached[1] is not None else self.data(ev, options)
         cev: Any = ev  # a CompiledEvaluator (kernel_ready)
         before = interrupts()
         try:

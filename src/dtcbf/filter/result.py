@@ -220,6 +220,7 @@ class ResultBuilder:
         self.nu, self.nx, self.horizon = nu, nx, horizon
         self.var_names, self.row_names = list(var_names), list(row_names)
         self.extra_names = self.var_names[nu:]
+        self.xs_shape = (horizon + 1, 1, nx)
         self.delta_idx = delta_idx
 
     def _report(
@@ -250,15 +251,19 @@ class ResultBuilder:
         self, out: np.ndarray, L: Any, aux: tuple[Any, ...], t0: float, k: int
     ) -> FilterResult:
         """A step the compiled first pass decided (stateless blocks), read from its buffer
-        ``out`` laid out by ``L`` (:class:`~dtcbf.engines.compiled.first_pass.Layout`)."""
+        ``out`` laid out by ``L`` (:class:`~dtcbf.engines.compiled.first_pass.Layout`). The
+        hot path of a step (the fields set in one call: 2 us of a 15 us step otherwise)."""
         z = out[L.zc]  # a view of this step's own buffer
-        xs = out[L.xs].reshape(self.horizon + 1, 1, self.nx)
+        nu, names = self.nu, self.extra_names
         violation, input_violation, qps, starts = out[L.summary].tolist()
-        return self._make(
-            z, out[L.g].tolist(), xs, aux, k, t0, feasible=True, status=Status.SOLVED,
-            policy="optimal", violation=violation, input_violation=input_violation,
-            tol=out[L.tols], iterations=int(qps), diagnosis=None, aux_next=aux,
-            starts=int(starts),
+        return FilterResult.from_fields(
+            u=z[:nu].copy(), feasible=True, status=Status.SOLVED, policy="optimal", z=z,
+            extras=dict(zip(names, z.tolist()[nu:])) if names else {}, delta=z[self.delta_idx],
+            constraints=dict(zip(self.row_names, out[L.g].tolist())), violation=violation,
+            input_violation=input_violation, tol=out[L.tols], iterations=int(qps),
+            diagnosis=None, aux=aux, aux_next=aux, starts=int(starts),
+            _report=self._report(out[L.xs].reshape(self.xs_shape), aux, k),
+            solve_time=time.perf_counter() - t0,
         )  # fmt: skip
 
     def from_outcome(

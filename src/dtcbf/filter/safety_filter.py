@@ -358,7 +358,10 @@ class SafetyFilter:
         fast, ev, L = self._fast, self._evaluator, self.layout
         # a float64 vector of the right size is checked for finiteness by the compiled first
         # pass (it returns REDO for a non-finite entry, and the Python path raises)
-        plain = fast.ready(self.options) and _plain(x, L.nx) and _plain(u_nom, L.nu)
+        plain = (
+            fast.state is FastPathState.READY and self.options.first_pass
+            and _plain(x, L.nx) and _plain(u_nom, L.nu)
+        )  # fmt: skip
         if not plain:
             x, u_nom = self._inputs(x, u_nom)
         k = step_index(k)

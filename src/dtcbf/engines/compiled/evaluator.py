@@ -92,14 +92,11 @@ class CompiledEvaluator(HostEvaluator):
         if self.entry is None:
             self.entry_wanted = native() is not None
             return None
-        return self.entry.address, self._flat(ctx.aux), self.kernel.P
+        return self.entry.address, self.flat_aux(ctx.aux), self.kernel.P
 
     def flat_aux(self, aux: tuple[Any, ...]) -> np.ndarray:
         """The blocks' auxiliary states flattened as the kernel reads them (kept for the
         last ``aux`` seen: a filter's steps mostly pass the same tuple)."""
-        return self._flat(aux)
-
-    def _flat(self, aux: tuple[Any, ...]) -> np.ndarray:
         if aux is not self._aux_key:
             self._aux_flat = self.kernel.flat_aux(aux)
             self._aux_key = aux
@@ -111,7 +108,7 @@ class CompiledEvaluator(HostEvaluator):
         Zc = np.ascontiguousarray(Z, dtype=float)
         before = interrupts()
         try:
-            g, _ = self.kernel(ctx, Zc, self._flat(ctx.aux))
+            g, _ = self.kernel(ctx, Zc, self.flat_aux(ctx.aux))
         except Exception as exc:  # noqa: BLE001 - the host call raises the library's error
             reraise_interrupt(exc, before)  # for it (an interrupt is not such a failure)
             return super().rows(ctx, Z)
@@ -127,7 +124,7 @@ class CompiledEvaluator(HostEvaluator):
         zc = np.ascontiguousarray(z, dtype=float)
         before = interrupts()
         try:
-            g, xs = self.kernel(ctx, zc[None, :], self._flat(ctx.aux))
+            g, xs = self.kernel(ctx, zc[None, :], self.flat_aux(ctx.aux))
         except Exception as exc:  # noqa: BLE001 - the host call raises the library's error
             reraise_interrupt(exc, before)  # for it (an interrupt is not such a failure)
             return super().rows_exact(ctx, z)
