@@ -75,7 +75,7 @@ class Layout:
 
     def __init__(self, nz: int, nrows: int, horizon: int, nx: int, nu: int) -> None:
         self.nz, self.nrows, self.horizon, self.nx = nz, nrows, horizon, nx
-        off = spans.py_func(nz, nrows, horizon, nx).tolist()
+        off = spans.py_func(nz, nrows, horizon, nx)
         for i, name in enumerate(self.NAMES):
             setattr(self, name, slice(off[i], off[i + 1]))
         self.size = off[-1]
@@ -92,17 +92,19 @@ _CHECK = 3  # decide: a candidate to evaluate and check
 _CURVED = 4  # decide: a curved row, and no constant one violated: the search's first start
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(inline="always")
 def spans(nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
     """Where each output of :class:`Layout`'s ``NAMES`` starts in the buffer, and its end
-    (``17`` offsets): the one description of the buffer, read by :class:`Layout` (Python),
-    :func:`_views` and :func:`batch_step` (compiled)."""
-    sizes = (nz, nz, nz, nz, nz, nrows, nrows, nrows, nrows, nrows, nrows, nrows, nrows,
-             nrows * nz, (horizon + 1) * nx, 4)  # fmt: skip
-    off = np.zeros(len(sizes) + 1, dtype=np.int64)
-    for i in range(len(sizes)):
-        off[i + 1] = off[i] + sizes[i]
-    return off
+    (17 offsets, a tuple of integers: no allocation in the hot path): the one description of
+    the buffer, read by :class:`Layout` (Python), :func:`_views`, :func:`_prepare` and
+    :func:`batch_step` (compiled). Sizes: ``nz`` for the first five, ``nrows`` for the next
+    eight, then ``J`` ``(nrows, nz)``, ``xs`` ``(horizon + 1, nx)`` and the summary (4)."""
+    R, a = nrows, 5 * nz
+    b = a + 8 * R
+    c = b + R * nz
+    d = c + (horizon + 1) * nx
+    return (0, nz, 2 * nz, 3 * nz, 4 * nz, a, a + R, a + 2 * R, a + 3 * R, a + 4 * R,
+            a + 5 * R, a + 6 * R, a + 7 * R, b, c, d, d + 4)  # fmt: skip
 
 
 @numba.njit(error_model="numpy", cache=True)
