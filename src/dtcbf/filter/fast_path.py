@@ -32,6 +32,8 @@ from ..options import FilterOptions
 from ..solvers.daqp_native import native
 from .layout import ProblemLayout
 from .problem import StepConstants
+from .result import Outcome, Status
+from .verify import Verdict
 
 __all__ = ["PAYBACK_S", "FastPathState", "FirstPassData", "BatchSpec", "FastPath", "buffer_outcome"]
 
@@ -221,12 +223,9 @@ class FastPath:
         return BatchSpec(key, data)
 
 
-def buffer_outcome(out: np.ndarray, L: Layout) -> Any:
+def buffer_outcome(out: np.ndarray, L: Layout) -> Outcome:
     """The :class:`~dtcbf.filter.result.Outcome` of a step the first pass decided, read from
     its buffer ``out`` (laid out by ``L``)."""
-    from .result import Outcome, Status
-    from .verify import Verdict
-
     v = Verdict(
         z=out[L.zc], feasible=True, g=out[L.g], tol=out[L.tols], grad_norm=out[L.norms],
         bound_excess=out[L.excess], xs=out[L.xs].reshape(L.horizon + 1, 1, L.nx),

@@ -114,6 +114,8 @@ class SafetyFilter:
             :attr:`fast_path` says whether the first pass
             is compiled; ``FilterOptions(first_pass=False)`` turns it off.
         layout: the :class:`~dtcbf.filter.layout.ProblemLayout` of ``z`` and of the rows.
+        var_names, row_names, extra_names: the names of ``z``'s entries, of the rows, and of
+            the extras (``z`` after ``u``).
     """
 
     @known_kwargs
@@ -147,6 +149,7 @@ class SafetyFilter:
         self.layout = L = ProblemLayout.of(system, self.blocks)
         self.nz, self.n_rows, self.horizon = L.nz, L.n_rows, L.horizon
         self.var_names, self.row_names = list(L.var_names), list(L.row_names)
+        self.extra_names = list(L.extra_names)  # z after u: the extras' names
         # what every step's context shares: bounds, weights, scaling, the scaled cost, the
         # random probes' uniforms (seeded), the box widened by 1e6 units
         self._constants = StepConstants.of(
@@ -185,11 +188,6 @@ class SafetyFilter:
         """The engine evaluating the rows, ``"compiled"`` or ``"host"`` (compiles the kernel
         if the filter has not solved yet)."""
         return self._evaluator.engine
-
-    @property
-    def extra_names(self) -> list[str]:
-        """The names of the extra decision variables (``z`` after ``u``)."""
-        return list(self.layout.extra_names)
 
     @property
     def _evaluator(self) -> Evaluator:
