@@ -16,7 +16,7 @@ import dtcbf
 from conftest import unicycle_system
 from dtcbf.bench import CASES
 from dtcbf.engines.compiled import first_pass as fused
-from dtcbf.filter import FilterResult, Status, fast_path
+from dtcbf.filter import FilterResult, Status
 from dtcbf.solvers import daqp_native, qp
 
 BOTH_ENGINES = False  # the first pass is the compiled engine's; each test picks its engine
@@ -427,31 +427,31 @@ def test_the_sqp_runs_with_daqps_c_entry_off(monkeypatch, engine):
     _same(*runs)
 
 
-def test_short_lived_filters_do_not_compile_the_paths_long_runs_do(monkeypatch):
-    """The compiled paths cost about 0.5 s to make: a filter compiles them once its steps
-    that want them have spent that long on the Python path, or when prepare() asks."""
+def test_the_first_step_does_the_one_time_work_and_the_later_steps_take_the_first_pass():
+    """No step after the first pays for compilation: the first solve (or prepare()) makes the
+    compiled paths after its own result, so from the second step on every step is offered to
+    the first pass; prepare() does it without counting a step."""
     system = dtcbf.LinearSystem(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
     make = lambda: dtcbf.SafetyFilter(  # noqa: E731
         system, [dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.3, 0.3))],
         u_min=[-1.0], u_max=[1.0], engine="compiled",
     )  # fmt: skip
-    short = make()
-    for k in range(5):
-        short.solve(np.zeros(2), np.ones(1), k)
-    # 5 steps of ~0.1 ms: not worth 0.5 s; the first pass is wanted, not made
-    assert short.fast_path == "wanted" and short.paths == {"first-pass": 0, "python": 5}
-    monkeypatch.setattr(fast_path, "PAYBACK_S", 1e-4)  # a payback time a few steps reach
-    long = make()
-    for k in range(200):
-        long.solve(np.zeros(2), np.ones(1), k)
-    assert long.fast_path == "ready"  # past the payback time: the later steps took it
-    assert long.paths["first-pass"] > 0 and long.paths["python"] < 200
-    monkeypatch.undo()
+    plain = make()
+    assert plain.fast_path == "idle"
+    first = plain.solve(np.zeros(2), np.ones(1), 0)
+    assert plain.fast_path == "ready" and plain.paths == {"first-pass": 0, "python": 1}
+    for k in range(1, 5):
+        plain.solve(np.zeros(2), np.ones(1), k)
+    assert plain.paths == {"first-pass": 4, "python": 1}
     asked = make()
     asked.prepare(np.zeros(2))
-    assert asked.fast_path == "ready"
-    asked.solve(np.zeros(2), np.ones(1))
+    assert asked.fast_path == "ready" and asked.paths == {"first-pass": 0, "python": 0}
+    again = asked.solve(np.zeros(2), np.ones(1), 0)
     assert asked.paths["first-pass"] == 1
-    lazy = make()
-    lazy.prepare(np.zeros(2), compiled_paths=False)
-    assert lazy.fast_path == "wanted"
+    np.testing.assert_array_equal(again.u, first.u)  # the same arithmetic on both paths
+    host = dtcbf.SafetyFilter(
+        system, [dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0), gammas=(0.3, 0.3))],
+        u_min=[-1.0], u_max=[1.0], engine="host",
+    )  # fmt: skip
+    host.solve(np.zeros(2), np.ones(1), 0)
+    assert host.fast_path == "unavailable"

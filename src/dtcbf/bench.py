@@ -26,9 +26,6 @@ import gc
 import math
 import os
 import platform
-import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -415,26 +412,10 @@ def run_bench(
         doc["batch"] = {"hocbf": measure_batch()}
     if reproduce:
         if progress is not None:
-            progress("reproduce all")
-        from .experiments import REGISTRY, get
+            progress("start-up (fresh processes, empty and warm caches)")
+        from .bench_startup import measure_startup
 
-        # in this process, where the experiments' structures are already compiled (the
-        # bench cases built them): the runs without compilation
-        t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory() as tmp:
-            for exp in REGISTRY:
-                get(exp).run(Path(tmp), config=get(exp).Config())
-        doc["reproduce_all_warm_s"] = time.perf_counter() - t0
-        # the command itself, in a fresh process: Numba's start-up and every compilation
-        # included, as a user running it sees it
-        t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory() as tmp:
-            proc = subprocess.run(
-                [sys.executable, "-m", "dtcbf.cli", "reproduce", "all", "--out", tmp],
-                capture_output=True, text=True, check=False,
-            )  # fmt: skip
-        doc["reproduce_all_s"] = time.perf_counter() - t0
-        doc["reproduce_all_exit"] = proc.returncode
+        doc["startup"] = measure_startup()
     write_json(Path(out) / "bench.json", doc)
     return doc
 
@@ -489,9 +470,31 @@ def format_bench(doc: dict[str, Any]) -> str:
             + f" us per scenario-step; max |du| vs single runs {b['max_du_vs_single']:.1e} "
             "of max |u|"
         )
-    if "reproduce_all_s" in doc:
-        lines.append(
-            f"dtcbf reproduce all: {doc['reproduce_all_s']:.1f} s wall in a fresh process "
-            f"(target 10 s); {doc['reproduce_all_warm_s']:.1f} s with its kernels compiled"
-        )
+    lines.extend(_startup_lines(doc.get("startup")))
     return "\n".join(lines)
+
+
+def _startup_lines(st: dict[str, Any] | None) -> list[str]:
+    """The start-up figures (:mod:`dtcbf.bench_startup`) as lines of the table."""
+    if not st:
+        return []
+    out = []
+    if "reproduce_all_cold_s" in st:
+        out.append(
+            f"dtcbf reproduce all, fresh process: {st['reproduce_all_cold_s']:.1f} s with empty "
+            f"caches, {st['reproduce_all_cached_s']:.1f} s with them filled"
+        )
+    for key, label in [("user_cold", "empty caches"), ("user_new_structure",
+                        "library cached, new structure"), ("user_warm", "warm caches")]:  # fmt: skip
+        u = st.get(key, {})
+        if "error" in u:
+            out.append(f"new user's script ({label}): failed: {u['error']}")
+            continue
+        out.append(
+            f"new user's script ({label}): first simulate(300) {u['simulate_s']:.2f} s "
+            f"(+{u['import_and_build_s']:.2f} s import), {u['engine']} engine; recorded median "
+            f"{u['simulate_median_us']:.0f} us = {u['simulate_median_over_prepared']:.2f}x the "
+            f"prepared {u['prepared_median_us']:.0f} us; no prepare(): max step from the 2nd "
+            f"{u['no_prepare_max_over_median']:.1f}x its median"
+        )
+    return out

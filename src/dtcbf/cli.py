@@ -149,6 +149,9 @@ def _parser() -> argparse.ArgumentParser:
         "--scheduler", default=None, metavar="ADDRESS",
         help="run the points on this Dask scheduler (e.g. tcp://host:8786) instead of locally",
     )  # fmt: skip
+    warm = sub.add_parser("warmup", help="compile the library's kernels and the experiments' "
+                          "filters ahead of time (once per machine)")  # fmt: skip
+    warm.add_argument("--no-experiments", action="store_true", help="the library's kernels only")
     sub.add_parser("list", help="list the experiments")
     show = sub.add_parser("config", help="print an experiment's default settings as JSON")
     show.add_argument("experiment", choices=[*REGISTRY, *EXTRA])
@@ -561,6 +564,11 @@ def _main(argv: Sequence[str] | None) -> int:
 
         cfg = get(args.experiment).Config()
         print(json.dumps(finite_or_none(dataclasses.asdict(cfg)), indent=2))
+        return EXIT_OK
+    if args.command == "warmup":
+        from .engines.compiled.warmup import warmup
+
+        print("\n".join(warmup(experiments=not args.no_experiments).lines()))
         return EXIT_OK
     if args.command == "bench":
         return _bench(args)

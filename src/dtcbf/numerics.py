@@ -9,11 +9,13 @@ code: one implementation of every number a verdict reads.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba
 import numpy as np
 
 __all__ = [
+    "HELPER_JIT",
     "row_norms_kernel",
     "affinity_kernel",
     "random_probes",
@@ -28,6 +30,13 @@ __all__ = [
 ]
 
 _EPS = float(np.finfo(float).eps)
+
+
+#: Numba's options of a compiled helper only compiled code calls: no Python or C wrapper made
+#: for it (less to compile on a new machine), kept in Numba's cache like the rest.
+HELPER_JIT: dict[str, Any] = {
+    "error_model": "numpy", "cache": True, "no_cpython_wrapper": True, "no_cfunc_wrapper": True,
+}  # fmt: skip
 
 
 @numba.njit(error_model="numpy", cache=True)

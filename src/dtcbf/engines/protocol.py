@@ -29,10 +29,7 @@ class Evaluator(Protocol):
         """The compiled rows kernel is checked against the host's and in use (the compiled
         first pass applies)."""
 
-    #: a compiled path wants the rows kernel's C entry (made by :meth:`make_entry`, about
-    #: 0.5 s per structure, once the filter's fast path says it is due)
-    entry_wanted: bool
-    #: the rows kernel's C entry, once made (``None`` on the host)
+    #: the rows kernel's C entry (made by :meth:`make_entry` after the filter's first step), once made (``None`` on the host)
     entry: Any
 
     def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:

@@ -6,14 +6,18 @@ compiled call (:func:`dtcbf.engines.compiled.first_pass.first_pass`), with the s
 in the same order as the filter's Python path. :class:`FastPath` decides when that call is
 made:
 
-* :attr:`FastPathState.IDLE`: no step it would decide has been seen;
-* :attr:`FastPathState.WANTED`: such a step was seen (:meth:`FastPath.want`); the first pass
-  (and the rows kernel's C entry, about 0.5 s per structure) is compiled once the filter's
-  steps have spent :data:`PAYBACK_S` on the Python path -- a filter used for a few steps never
-  pays for it -- or at once (:meth:`~dtcbf.filter.SafetyFilter.prepare`);
-* :attr:`FastPathState.READY`: compiled; every step is offered to it first;
+* :attr:`FastPathState.IDLE`: the filter has not finished its first step;
+* :attr:`FastPathState.READY`: compiled (or loaded from the cache); every step is offered to it
+  first;
 * :attr:`FastPathState.UNAVAILABLE`: not for this filter (the host engine, or DAQP's C entry
   off).
+
+All of a filter's one-time work is done by its first step (:meth:`FastPath.compile`, after that
+step's result and time are taken) or by :meth:`~dtcbf.filter.SafetyFilter.prepare`: the rows
+kernel, its C entry, the first pass and the SQP kernel are compiled or loaded then, so that no
+later step pays for compilation -- a loop does not stall mid-run, and every step's
+``solve_time`` from the second on is what a step costs. The first step itself runs on the
+Python path (the same arithmetic, so the same ``u``).
 
 ``FilterOptions(first_pass=False)`` keeps every step on the Python path.
 """
@@ -27,26 +31,23 @@ import numpy as np
 
 from .._interrupts import interrupts, reraise_interrupt, saving
 from ..engines.compiled.first_pass import Layout, first_pass
+from ..engines.compiled.warmup import generic_kernels
 from ..engines.protocol import Evaluator
 from ..options import FilterOptions
 from ..solvers.daqp_native import native
+from ..solvers.sqp_compiled import entry as sqp_entry
 from .layout import ProblemLayout
 from .problem import StepConstants
 from .result import Outcome, Status
 from .verify import Verdict
 
-__all__ = ["PAYBACK_S", "FastPathState", "FirstPassData", "BatchSpec", "FastPath", "buffer_outcome"]
-
-#: Python-path time [s] after which a filter compiles the paths its steps want (about the cost
-#: of compiling them): short-lived filters never do, long runs gain at once.
-PAYBACK_S = 0.5
+__all__ = ["FastPathState", "FirstPassData", "BatchSpec", "FastPath", "buffer_outcome"]
 
 
 class FastPathState(enum.Enum):
     """Where a filter's fast path stands (module docstring)."""
 
     IDLE = "idle"
-    WANTED = "wanted"
     READY = "ready"
     UNAVAILABLE = "unavailable"
 
@@ -78,6 +79,7 @@ class FirstPassData(NamedTuple):
     pairs: np.ndarray
     max_iter: int
     sqp_margin: float
+    sqp: int  # the SQP's C entry
 
     def shared(self) -> tuple[Any, ...]:
         """The numbers scenarios of a batch share (the options', the sizes, the QP, the
@@ -85,7 +87,7 @@ class FirstPassData(NamedTuple):
         return (
             self.margin, self.tol, self.affine_tol, self.n_rows, self.horizon, self.qp,
             self.settings, self.grad_step, self.hess_step, self.offsets, self.pairs,
-            self.max_iter, self.sqp_margin,
+            self.max_iter, self.sqp_margin, self.sqp,
         )  # fmt: skip
 
 
@@ -104,47 +106,34 @@ class FastPath:
     def __init__(self, layout: ProblemLayout, constants: StepConstants) -> None:
         self.layout, self.constants = layout, constants
         self.state = FastPathState.IDLE
-        self.wanting_s = 0.0  # time of Python-path steps a compiled path would have taken
         self.buffer: Layout | None = None  # where the first pass writes its outputs
         self._data: tuple[Any, FirstPassData | None] = (None, None)
 
-    def want(self) -> None:
-        """A step the first pass would have decided was seen on the compiled engine."""
-        if self.state is FastPathState.IDLE:
-            self.state = FastPathState.WANTED
-
-    def due(self, ev: Evaluator, options: FilterOptions, now: bool) -> bool:
-        """Whether the compiled paths a filter's steps want are to be compiled now."""
-        wanted = (self.state is FastPathState.WANTED and options.first_pass) or ev.entry_wanted
-        return wanted and (now or self.wanting_s >= PAYBACK_S)
-
     def compile(self, ev: Evaluator, options: FilterOptions) -> None:
-        """Compile what is wanted: the first pass (once a step it decides was seen, on the
-        compiled engine with the native QP on) and the evaluator's C entry (for its compiled
-        SQP)."""
-        if self.state is FastPathState.WANTED and options.first_pass:
-            if ev.kernel_ready and native() is not None:
-                with saving():  # a Ctrl-C during Numba's compilation waits for its end
-                    ev.make_entry()
-                L = self.layout
-                self.buffer = Layout(L.nz, L.n_rows, L.horizon, L.nx, L.nu)
-                self.state = FastPathState.READY
-            else:
-                self.state = FastPathState.UNAVAILABLE
-        if ev.entry_wanted:
-            with saving():
-                ev.make_entry()
-            ev.entry_wanted = False
+        """The filter's one-time work after its first step (module docstring): on the
+        compiled engine, its rows checked against the host's and DAQP's C entry on, the rows
+        kernel's C entry, the first pass and the SQP kernel; on the host engine the SQP
+        kernel. Nothing once done."""
+        if self.state is not FastPathState.IDLE:
+            return
+        if ev.engine != "compiled" or native() is None:
+            with saving():  # a Ctrl-C during Numba's compilation waits for its end
+                generic_kernels(first_pass=False)  # the SQP's, for the Python path
+            self.state = FastPathState.UNAVAILABLE
+            return
+        if not ev.kernel_ready:
+            return  # the rows not checked yet (not finite at the first step): the next step
+        with saving():
+            ev.make_entry()
+        L = self.layout
+        self.buffer = Layout(L.nz, L.n_rows, L.horizon, L.nx, L.nu)
+        self.state = FastPathState.READY
 
     def ready(self, options: FilterOptions) -> bool:
-        """The first pass is compiled and not turned off."""
+        """The first pass is compiled and not turned off (``FilterOptions(first_pass=False)``
+        keeps the steps on the Python path, which still reads the rows through the compiled
+        entry)."""
         return self.state is FastPathState.READY and options.first_pass
-
-    def count(self, ev: Evaluator, solve_time: float) -> None:
-        """After a step on the Python path: its time counts towards :data:`PAYBACK_S` while
-        a compiled path is wanted."""
-        if self.state is FastPathState.WANTED or ev.entry_wanted:
-            self.wanting_s += solve_time
 
     def data(self, ev: Evaluator, options: FilterOptions) -> FirstPassData:
         """The first pass's unchanging arguments, for ``options`` (built once per options)."""
@@ -161,7 +150,7 @@ class FastPath:
             n_rows=self.layout.n_rows, horizon=self.layout.horizon, qp=nat.address,
             settings=nat.settings, Hs=c.Hs, grad_step=options.grad_step,
             hess_step=options.hess_step, offsets=offsets, pairs=pairs,
-            max_iter=options.max_iter, sqp_margin=options.margin,
+            max_iter=options.max_iter, sqp_margin=options.margin, sqp=sqp_entry(),
         )  # fmt: skip
         self._data = (options, d)
         return d
@@ -201,9 +190,7 @@ class FastPath:
             return "its blocks have auxiliary states that move (adaptive gains)"
         if native() is None:
             return "DAQP's C entry is not available to compiled code"
-        if self.state in (FastPathState.IDLE, FastPathState.WANTED):
-            self.state = FastPathState.WANTED
-            self.compile(ev, options)
+        self.compile(ev, options)
         if not self.ready(options):
             return "its compiled first pass is off"
         d = self.data(ev, options)

@@ -47,6 +47,8 @@ import numpy as np
 
 from ..constraints.blocks import ConstraintBlock
 from ..engines.compiled.first_pass import REDO, SOLVED
+from ..engines.compiled.notice import compiling
+from ..engines.compiled.warmup import start_background
 from ..engines.host import probe_uniforms
 from ..engines.protocol import Evaluator
 from ..engines.select import make_evaluator
@@ -176,11 +178,7 @@ class SafetyFilter:
         """Pickled without its engine (compiled code is not data): a filter sent to another
         process (a process pool, a Dask worker) compiles or loads its kernels there."""
         state = self.__dict__.copy()
-        fast = FastPath(self.layout, self._constants)
-        if self._fast.state in (FastPathState.WANTED, FastPathState.READY):
-            fast.state = FastPathState.WANTED
-        fast.wanting_s = self._fast.wanting_s
-        state.update(_ev=None, _solver=None, _fast=fast)
+        state.update(_ev=None, _solver=None, _fast=FastPath(self.layout, self._constants))
         return state
 
     @property
@@ -192,8 +190,10 @@ class SafetyFilter:
     @property
     def _evaluator(self) -> Evaluator:
         if self._ev is None:
-            warm_up()  # the shared decision kernels, loaded once per process
-            self._ev = make_evaluator(self.system, self.blocks, self._config.engine)
+            with compiling("the library's kernels and this filter's rows"):
+                start_background()  # the SQP, in a second process, when not cached yet
+                warm_up()  # the shared decision kernels, loaded once per process
+                self._ev = make_evaluator(self.system, self.blocks, self._config.engine)
         return self._ev
 
     def _step_solver(self) -> StepSolver:
@@ -204,12 +204,12 @@ class SafetyFilter:
             )
         return s
 
-    def _one_time(self, now: bool = False) -> None:
-        """The one-time work a step must not count: the engine, and the compiled paths its
-        steps want when due (:mod:`dtcbf.filter.fast_path`; ``now``: :meth:`prepare`)."""
-        ev = self._evaluator  # compiles the rows kernel
-        if self._fast.due(ev, self.options, now):
-            self._fast.compile(ev, self.options)
+    def _one_time(self) -> None:
+        """The one-time work after a filter's first step (its time is not the step's): the
+        compiled paths (:meth:`~dtcbf.filter.fast_path.FastPath.compile`: the rows kernel's C
+        entry, the first pass, the SQP kernel)."""
+        with compiling("the compiled engine's step and SQP"):
+            self._fast.compile(self._evaluator, self.options)
 
     def batch_spec(self) -> BatchSpec | str:
         """What :func:`dtcbf.simulate_batch` needs to advance this filter with others in one
@@ -220,7 +220,7 @@ class SafetyFilter:
     @property
     def fast_path(self) -> str:
         """Where the compiled fast path stands (:class:`~dtcbf.filter.fast_path.FastPathState`):
-        ``"idle"``, ``"wanted"`` (to be compiled once due), ``"ready"`` or ``"unavailable"``."""
+        ``"idle"`` (before the first step), ``"ready"`` or ``"unavailable"``."""
         return self._fast.state.value
 
     @property
@@ -302,27 +302,18 @@ class SafetyFilter:
         ctx = self._context(x, z, k, aux, "z")
         return self._evaluator.tangent(ctx, as_vector(z, "z", self.nz), self.options.grad_step)
 
-    def prepare(self, x: Any, k: int = 0, *, compiled_paths: bool = True) -> None:
-        """Do now what the first solve would do once: compile the engine's kernel, check the
-        relative degrees at ``x`` (when enabled), and solve one step at ``x`` without
-        committing it (which checks the compiled rows against the host's and loads every
-        kernel). A control loop that calls this first has no slow first step.
-
-        ``compiled_paths``: also compile the compiled paths the dry step wants (the first pass,
-        the compiled SQP: about 0.5 s per structure). ``False`` leaves them to be compiled once
-        the filter's steps have spent as long on the Python path (what :func:`~dtcbf.simulate`
-        does: a short run never pays for them)."""
+    def prepare(self, x: Any, k: int = 0) -> None:
+        """Do now what the first solve would do once: compile (or load from the cache) the
+        engine's kernels, check the relative degrees at ``x`` (when enabled), and solve one step
+        at ``x`` twice without committing it (the first checks the compiled rows against the
+        host's and makes the compiled paths, the second makes their first call). A control loop
+        that calls this first has no slow first step."""
         x = as_vector(x, "x", self.system.nx)
         u0 = np.clip(np.zeros(self.system.nu), self.u_min, self.u_max)
         counted = dict(self.paths)  # the dry steps are not the filter's steps
-        for _ in range(2):  # again once the dry step made the compiled paths it wants, so that
-            # their first call (Numba's dispatch) is made here too
+        for _ in range(2):
             with contextlib.suppress(InfeasibleError, SolverError):  # the dry step's outcome
                 self.solve(x, u0, k, commit=False)  # is not used (policy "raise" raises it)
-            before = (self._fast.state, self._evaluator.entry)
-            self._one_time(now=compiled_paths)  # the compiled paths the dry step wants
-            if (self._fast.state, self._evaluator.entry) == before:
-                break
         self.paths.update(counted)
 
     # -- the step ---------------------------------------------------------------------------
@@ -351,9 +342,9 @@ class SafetyFilter:
             input raises :class:`InfeasibleError` carrying that result instead, and a solver
             failure raises :class:`SolverError`.
         """
-        self._one_time()  # the one-time compilation is not the step's time
+        ev = self._evaluator  # made (the rows kernel compiled) before the step's time starts
         t0 = time.perf_counter()
-        fast, ev, L = self._fast, self._evaluator, self.layout
+        fast, L = self._fast, self.layout
         # a float64 vector of the right size is checked for finiteness by the compiled first
         # pass (it returns REDO for a non-finite entry, and the Python path raises)
         plain = (
@@ -380,6 +371,8 @@ class SafetyFilter:
         else:
             result = self._finish(self._after_first_pass(x, k, aux, first[0], first[1], t0),
                                   aux, t0, k)  # fmt: skip
+        if fast.state is FastPathState.IDLE:
+            self._one_time()  # after the first step, outside its time
         if not result.feasible and self.policy == "raise":
             text = raised_message(result)
             if result.status is Status.SOLVER_FAILURE:
@@ -387,7 +380,6 @@ class SafetyFilter:
             raise InfeasibleError(text, result)
         if commit:
             self.aux = result.aux_next
-        fast.count(ev, result.solve_time)
         return result
 
     def _probe(self, ctx: StepContext) -> Probe:
@@ -397,8 +389,6 @@ class SafetyFilter:
     def _python_step(self, ctx: StepContext, t0: float, p: Probe | None = None) -> Outcome:
         """The step on the Python path (``p``: its probe, when the first pass made it)."""
         out = self._step_solver().solve(ctx, t0, self._probe(ctx) if p is None else p)
-        if out.first_pass_decides:
-            self._fast.want()
         self.paths["python"] += 1
         return out
 

@@ -581,7 +581,7 @@ def simulate(
     if filter is not None:
         filter.reset()
         with contextlib.suppress(DTCBFError):  # the run's first step reports any error itself
-            filter.prepare(run.X[0], compiled_paths=False)  # compiles the kernel now, not in a step
+            filter.prepare(run.X[0])  # the one-time work now, not in a step
     try:
         for k in range(N):
             run.step(k)

@@ -22,16 +22,21 @@ compiled first pass (:mod:`dtcbf.engines.compiled.first_pass`) calls it directly
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
+from numba import carray
 
-from ..engines.compiled.rows_abi import rows_ok
-from ..numerics import central_stencil, normalise_rows
+from ..engines.compiled.rows_abi import float_pointer, int_pointer, rows_ok
+from ..numerics import HELPER_JIT, central_stencil, normalise_rows
 from .daqp_native import solve_ge
 
 __all__ = [
     "sqp_kernel",
     "load",
+    "entry",
+    "ENTRY_SIGNATURE",
     "tangent",
     "tangent_jacobian",
     "lagrangian_hessian",
@@ -110,11 +115,15 @@ _STALLED, _LINE_SEARCH, _VANISHED, _DOMAIN, _LIMIT, _RAISED = range(6, 12)
 RAISED = _RAISED  # the rows entry returned 1: the caller reports why
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def psd(M):  # type: ignore[no-untyped-def]
     """The positive-semidefinite part of the symmetric part of ``M``."""
-    w, V = np.linalg.eigh(0.5 * (M + M.T))
     n = M.shape[0]
+    S = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            S[i, j] = 0.5 * (M[i, j] + M[j, i])
+    w, V = np.linalg.eigh(S)
     out = np.zeros((n, n))
     for i in range(n):
         for j in range(n):
@@ -125,7 +134,7 @@ def psd(M):  # type: ignore[no-untyped-def]
     return out
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def daqp_solve(qp, settings, H, f, A, b, lbs, ubs):  # type: ignore[no-untyped-def]
     """DAQP (its entry at address ``qp``) on ``min 0.5 x'Hx + f'x  s.t.  lbs <= x <= ubs,
     A x >= b``: ``(flag, x, lam)``."""
@@ -135,13 +144,13 @@ def daqp_solve(qp, settings, H, f, A, b, lbs, ubs):  # type: ignore[no-untyped-d
     return flag, x, lam
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def solved(flag):  # type: ignore[no-untyped-def]
     """Whether DAQP's exit ``flag`` is an optimum (soft constraints relaxed or not)."""
     return flag == 1 or flag == 2
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def min_max_step(qp, settings, A, b, lbs, ubs, zeta_ref):  # type: ignore[no-untyped-def]
     """:func:`dtcbf.solvers.sqp.min_max_violation` with every row soft and no caps, by DAQP
     alone: ``(ok, zeta)``."""
@@ -159,8 +168,9 @@ def min_max_step(qp, settings, A, b, lbs, ubs, zeta_ref):  # type: ignore[no-unt
         A1[r, nz] = 1.0
     lo = np.empty(nz + 1)
     hi = np.empty(nz + 1)
-    lo[:nz] = lbs
-    hi[:nz] = ubs
+    for i in range(nz):
+        lo[i] = lbs[i]
+        hi[i] = ubs[i]
     lo[nz] = 0.0
     hi[nz] = np.inf
     flag, z, _ = daqp_solve(qp, settings, H, f, A1, b, lo, hi)
@@ -170,7 +180,7 @@ def min_max_step(qp, settings, A, b, lbs, ubs, zeta_ref):  # type: ignore[no-unt
     return solved(flag), out
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def merit(G, Z, D, Hs, fs, row_scale, mu, out):  # type: ignore[no-untyped-def]
     """The l1 merit ``cost + mu sum_j max(0, -g_j) / row_scale_j`` of each candidate."""
     for p in range(G.shape[0]):
@@ -187,7 +197,7 @@ def merit(G, Z, D, Hs, fs, row_scale, mu, out):  # type: ignore[no-untyped-def]
         out[p] = v if abs(v) < np.inf else np.inf
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def max_violation(G, row_scale, out):  # type: ignore[no-untyped-def]
     """The largest scaled violation of each candidate (inf where a row is not finite)."""
     for p in range(G.shape[0]):
@@ -201,7 +211,7 @@ def max_violation(G, row_scale, out):  # type: ignore[no-untyped-def]
         out[p] = m if finite else np.inf
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def tangent_jacobian(G, h, J):  # type: ignore[no-untyped-def]
     """:func:`dtcbf.engines.host.difference_jacobian` from the tangent stencil's rows ``G``
     (the centre, then ``+h_i e_i``, then ``-h_i e_i``): the Jacobian into ``J``."""
@@ -228,7 +238,7 @@ def _mul(a, b):  # type: ignore[no-untyped-def]
     return out
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def tangent(rows, x, k, aux, P, z, h, Zs, Gs, J, xs):  # type: ignore[no-untyped-def]
     """The tangent stencil at ``z`` (half-widths ``h``) into ``Zs``, its rows into ``Gs`` and
     the Jacobian into ``J`` (non-finite entries zeroed); ``False`` when the rows entry
@@ -240,7 +250,7 @@ def tangent(rows, x, k, aux, P, z, h, Zs, Gs, J, xs):  # type: ignore[no-untyped
     return True
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def row_curvature(Gh, lam, hess_step, pairs, nz):  # type: ignore[no-untyped-def]
     """``-sum_j lam_j hess g_j`` in scaled variables from the rows ``Gh`` of the Hessian
     stencil (:meth:`~dtcbf.engines.host.HostEvaluator.hessians`: the centre, ``+-e_i``, then
@@ -266,7 +276,7 @@ def row_curvature(Gh, lam, hess_step, pairs, nz):  # type: ignore[no-untyped-def
     return M
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def lagrangian_hessian(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, z, D, Hs, lam, curved, hess_step, offsets, pairs, Zh, Gh, xs
 ):
@@ -296,7 +306,7 @@ def lagrangian_hessian(  # type: ignore[no-untyped-def]
     return True, Hq
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def shifted_qp(qp, settings, Hq, grad_f, zeta, A, b, lbs, ubs, shifts, first):  # type: ignore[no-untyped-def]
     """The QP step's problem ``min 0.5 d'Hq d + grad_f'd`` in ``zeta + d`` with the rows
     ``A zeta' >= b + shift``, for the ``shifts`` from index ``first`` on until one admits a
@@ -334,7 +344,7 @@ def shifted_qp(qp, settings, Hq, grad_f, zeta, A, b, lbs, ubs, shifts, first):  
     return flag, zs, lq, bs, first, qps
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def multipliers(lq, live, norms, row_scale, nz, mu):  # type: ignore[no-untyped-def]
     """The rows' multipliers from the QP's (``lq``: the bounds', then the live rows'), in the
     rows' own units, and the penalty raised to twice the largest scaled one: ``(lam, mu)``."""
@@ -350,7 +360,7 @@ def multipliers(lq, live, norms, row_scale, nz, mu):  # type: ignore[no-untyped-
     return lam, max(mu, PENALTY_FACTOR * top)
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def line_search(g, Gt, Zt, zeta, D, Hs, fs, row_scale, mu, grad_f, d, alphas, restoring):  # type: ignore[no-untyped-def]
     """The first step length ``alphas[a]`` whose rows ``Gt`` at ``Zt`` are accepted, ``a``
     (``-1``: none). Restoring: the largest violation falls by Armijo's fraction. Otherwise
@@ -395,7 +405,7 @@ def line_search(g, Gt, Zt, zeta, D, Hs, fs, row_scale, mu, grad_f, d, alphas, re
     return -1
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _start(z_start, D, lbs, ubs):  # type: ignore[no-untyped-def]
     """The start in scaled variables, clipped into the bounds (a non-finite entry: 0)."""
     zeta = np.empty(D.shape[0])
@@ -405,7 +415,7 @@ def _start(z_start, D, lbs, ubs):  # type: ignore[no-untyped-def]
     return zeta
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _finite_rows(Gs, g):  # type: ignore[no-untyped-def]
     """The stencil's centre row ``Gs[0]`` into ``g``; whether it is finite."""
     finite = True
@@ -416,7 +426,7 @@ def _finite_rows(Gs, g):  # type: ignore[no-untyped-def]
     return finite
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _prepare_rows(J, g, zeta, D, norms, live):  # type: ignore[no-untyped-def]
     """The linearisation's rows ``A zeta' >= b`` (non-finite Jacobian entries zeroed first);
     ``(A, b, stationary)``: ``stationary`` when a violated row has no gradient."""
@@ -446,12 +456,16 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
     nz, R = D.shape[0], row_scale.shape[0]
     xs = np.empty((horizon + 1, x.shape[0]))  # the rows entry's prediction: not read here
     zeta = _start(z_start, D, lbs, ubs)
-    mu, lam, iterations, flag, first = INITIAL_PENALTY, np.zeros(R), 0, 0, 0
+    mu, lam, iterations, flag = INITIAL_PENALTY, np.zeros(R), 0, 0
+    first = np.int64(0)  # not the literal 0: shifted_qp is compiled for an int64 only
     alphas = np.empty(HALVINGS)
     for a in range(HALVINGS):
         alphas[a] = 0.5**a
-    shifts = np.array([margin * tol, 0.0, -RELAXATION * tol])
-    h = grad_step * D
+    shifts = np.empty(3)
+    shifts[0], shifts[1], shifts[2] = margin * tol, 0.0, -RELAXATION * tol
+    h = np.empty(nz)
+    for i in range(nz):
+        h[i] = grad_step * D[i]
     Zs, Gs = np.empty((1 + 2 * nz, nz)), np.empty((1 + 2 * nz, R))
     J, g = np.empty((R, nz)), np.empty(R)
     Zh, Gh = np.empty((offsets.shape[0], nz)), np.empty((offsets.shape[0], R))
@@ -528,12 +542,56 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
     return _mul(zeta, D), reason <= _RESOLUTION, iterations, reason, flag
 
 
+def _entry(  # type: ignore[no-untyped-def]
+    rows, x, nx, k, aux, naux, P, nP, z_start, D, lbs, ubs, Hs, fs, nz, row_scale, nrows, tol,
+    margin, grad_step, hess_step, offsets, n_off, pairs, n_pairs, max_iter, curved, horizon,
+    qp, settings, n_settings, z_out, ints_out,
+):  # fmt: skip
+    """:func:`sqp_kernel` behind a C entry (:func:`entry`): arrays by address and size, the
+    point into ``z_out`` and ``(converged, iterations, reason, flag)`` into ``ints_out``."""
+    fp, ip = float_pointer, int_pointer
+    z, converged, iterations, reason, flag = sqp_kernel(
+        rows, carray(fp(x), (nx,)), k, carray(fp(aux), (naux,)), carray(fp(P), (nP,)),
+        carray(fp(z_start), (nz,)), carray(fp(D), (nz,)), carray(fp(lbs), (nz,)),
+        carray(fp(ubs), (nz,)), carray(fp(Hs), (nz,)), carray(fp(fs), (nz,)),
+        carray(fp(row_scale), (nrows,)), tol, margin, grad_step, hess_step,
+        carray(fp(offsets), (n_off, nz)), carray(ip(pairs), (n_pairs, 2)), max_iter, curved != 0,
+        horizon, qp, carray(fp(settings), (n_settings,)),
+    )  # fmt: skip
+    out = carray(fp(z_out), (nz,))
+    for i in range(nz):
+        out[i] = z[i]
+    ints = carray(ip(ints_out), (4,))
+    ints[0] = 1 if converged else 0
+    ints[1] = iterations
+    ints[2] = reason
+    ints[3] = flag
+    return 0
+
+
+_I, _F = numba.types.int64, numba.types.float64
+#: :func:`_entry`'s C signature: every argument an int64 (addresses, sizes, flags) but
+#: ``tol``, ``margin``, ``grad_step`` and ``hess_step``.
+ENTRY_SIGNATURE = _I(*([_I] * 17), _F, _F, _F, _F, *([_I] * 12))
+_ENTRY: list[Any] = []
+
+
 def load() -> None:
-    """Load :func:`sqp_kernel` (from Numba's cache, or compiling it on a new machine) before
-    a step needs it."""
+    """Load :func:`sqp_kernel` and its C entry (from Numba's cache, or compiling them on a new
+    machine) before a step needs them."""
     t = numba.types
     v, m = t.float64[::1], t.float64[:, ::1]
     f, i = t.float64, t.int64
     sqp_kernel.compile(
         (i, v, i, v, v, v, v, v, v, v, v, v, f, f, f, f, m, t.int64[:, ::1], i, t.boolean, i, i, v)
     )
+    if not _ENTRY:
+        _ENTRY.append(numba.cfunc(ENTRY_SIGNATURE, error_model="numpy", cache=True)(_entry))
+
+
+def entry() -> int:
+    """The address of :func:`sqp_kernel`'s C entry (:func:`_entry`), loaded first: the compiled
+    first pass calls the SQP through it (:func:`~dtcbf.engines.compiled.rows_abi.call_address`),
+    so that compiling the first pass does not compile the SQP's code again."""
+    load()
+    return int(_ENTRY[0].address)

@@ -35,6 +35,7 @@ a function that reads a global which later changes must run on the host (``engin
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -43,6 +44,7 @@ import numpy as np
 
 from ...constraints.blocks import ConstraintBlock, RowEmitter, flatten_aux
 from ...filter.problem import StepContext
+from .kernel_cache import kernel_key, kernel_module
 from .parts import (
     EMPTY,
     KERNEL_CACHE_SIZE,
@@ -52,11 +54,13 @@ from .parts import (
     Part,
     alpha_part,
     barrier_part,
+    deferred_checks,
     first_line,
     numba_module,
     state_function_part,
     system_part,
 )
+from .rows_abi import adapter_source
 
 __all__ = ["RowsKernel", "KernelRows", "compile_rows"]
 
@@ -399,7 +403,9 @@ class RowsKernel:
     """The compiled rows of one filter: ``fn(x, k, Z, aux, P, out, xs_last)``.
 
     ``P`` is the runtime data; :meth:`flat_aux` flattens the blocks' auxiliary states into
-    ``aux``; ``source`` is the generated code (for inspection).
+    ``aux``; ``source`` is the generated code (for inspection); ``adapter`` the Python
+    function of its C adapter (:func:`~dtcbf.engines.compiled.rows_abi.c_entry` compiles it);
+    ``cached``: both are kept in Numba's cache (:mod:`dtcbf.engines.compiled.kernel_cache`).
     """
 
     fn: Any
@@ -408,6 +414,8 @@ class RowsKernel:
     nx: int
     n_rows: int
     source: str
+    adapter: Any = None
+    cached: bool = False
 
     def flat_aux(self, aux: tuple[Any, ...]) -> np.ndarray:
         parts = [flatten_aux(a) for a in aux]
@@ -463,16 +471,17 @@ def _rollout(
 def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
     """The filter's rows as one kernel (module docstring); raises :class:`NotCompilable`."""
     code = _Code()
-    sys_part = system_part(system)
-    sys_fn, sys_data = code.bind(sys_part)
-    nu, nx = system.nu, system.nx
-    horizon = max([b.horizon for b in blocks], default=0)
-    row, extra, aux = 0, nu, 0
-    for b in blocks:
-        _emit_block(code, b, row, extra, aux, nu)
-        row += len(b.row_names)
-        extra += b.n_extra
-        aux += flatten_aux(b.initial_aux()).size
+    with deferred_checks() as checks:  # the user's functions compiled only if the kernel is
+        sys_part = system_part(system)
+        sys_fn, sys_data = code.bind(sys_part)
+        nu, nx = system.nu, system.nx
+        horizon = max([b.horizon for b in blocks], default=0)
+        row, extra, aux = 0, nu, 0
+        for b in blocks:
+            _emit_block(code, b, row, extra, aux, nu)
+            row += len(b.row_names)
+            extra += b.n_extra
+            aux += flatten_aux(b.initial_aux()).size
     src = [
         "def kernel(x, k, Z, aux, P, out, xs_last):",
         f"    xs = np.empty(({horizon + 1}, {nx}))",
@@ -484,30 +493,55 @@ def compile_rows(system: Any, blocks: Sequence[ConstraintBlock]) -> RowsKernel:
         f"        for c in range({nx}):",
         "            xs_last[i, c] = xs[i, c]",
     ]
-    source = "\n".join(src) + "\n"
-    key = (
-        source,
-        *sorted(((n, f) for n, f in code.names.items() if n != "np"), key=lambda t: t[0]),
-    )
-    numba = numba_module()
+    source = "\n".join(src) + "\n" + adapter_source(nx, extra, row, horizon)
+    names = {n: f for n, f in code.names.items() if n != "np"}
+    key = (source, *sorted(names.items(), key=lambda t: t[0]))
     with LOCK:
-        fn = KERNELS.get(key)
-        if fn is not None:
+        made = KERNELS.get(key)
+        if made is not None:
             KERNELS.move_to_end(key)
-    if fn is None:
-        ns = dict(code.names)
-        exec(compile(source, "<dtcbf rows kernel>", "exec"), ns)  # noqa: S102 - generated code
-        fn = numba.njit(error_model="numpy")(ns["kernel"])
-        t = numba.types
-        sig = (t.float64[::1], t.int64, t.float64[:, ::1], t.float64[::1], t.float64[::1],
-               t.float64[:, ::1], t.float64[:, ::1])  # fmt: skip
-        try:
-            fn.compile(sig)
-        except Exception as exc:  # noqa: BLE001 - Numba's typing of the parts together
-            raise NotCompilable("the filter's rows kernel", first_line(exc)) from None
+    if made is None:
+        made = _compile_kernel(source, names, checks)
         with LOCK:
-            KERNELS[key] = fn
+            KERNELS[key] = made
             while len(KERNELS) > KERNEL_CACHE_SIZE:
                 KERNELS.popitem(last=False)
+    fn, adapter, cached = made
     P = np.concatenate(code.params) if code.params else EMPTY
-    return RowsKernel(fn, P, horizon, nx, row, source)
+    return RowsKernel(fn, P, horizon, nx, row, source, adapter, cached)
+
+
+def _compile_kernel(
+    source: str, names: dict[str, Any], checks: Sequence[Callable[[], None]]
+) -> tuple[Any, Any, bool]:
+    """The generated ``source`` compiled: ``(kernel, adapter, cached)``, from a file of the
+    kernel cache (:mod:`~dtcbf.engines.compiled.kernel_cache`) when its functions can be
+    keyed, so that Numba loads it in a later process, else in memory. The user's functions'
+    compilations and checks (``checks``, raising :class:`NotCompilable` naming the part) run
+    first, unless Numba's cache holds the kernel (which needs neither)."""
+    from .warmup import is_cached
+
+    numba = numba_module()
+    bound = {"np": np, "carray": numba.carray, **names}
+    key = kernel_key(source, bound)
+    module = None if key is None else kernel_module(source, bound, key)
+    if module is not None:
+        ns, cached = module.__dict__, True
+    else:
+        ns, cached = dict(bound), False
+        exec(compile(source, "<dtcbf rows kernel>", "exec"), ns)  # noqa: S102 - generated code
+    fn = numba.njit(error_model="numpy", cache=cached)(ns["kernel"])
+    ns["kernel_jit"] = fn
+    if not (cached and is_cached(fn)):
+        for check in checks:
+            check()
+    t = numba.types
+    sig = (t.float64[::1], t.int64, t.float64[:, ::1], t.float64[::1], t.float64[::1],
+           t.float64[:, ::1], t.float64[:, ::1])  # fmt: skip
+    try:
+        with warnings.catch_warnings():  # Numba declining to cache: compiled all the same
+            warnings.simplefilter("ignore", numba.NumbaWarning)
+            fn.compile(sig)
+    except Exception as exc:  # noqa: BLE001 - Numba's typing of the parts together
+        raise NotCompilable("the filter's rows kernel", first_line(exc)) from None
+    return fn, ns["adapter"], cached

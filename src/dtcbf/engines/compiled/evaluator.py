@@ -40,7 +40,6 @@ class CompiledEvaluator(HostEvaluator):
         self.fallback: str | None = None
         self._agreed = False
         self.entry: Any = None  # the kernel's C entry, once wanted
-        self.entry_wanted = False
         self._pairs: dict[float, np.ndarray] = {}
         self._aux_key: Any = None
         self._aux_flat = EMPTY
@@ -59,14 +58,11 @@ class CompiledEvaluator(HostEvaluator):
         (about 0.5 s per structure); the compiled first pass and the SQP kernel call the rows
         kernel through it (:meth:`sqp_entry`)."""
         if self.entry is None:
-            from ...solvers import sqp_compiled
-            from . import first_pass
             from .rows_abi import c_entry
+            from .warmup import generic_kernels
 
-            k = self.kernel
-            self.entry = c_entry(k.fn, k.nx, self.nz, k.n_rows, k.horizon)
-            first_pass.load()
-            sqp_compiled.load()
+            self.entry = c_entry(self.kernel)
+            generic_kernels()
         return self.entry
 
     def hessian_stencil_arrays(self, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -81,16 +77,11 @@ class CompiledEvaluator(HostEvaluator):
     def sqp_entry(self, ctx: StepContext) -> tuple[int, np.ndarray, np.ndarray] | None:
         """What the SQP kernel (:func:`dtcbf.solvers.sqp.sqp`) reads the rows through: the
         kernel's C entry's address, the flat auxiliary states and the kernel's parameters;
-        ``None`` while the rows are not checked against the host's, or while the entry is not
-        made (it is then wanted, :attr:`entry_wanted`, when DAQP's C entry is on: the filter
-        makes it once steps have paid for it) -- the SQP then reads the rows through
+        ``None`` while the rows are not checked against the host's, or before the entry is
+        made (at the end of the filter's first step,
+        :meth:`~dtcbf.filter.fast_path.FastPath.compile`) -- the SQP then reads the rows through
         :meth:`rows`."""
-        from ...solvers.daqp_native import native
-
-        if not self.kernel_ready:
-            return None
-        if self.entry is None:
-            self.entry_wanted = native() is not None
+        if not self.kernel_ready or self.entry is None:
             return None
         return self.entry.address, self.flat_aux(ctx.aux), self.kernel.P
 

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 
 from ...numerics import (
+    HELPER_JIT,
     affinity_kernel,
     clip_to_box,
     normalise_rows,
@@ -40,10 +41,21 @@ from ...numerics import (
     rows_hold,
     stencil_jacobian,
 )
-from ...solvers.sqp_compiled import RAISED, daqp_solve, sqp_kernel, tangent_jacobian
+from ...solvers.sqp_compiled import RAISED, daqp_solve, tangent_jacobian
+from .rows_abi import call_address
 from .rows_abi import rows_ok as _rows
 
-__all__ = ["SOLVED", "PROBED", "REDO", "Layout", "spans", "first_pass", "batch_step", "load"]
+__all__ = [
+    "SOLVED",
+    "PROBED",
+    "REDO",
+    "Layout",
+    "spans",
+    "first_pass",
+    "batch_step",
+    "load",
+    "load_batch",
+]
 
 SOLVED, PROBED, REDO = 0, 1, 2
 
@@ -107,7 +119,7 @@ def spans(nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
             a + 5 * R, a + 6 * R, a + 7 * R, b, c, d, d + 4)  # fmt: skip
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _views(out, nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
     """The outputs' views into ``out``, in :class:`Layout`'s order (at :func:`spans`)."""
     o = spans(nz, nrows, horizon, nx)
@@ -120,7 +132,7 @@ def _views(out, nz, nrows, horizon, nx):  # type: ignore[no-untyped-def]
     )  # fmt: skip
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, R, nrows,  # type: ignore[no-untyped-def]
              horizon):  # fmt: skip
     """The inputs' check, the context (``SafetyFilter._context``) and the probe points:
@@ -150,7 +162,7 @@ def _prepare(x, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, 
     return True, out, Z, G, xs
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon, qp, settings):  # type: ignore[no-untyped-def]
     """The probe (``SafetyFilter._probe``) from the rows ``G`` at ``Z``, and, when every row
     is affine, the exact QP and the candidate clipped into the box: ``(outcome, Z1, xs)`` with
@@ -187,7 +199,9 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
     for i in range(nz):
         lbs[i] = lower[i] / D[i]
         ubs[i] = upper[i] / D[i]
-    flag, zeta, _ = daqp_solve(qp, settings, H, fs, A, b + margin, lbs, ubs)
+    for r in range(b.shape[0]):
+        b[r] += margin
+    flag, zeta, _ = daqp_solve(qp, settings, H, fs, A, b, lbs, ubs)
     if flag != 1 and flag != 2:
         return PROBED, Z1, xs
     # the check's first half (verify): the candidate clipped into the box
@@ -196,11 +210,12 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
         z[i] = zeta[i] * D[i]
     if not clip_to_box(z, lower, upper, tol, D, excess, zc):
         return PROBED, Z1, xs
-    Z1[0] = zc
+    for i in range(nz):
+        Z1[0, i] = zc[i]
     return _CHECK, Z1, xs
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
     """The check's second half (verify with the affine rows' gradients) on the rows ``G1`` at
     the candidate, its prediction in ``out``'s ``xs``: the outcome."""
@@ -214,7 +229,10 @@ def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
     for r in range(nrows):
         g[r] = G1[0, r]
     rows_ok = np.empty(nrows, dtype=np.bool_)
-    every = rows_hold(g, norms, np.abs(g), np.zeros(nrows), tol, tols, rows_ok)
+    mag = np.empty(nrows)
+    for r in range(nrows):
+        mag[r] = abs(g[r])
+    every = rows_hold(g, norms, mag, np.zeros(nrows), tol, tols, rows_ok)
     violation, input_violation = 0.0, 0.0
     for r in range(nrows):
         rows_ok_f[r] = 1.0 if rows_ok[r] else 0.0
@@ -228,7 +246,7 @@ def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
     return SOLVED if every else PROBED
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs, tol):  # type: ignore[no-untyped-def]
     """The QP of the live affine rows alone (``A zeta >= b`` relaxed by ``tol``), when some
     but not all live rows are affine: ``(admit, qps)``, ``admit`` ``False`` when DAQP finds
@@ -248,7 +266,8 @@ def _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs, tol)
     for r in range(live.shape[0]):
         if live[r]:
             if affine_f[r] > 0.5:
-                A_f[i_f] = A[i_live]
+                for c in range(nz):
+                    A_f[i_f, c] = A[i_live, c]
                 b_f[i_f] = b[i_live] - tol
                 i_f += 1
             i_live += 1
@@ -256,7 +275,7 @@ def _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs, tol)
     return flag != -1, 1
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok, xs):  # type: ignore[no-untyped-def]
     """The full check of :func:`dtcbf.filter.verify.verify` at ``zc`` (the rows, their
     prediction into ``xs``, the tangent stencil's gradients and noise), writing ``g``,
@@ -265,7 +284,8 @@ def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, ro
     holds and :data:`PROBED` when one does not."""
     nz, nx, nrows = D.shape[0], x.shape[0], g.shape[0]
     Z1 = np.empty((1, nz))
-    Z1[0] = zc
+    for i in range(nz):
+        Z1[0, i] = zc[i]
     G1 = np.empty((1, nrows))
     if not _rows(rows, x, k, Z1, aux, P, G1, xs):
         return REDO
@@ -313,10 +333,10 @@ def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, ro
     return SOLVED if rows_hold(g, norms, mag, noise, tol, tols, rows_ok) else PROBED
 
 
-@numba.njit(error_model="numpy", cache=True)
+@numba.njit(**HELPER_JIT)
 def _curved(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, out, nu, nrows, lower, upper, D, H, Hs, tol, margin, grad_step,
-    hess_step, offsets, pairs, max_iter, horizon, qp, settings,
+    hess_step, offsets, pairs, max_iter, horizon, qp, settings, sqp,
 ):  # fmt: skip
     """A step with a curved row, as the Python path takes it (``SafetyFilter._solve_inner``
     and ``_search``): the QP of the affine rows alone (relaxed by ``tol``), then SQP from the
@@ -339,10 +359,16 @@ def _curved(  # type: ignore[no-untyped-def]
                                            tol)  # fmt: skip
     if not admit:
         return PROBED
-    z, converged, its, reason, _ = sqp_kernel(
-        rows, x, k, aux, P, z0, D, lbs, ubs, Hs, fs, scales, tol, margin, grad_step, hess_step,
-        offsets, pairs, max_iter, True, horizon, qp, settings,
-    )  # fmt: skip
+    zs = np.empty(nz)
+    ints = np.empty(4, dtype=np.int64)  # converged, iterations, reason, flag
+    call_address(sqp, (
+        rows, x.ctypes.data, nx, k, aux.ctypes.data, aux.shape[0], P.ctypes.data, P.shape[0],
+        z0.ctypes.data, D.ctypes.data, lbs.ctypes.data, ubs.ctypes.data, Hs.ctypes.data,
+        fs.ctypes.data, nz, scales.ctypes.data, nrows, tol, margin, grad_step, hess_step,
+        offsets.ctypes.data, offsets.shape[0], pairs.ctypes.data, pairs.shape[0], max_iter, 1,
+        horizon, qp, settings.ctypes.data, settings.shape[0], zs.ctypes.data, ints.ctypes.data,
+    ))  # fmt: skip
+    z, converged, its, reason = zs, ints[0] != 0, ints[1], ints[2]
     if reason == RAISED:
         return REDO
     iterations += its
@@ -373,9 +399,10 @@ def _curved(  # type: ignore[no-untyped-def]
 def first_pass(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
     margin, tol, affine_tol, nrows, horizon, qp, settings, Hs, grad_step, hess_step, offsets,
-    pairs, max_iter, sqp_margin,
+    pairs, max_iter, sqp_margin, sqp,
 ):  # fmt: skip
-    """The first pass (module docstring) with the rows kernel at address ``rows``: returns
+    """The first pass (module docstring) with the rows kernel at address ``rows`` and the SQP's
+    C entry at ``sqp`` (:func:`dtcbf.solvers.sqp_compiled.entry`): returns
     ``(outcome, out)``, the outputs in ``out`` as :class:`Layout` lays them out (the context's
     ``z0``, ``target``, ``fs``; the probe; the verdict's entries, valid when ``outcome`` is
     :data:`SOLVED`). A kernel that raised gives :data:`REDO`."""
@@ -392,6 +419,7 @@ def first_pass(  # type: ignore[no-untyped-def]
         return _curved(
             rows, x, k, aux, P, out, u_nom.shape[0], nrows, lower, upper, D, H, Hs, tol,
             sqp_margin, grad_step, hess_step, offsets, pairs, max_iter, horizon, qp, settings,
+            sqp,
         ), out  # fmt: skip
     if outcome != _CHECK:
         return outcome, out
@@ -404,8 +432,8 @@ def first_pass(  # type: ignore[no-untyped-def]
 @numba.njit(error_model="numpy", cache=True)
 def batch_step(  # type: ignore[no-untyped-def]
     rows, X, k, AUX, P, UN, XT, LO, UP, FLO, FUP, D, CR, H, R, margin, tol, affine_tol, nrows,
-    horizon, qp, settings, Hs, grad_step, hess_step, offsets, pairs, max_iter, sqp_margin, OUT,
-    outcome, XN,
+    horizon, qp, settings, Hs, grad_step, hess_step, offsets, pairs, max_iter, sqp_margin, sqp,
+    OUT, outcome, XN,
 ):  # fmt: skip
     """:func:`first_pass` for each scenario ``s`` of a batch (:mod:`dtcbf.sim.batch`): its state
     ``X[s]``, its data in row ``s`` of every stacked argument, the numbers the scenarios share
@@ -419,7 +447,7 @@ def batch_step(  # type: ignore[no-untyped-def]
         o, out = first_pass(
             rows, X[s], k, AUX[s], P[s], UN[s], XT[s], LO[s], UP[s], FLO[s], FUP[s], D[s], CR[s],
             H[s], R[s], margin, tol, affine_tol, nrows, horizon, qp, settings, Hs[s], grad_step,
-            hess_step, offsets, pairs, max_iter, sqp_margin,
+            hess_step, offsets, pairs, max_iter, sqp_margin, sqp,
         )  # fmt: skip
         outcome[s] = o
         for i in range(out.shape[0]):
@@ -437,5 +465,17 @@ def load() -> None:
     f, i = t.float64, t.int64
     first_pass.compile(
         (i, v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v, v, f, f, m,
-         t.int64[:, ::1], i, f)
+         t.int64[:, ::1], i, f, i)
+    )  # fmt: skip
+
+
+def load_batch() -> None:
+    """Load :func:`batch_step` (from Numba's cache, or compiling it) before a batch needs it."""
+    t = numba.types
+    v, m = t.float64[::1], t.float64[:, ::1]
+    f, i = t.float64, t.int64
+    m3 = t.float64[:, :, ::1]
+    batch_step.compile(
+        (i, m, i, m, m, m, m, m, m, m, m, m, m, m3, m3, f, f, f, i, i, i, v, m, f, f, m,
+         t.int64[:, ::1], i, f, i, m, t.int64[::1], m)
     )  # fmt: skip

@@ -11,16 +11,27 @@ helpers, linear gains, the manipulator) has a kernel taking its numbers as data,
 that differ only in numbers share one compiled kernel. A function with a string attribute
 ``dtcbf_host_only`` is not tried: that string is the reason it runs on the host.
 
-Numba freezes the globals and closure variables a user's function reads when it compiles it:
-a function that reads a global which later changes must run on the host (``engine="host"``).
+What a user's function reads from outside itself is **frozen when it is first compiled**
+(:mod:`dtcbf.engines.compiled.freeze` rewrites it from its source): closure variables, globals,
+the defaults past its kind's arguments and attribute chains rooted at them (``cfg.ox``,
+``self.params.k``) become constants when they are numbers, NumPy arrays (a copy) or tuples of
+these. A later change (``cfg.ox = 3.0``) is not seen by the compiled engine: the compiled
+function is kept per user function, and the check of a filter's first batch against the host
+(:class:`~dtcbf.engines.compiled.evaluator.CompiledEvaluator`) finds a difference only at that
+batch -- a filter built after the change then warns and runs on the host; a change after its
+first batch goes unseen. A function whose values change must run on the host
+(``engine="host"``). What cannot be frozen or compiled (a list, a dict, an object read whole,
+a SciPy call) is named, with its fix, in :class:`NotCompilable`'s reason.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import types as pytypes
 import weakref
 from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -124,15 +135,26 @@ def first_line(exc: Exception) -> str:
 
 def _user(fn: Any, kind: str, label: str) -> Any:
     """``fn`` compiled by Numba for arguments of ``kind``, checked to return what the engine
-    reads (a float vector for a step, a real number for a barrier); raises NotCompilable."""
+    reads (a float vector for a step, a real number for a barrier); raises NotCompilable.
+
+    A plain function is compiled as :func:`~dtcbf.engines.compiled.freeze.freeze` rewrites it
+    (what it reads from outside itself frozen now), once per function and kind; a
+    Numba-compiled one as it is. Inside :func:`deferred_checks` the function is returned
+    uncompiled and its compilation and check are recorded instead (a rows kernel loaded from
+    the cache needs neither)."""
     host_only = getattr(fn, "dtcbf_host_only", None)
     if isinstance(host_only, str):  # a function that says why it runs on the host (Pinocchio)
         raise NotCompilable(label, host_only)
     numba = numba_module()
+    from .freeze import JIT_OPTIONS, freeze
+
+    names, _ = _KINDS[kind]
+    frozen = None
+    plain = isinstance(fn, pytypes.FunctionType)
     if isinstance(fn, numba.core.registry.CPUDispatcher):
         jf = fn
     else:
-        if not isinstance(fn, pytypes.FunctionType):
+        if not plain:
             raise NotCompilable(
                 label,
                 f"{_describe(fn)} is a {type(fn).__name__}, not a plain function (Numba "
@@ -141,10 +163,35 @@ def _user(fn: Any, kind: str, label: str) -> Any:
         with LOCK:
             entry = _USER.get(fn)
         if entry is not None and kind in entry:
-            return entry[kind]
-        # bounds checked: a user's index past the state raises (and the host names it)
-        jf = numba.njit(error_model="numpy", boundscheck=True)(fn)
-    t = numba.types
+            jf, frozen, checked = entry[kind]
+            if checked:
+                return jf
+        else:
+            frozen = freeze(fn, len(names))  # defaults past the kind's arguments frozen too
+            jf = numba.njit(**JIT_OPTIONS)(frozen.fn)
+            if plain:
+                with LOCK:
+                    _USER.setdefault(fn, {})[kind] = (jf, frozen, False)
+
+    def check() -> None:
+        _check(jf, fn, frozen, kind, label)
+        if plain:
+            with LOCK:
+                _USER.setdefault(fn, {})[kind] = (jf, frozen, True)
+
+    pending = getattr(_DEFERRED, "checks", None)
+    if pending is not None:
+        pending.append(check)
+    else:
+        check()
+    return jf
+
+
+def _check(jf: Any, fn: Any, frozen: Any, kind: str, label: str) -> None:
+    """Compile ``jf`` for ``kind``'s arguments and check what it returns (:func:`_user`)."""
+    from .freeze import explain
+
+    t = numba_module().types
     names, ndim = _KINDS[kind]
     sig = tuple({"vec": t.float64[::1], "int": t.int64, "float": t.float64}[a] for a in names)
     sig += _omitted(getattr(jf, "py_func", fn), len(sig), t)  # lambda x, s=scale: ...
@@ -152,7 +199,8 @@ def _user(fn: Any, kind: str, label: str) -> Any:
         jf.compile(sig)
         ret = jf.overloads[sig].signature.return_type
     except Exception as exc:  # noqa: BLE001 - any failure of Numba's typing or lowering
-        raise NotCompilable(label, f"{_describe(fn)}: {first_line(exc)}") from None
+        reason = explain(frozen, exc) or first_line(exc)  # the expression and its fix
+        raise NotCompilable(label, f"{_describe(fn)}: {reason}") from None
     if ndim == 0:
         ok = isinstance(ret, (t.Float, t.Integer)) and not isinstance(ret, t.Boolean)
     else:
@@ -162,10 +210,23 @@ def _user(fn: Any, kind: str, label: str) -> Any:
         raise NotCompilable(
             label, f"{_describe(fn)} returns {ret} under Numba; the compiled engine needs {want}"
         )
-    if isinstance(fn, pytypes.FunctionType):
-        with LOCK:
-            _USER.setdefault(fn, {})[kind] = jf
-    return jf
+
+
+_DEFERRED = threading.local()
+
+
+@contextlib.contextmanager
+def deferred_checks() -> Iterator[list[Callable[[], None]]]:
+    """Inside the block, :func:`_user` records each function's compilation and check in the
+    list yielded instead of doing it (:func:`~dtcbf.engines.compiled.codegen.compile_rows`
+    runs them unless the rows kernel loads from the cache)."""
+    before = getattr(_DEFERRED, "checks", None)
+    checks: list[Callable[[], None]] = []
+    _DEFERRED.checks = checks
+    try:
+        yield checks
+    finally:
+        _DEFERRED.checks = before
 
 
 def _omitted(fn: Any, given: int, t: Any) -> tuple[Any, ...]:

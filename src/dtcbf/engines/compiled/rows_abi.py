@@ -28,10 +28,18 @@ from typing import Any
 
 import numba
 from llvmlite import ir
-from numba import carray, types
+from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["c_entry", "call_rows", "rows_ok"]
+__all__ = [
+    "adapter_source",
+    "c_entry",
+    "call_rows",
+    "rows_ok",
+    "call_address",
+    "float_pointer",
+    "int_pointer",
+]
 
 _F = types.CPointer(types.float64)
 SIGNATURE = types.int64(_F, types.int64, _F, types.int64, _F, types.int64, _F, types.int64, _F, _F)
@@ -57,33 +65,93 @@ def call_rows(typingctx, fn, x, k, Z, nb, aux, naux, P, nP, G, xs):  # type: ign
     return sig, codegen
 
 
-def c_entry(kernel_fn: Any, nx: int, nz: int, n_rows: int, horizon: int) -> Any:
-    """The C adapter of a rows kernel (one per kernel, an LRU of 256); its ``.address`` is
-    what :func:`call_rows` takes."""
-    key = (kernel_fn, nx, nz, n_rows, horizon)
+def adapter_source(nx: int, nz: int, n_rows: int, horizon: int) -> str:
+    """The source of the C adapter ``adapter`` of the rows kernel bound as ``kernel_jit``, for
+    its sizes (written beside the kernel's own source: :mod:`dtcbf.engines.compiled.codegen`)."""
+    return (
+        "def adapter(xp, k, Zp, nb, auxp, naux, Pp, nP, Gp, xsp):\n"
+        "    try:\n"
+        f"        kernel_jit(carray(xp, ({nx},)), k, carray(Zp, (nb, {nz})),\n"
+        "                   carray(auxp, (naux,)), carray(Pp, (nP,)),\n"
+        f"                   carray(Gp, (nb, {n_rows})), carray(xsp, ({horizon + 1}, {nx})))\n"
+        "    except Exception:  # reported as a status: a cfunc cannot raise\n"
+        "        return 1\n"
+        "    return 0\n"
+    )
+
+
+def c_entry(kernel: Any) -> Any:
+    """The C adapter of a :class:`~dtcbf.engines.compiled.codegen.RowsKernel` (one per
+    kernel, an LRU of 256; from Numba's cache when the kernel's source is kept in a file);
+    its ``.address`` is what :func:`call_rows` takes."""
+    key = kernel.fn
     with _LOCK:
         entry = _ADAPTERS.get(key)
         if entry is not None:
             _ADAPTERS.move_to_end(key)
             return entry
-    h1 = horizon + 1
-
-    def adapter(xp, k, Zp, nb, auxp, naux, Pp, nP, Gp, xsp):  # type: ignore[no-untyped-def]
-        try:
-            kernel_fn(
-                carray(xp, (nx,)), k, carray(Zp, (nb, nz)), carray(auxp, (naux,)),
-                carray(Pp, (nP,)), carray(Gp, (nb, n_rows)), carray(xsp, (h1, nx)),
-            )  # fmt: skip
-        except Exception:  # noqa: BLE001 - reported as a status: a cfunc cannot raise
-            return 1
-        return 0
-
-    entry = numba.cfunc(SIGNATURE, error_model="numpy")(adapter)
+    entry = numba.cfunc(SIGNATURE, error_model="numpy", cache=kernel.cached)(kernel.adapter)
     with _LOCK:
         _ADAPTERS[key] = entry
         while len(_ADAPTERS) > 256:
             _ADAPTERS.popitem(last=False)
     return entry
+
+
+@intrinsic
+def call_address(typingctx, fn, args):  # type: ignore[no-untyped-def]
+    """Call the C function at address ``fn`` with the tuple ``args`` -- integers (addresses,
+    sizes) passed as ``int64``, floats as ``double`` -- returning its ``int64``: how the
+    compiled first pass calls the SQP's C entry (:func:`dtcbf.solvers.sqp_compiled.entry`)
+    without linking the SQP's code into its own."""
+    kinds = []
+    for a in args:
+        if isinstance(a, types.Float):
+            kinds.append("f")
+        elif isinstance(a, (types.Integer, types.Boolean)):
+            kinds.append("i")
+        else:
+            return None  # not a C scalar: no such call
+    sig = types.int64(fn, args)
+
+    def codegen(context, builder, signature, llargs):  # type: ignore[no-untyped-def]
+        i64, f64 = ir.IntType(64), ir.DoubleType()
+        fnty = ir.FunctionType(i64, [f64 if k == "f" else i64 for k in kinds])
+        f = builder.inttoptr(llargs[0], fnty.as_pointer())
+        vals = []
+        for j, k in enumerate(kinds):
+            v = builder.extract_value(llargs[1], j)
+            if k == "f":
+                vals.append(v if v.type == f64 else builder.fpext(v, f64))
+            elif v.type.width < 64:
+                vals.append(builder.zext(v, i64))
+            else:
+                vals.append(v)
+        return builder.call(f, vals)
+
+    return sig, codegen
+
+
+@intrinsic
+def float_pointer(typingctx, address):  # type: ignore[no-untyped-def]
+    """The ``double *`` at integer ``address`` (for ``numba.carray`` in a C entry)."""
+    sig = types.CPointer(types.float64)(address)
+
+    def codegen(context, builder, signature, llargs):  # type: ignore[no-untyped-def]
+        return builder.inttoptr(llargs[0], ir.DoubleType().as_pointer())
+
+    return sig, codegen
+
+
+@intrinsic
+def int_pointer(typingctx, address):  # type: ignore[no-untyped-def]
+    """The ``int64 *`` at integer ``address``."""
+    sig = types.CPointer(types.int64)(address)
+
+    def codegen(context, builder, signature, llargs):  # type: ignore[no-untyped-def]
+        return builder.inttoptr(llargs[0], ir.IntType(64).as_pointer())
+
+    return sig, codegen
 
 
 @numba.njit(inline="always")

@@ -1,0 +1,68 @@
+"""One line on stderr when compiling takes a while: what compiles, and that it happens once.
+
+Numba compiles the library's kernels the first time they run on a machine (tens of seconds
+on a small machine) and a filter's rows kernel the first time its structure is seen; both are
+then kept in a cache (:mod:`dtcbf.engines.compiled.kernel_cache`). So that a first run does
+not look hung, :func:`compiling` prints ``dtcbf: compiling <what> ...`` once per process and
+subject if the work is still running after :data:`AFTER_S`. ``DTCBF_QUIET=1`` silences it.
+``dtcbf warmup`` compiles the library's kernels ahead of time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import threading
+from collections.abc import Iterator
+
+__all__ = ["AFTER_S", "compiling", "silent"]
+
+#: Seconds of compiling after which the line is printed.
+AFTER_S = 1.0
+
+_SAID: set[str] = set()
+_LOCK = threading.Lock()
+_SILENT = threading.Event()  # set by silent(): a caller that reports its own progress
+
+
+def _say(what: str) -> None:
+    with _LOCK:
+        if what in _SAID:
+            return
+        _SAID.add(what)
+    try:
+        print(
+            f"dtcbf: compiling {what} with Numba (once: later runs load it from the cache; "
+            "'dtcbf warmup' compiles the library's kernels ahead of time) ...",
+            file=sys.stderr,
+            flush=True,
+        )
+    except (OSError, ValueError):  # stderr closed: nothing to say it on
+        pass
+
+
+@contextlib.contextmanager
+def compiling(what: str) -> Iterator[None]:
+    """Say ``what`` is compiling (module docstring) if the block is still running after
+    :data:`AFTER_S`."""
+    if os.environ.get("DTCBF_QUIET") or _SILENT.is_set() or what in _SAID:
+        yield
+        return
+    timer = threading.Timer(AFTER_S, _say, (what,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+@contextlib.contextmanager
+def silent() -> Iterator[None]:
+    """No line from :func:`compiling` inside the block (``dtcbf warmup`` reports its own)."""
+    _SILENT.set()
+    try:
+        yield
+    finally:
+        _SILENT.clear()
