@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..engines.vectorise import Transposition, map_states
 from ..errors import (
     ShapeError,
     ValidationError,
@@ -45,6 +46,9 @@ def _term_size(X: np.ndarray, h: np.ndarray) -> float:
                 slope = abs(float(h[i]) - float(h[0])) / step
                 size = max(size, slope * float(np.max(np.abs(X[i])) + np.max(np.abs(X[0]))))
     return size if np.isfinite(size) else 0.0
+
+
+_NO_TIMES = np.zeros(0, dtype=np.int64)
 
 
 def takes_time(fn: Any) -> bool:
@@ -109,6 +113,8 @@ class Barrier:
         )
         # one-time checks of fn_batch against fn and of the affine claim (see batch)
         self._batch_checked = fn_batch is None
+        # whether fn runs on transposed batches (without fn_batch; dtcbf.engines.vectorise)
+        self.transposition = Transposition()
         self._affine_checked = not self.affine
         # the state size the barrier reads, when known (set by the helpers): at least
         # _needs_nx entries (x[_needs_nx - 1] is read), or exactly _exact_nx entries
@@ -176,7 +182,8 @@ class Barrier:
         """Evaluate on the rows of ``X`` (any leading shape, last axis ``nx``); ``k``: the time
         step of every row, or an integer array broadcast to ``X.shape[:-1]`` (read by a
         time-varying barrier only)."""
-        X = real_array(X, "X", what="an array of states")
+        if type(X) is not np.ndarray or X.dtype != np.float64:
+            X = real_array(X, "X", what="an array of states")
         if X.ndim < 1:
             raise ShapeError(
                 f"X has shape {X.shape}; batch evaluates the rows of an array of states, "
@@ -184,7 +191,11 @@ class Barrier:
             )
         lead = X.shape[:-1]
         flat = X.reshape(-1, X.shape[-1])
-        K = np.broadcast_to(np.asarray(k, dtype=np.int64), lead).reshape(-1)
+        checked = self._batch_checked and self._affine_checked
+        if self.time_varying or not checked:
+            K = np.broadcast_to(np.asarray(k, dtype=np.int64), lead).reshape(-1)
+        else:  # read by nothing: a barrier of x alone, its checks done
+            K = _NO_TIMES
         if self.fn_batch is not None:
             args = (flat, K) if self.time_varying else (flat,)
             raw = call_user(
@@ -199,21 +210,30 @@ class Barrier:
                     f"one real number per state, shape ({flat.shape[0]},)",
                 )
             )
-        elif self.time_varying:
-            out = np.array([self(x, kk) for x, kk in zip(flat, K.tolist())])
         else:
-            out = np.array([self(x) for x in flat])
+            out = self._unbatched(flat, K)
         if out.shape != (flat.shape[0],):
             raise ShapeError(
                 f"barrier {self.name!r} returned shape {out.shape} for {flat.shape[0]} states; "
                 "a barrier must return one number per state"
             )
-        if not self._batch_checked and flat.shape[0] > 0:
-            self._check_batch(flat, out, K)
-            self._batch_checked = True
-        if not self._affine_checked:
-            self._affine_checked = self._check_affine(flat, out, K)
+        if not checked:
+            if not self._batch_checked and flat.shape[0] > 0:
+                self._check_batch(flat, out, K)
+                self._batch_checked = True
+            if not self._affine_checked:
+                self._affine_checked = self._check_affine(flat, out, K)
         return out.reshape(lead)
+
+    def _unbatched(self, flat: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``fn`` without ``fn_batch`` on the rows of ``flat (N, nx)`` at the times ``K (N,)``:
+        one call on the states transposed ``(nx, N)`` (per time step, for a time-varying
+        barrier) where :mod:`dtcbf.engines.vectorise` accepted it, else one call per state."""
+        times = K if self.time_varying else None
+        return map_states(self.transposition, self.fn, flat, times, self._one)
+
+    def _one(self, x: np.ndarray, k: int | None) -> float:
+        return self(x) if k is None else self(x, k)
 
     def _check_batch(self, flat: np.ndarray, out: np.ndarray, K: np.ndarray) -> None:
         """Compare ``fn_batch``'s values ``out`` with ``fn`` on (up to) 3 rows of ``flat``."""

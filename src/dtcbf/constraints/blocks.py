@@ -101,7 +101,9 @@ def psi_table(
     cur = hs
     for j in range(1, m + 1):
         now = cur[:-1]
-        a = alphas[j - 1](now)
+        alpha = alphas[j - 1]
+        gain = getattr(alpha, "linear_gain", None)  # a linear ClassK: its product, uncalled
+        a = gain * now if gain is not None and type(now) is np.ndarray else alpha(now)
         if gains is not None:
             a = gains[j - 1] * a
         cur = cur[1:] - now + a
@@ -162,6 +164,41 @@ class RowEmitter(abc.ABC):
         """The block's next row ``value >= 0``."""
 
 
+def _linear_gains(alphas: Sequence[Any]) -> np.ndarray | None:
+    """The gains of ``alphas`` when every one is linear (a :class:`ClassK` with a
+    ``linear_gain``), else ``None``."""
+    gains = [getattr(a, "linear_gain", None) for a in alphas]
+    if None in gains:
+        return None
+    return np.array(gains, dtype=float)
+
+
+_CHAIN: list[Any] = []  # dtcbf.engines.host.linear_chain, imported on first use
+
+
+_UNTIMED = np.zeros((0, 0, 0))
+
+
+def _linear_chain(
+    seq: np.ndarray, gains: np.ndarray, timed: Sequence[np.ndarray] | None
+) -> np.ndarray:
+    """:func:`psi_table`'s last level for linear class-K functions, compiled
+    (:func:`dtcbf.engines.host.linear_chain`: the same arithmetic in one call); ``timed``:
+    the multipliers of (23), ``timed[j - 1]`` broadcast to the ``n - j`` rows it multiplies."""
+    if not _CHAIN:
+        from ..engines.host import linear_chain
+
+        _CHAIN.append(linear_chain)
+    n, B = seq.shape
+    T = _UNTIMED
+    if timed is not None:
+        T = np.empty((len(timed), max(n - 1, 0), B))
+        for j, g in enumerate(timed):
+            T[j, : n - 1 - j] = g
+    out: np.ndarray = _CHAIN[0](seq if seq.flags.c_contiguous else seq.copy(), gains, T)
+    return out
+
+
 def _times(k: int, n: int) -> np.ndarray:
     """The time steps ``k + t`` of a rollout's rows ``t = 0..n-1``, shape ``(n, 1)``."""
     return (int(k) + np.arange(n))[:, None]
@@ -178,18 +215,39 @@ class HostRows(RowEmitter):
         extras: the block's extras ``(B, n_extra)``.
         aux: the block's auxiliary state; ``k``: the time step of ``xs[0]``.
         row: the block's first column in ``out``; ``n_rows``: its number of rows.
+        shared: what every batch of one step shares, kept by the caller between the batches
+            of that step (``xs[0]``, ``k`` and ``aux`` the same): the values at ``x_k``
+            (:meth:`state` at ``t = 0``) and the flattened auxiliary states. ``None``: none.
     """
 
-    __slots__ = ("out", "xs", "inputs", "extras", "state_aux", "k", "row0", "n", "end", "flat")
+    __slots__ = (
+        "out", "xs", "inputs", "extras", "state_aux", "k", "row0", "n", "end", "flat", "shared",
+    )  # fmt: skip
 
     def __init__(
         self, out: np.ndarray, xs: np.ndarray, u: np.ndarray | None, extras: np.ndarray,
         aux: Any, k: int, row: int = 0, n_rows: int | None = None,
+        shared: dict[Any, tuple[Any, Any]] | None = None,
     ) -> None:  # fmt: skip
         self.out, self.xs, self.inputs, self.extras = out, xs, u, extras
         self.state_aux, self.k, self.row0, self.n = aux, k, row, 0
         self.end = out.shape[1] if n_rows is None else row + n_rows
         self.flat: np.ndarray | None = None
+        self.shared = shared
+
+    def _once(self, key: Any, make: Any) -> Any:
+        """``make()``, or its value for ``key`` (an object of the step) in :attr:`shared`."""
+        if self.shared is None:
+            return make()
+        hit = self.shared.get(id(key))
+        if hit is None or hit[0] is not key:
+            hit = self.shared[id(key)] = (key, make())
+        return hit[1]
+
+    def _flat_aux(self) -> np.ndarray:
+        if self.flat is None:
+            self.flat = self._once(self.state_aux, lambda: flatten_aux(self.state_aux))
+        return self.flat
 
     def u(self, j: int) -> np.ndarray:
         if self.inputs is None:
@@ -204,19 +262,18 @@ class HostRows(RowEmitter):
         return self.extras[:, j]
 
     def aux(self, j: int) -> float:
-        if self.flat is None:
-            self.flat = flatten_aux(self.state_aux)
-        return float(self.flat[j])
+        return float(self._flat_aux()[j])
 
     def const(self, value: float) -> float:
         return value
 
     def barrier(self, barrier: Any, n: int) -> np.ndarray:
-        return barrier.batch(self.xs[:n], k=_times(self.k, n))
+        timed = getattr(barrier, "time_varying", True)  # k + t along the rollout's rows
+        return barrier.batch(self.xs[:n], k=_times(self.k, n) if timed else self.k)
 
     def state(self, fn: Any, t: int) -> Any:
-        if t == 0:  # x_k: the same state for every candidate
-            return float(fn.batch(self.xs[0, :1], self.k + t)[0])
+        if t == 0:  # x_k: the same state for every candidate (and every batch of the step)
+            return self._once(fn, lambda: float(fn.batch(self.xs[0, :1], self.k)[0]))
         return fn.batch(self.xs[t], self.k + t)
 
     def chain(
@@ -224,21 +281,32 @@ class HostRows(RowEmitter):
     ) -> np.ndarray:
         if gains is not None:  # one value per candidate: the same at every t
             gains = [g if np.ndim(g) == 2 else np.reshape(g, (1, -1)) for g in gains]
+        if type(seq) is np.ndarray and seq.ndim == 2 and seq.dtype == np.float64 and alphas:
+            linear = self._gains(alphas)
+            if linear is not None:
+                return _linear_chain(seq, linear, gains)
         return psi_table(seq, alphas, gains)[-1]
 
+    def _gains(self, alphas: Sequence[Any]) -> np.ndarray | None:
+        """:func:`_linear_gains` of ``alphas``, once per step in :attr:`shared`."""
+        if self.shared is None:
+            return _linear_gains(alphas)
+        key = tuple(alphas)
+        hit = self.shared.get(key)
+        if hit is None:
+            hit = self.shared[key] = (key, _linear_gains(alphas))
+        return hit[1]
+
     def integrator(self, offset: int, n: int, v: Any) -> np.ndarray:
-        if self.flat is None:
-            self.flat = flatten_aux(self.state_aux)
-        B = self.extras.shape[0]
-        S = np.broadcast_to(self.flat[offset : offset + n], (B, n)).copy()
-        path = [S[:, 0].copy()]
-        for _ in range(n):
-            nxt = S.copy()
-            nxt[:, :-1] += S[:, 1:]
-            nxt[:, -1] += v
-            S = nxt
-            path.append(S[:, 0].copy())
-        return np.array(path)
+        # s_q a number while it is the same for every candidate (the auxiliary state), a
+        # (B,) array once v reached it: the sums of the chain (22) in its order
+        S: list[Any] = self._flat_aux()[offset : offset + n].tolist()
+        path = np.empty((n + 1, self.extras.shape[0]))
+        path[0] = S[0]
+        for t in range(1, n + 1):
+            S = [S[q] + S[q + 1] for q in range(n - 1)] + [S[n - 1] + v]
+            path[t] = S[0]
+        return path
 
     def let(self, value: Any) -> Any:
         return value
@@ -400,17 +468,17 @@ class ConstraintBlock(abc.ABC):
 def evaluate_rows(
     block: ConstraintBlock, out: np.ndarray, xs: np.ndarray, u: np.ndarray | None,
     extras: np.ndarray, aux: Any, k: int, rows: slice | None = None,
-    described: bool | None = None,
+    described: bool | None = None, shared: dict[Any, tuple[Any, Any]] | None = None,
 ) -> None:  # fmt: skip
     """Write ``block``'s rows of a batch into the columns ``rows`` of ``out`` (default: all):
     its description (:meth:`ConstraintBlock.emit_rows`, evaluated by :class:`HostRows`), or its
     own ``rows``. ``described`` is :attr:`ConstraintBlock.describes_rows` when the caller knows
-    it (the host engine, once per filter)."""
+    it (the host engine, once per filter); ``shared``: see :class:`HostRows`."""
     rows = slice(0, out.shape[1]) if rows is None else rows
     if not (block.describes_rows if described is None else described):
         out[:, rows] = block.rows(xs, extras, aux, k)
         return
-    em = HostRows(out, xs, u, extras, aux, k, rows.start, rows.stop - rows.start)
+    em = HostRows(out, xs, u, extras, aux, k, rows.start, rows.stop - rows.start, shared)
     block.emit_rows(em)
     if em.n != rows.stop - rows.start:
         from ..errors import ValidationError

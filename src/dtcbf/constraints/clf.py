@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ..engines.vectorise import Transposition, map_states
 from ..errors import (
     ShapeError,
     ValidationError,
@@ -112,6 +113,8 @@ class CLF(ConstraintBlock):
             raise ValidationError(f"rate = {rate!r}; use 'norm' (c3 ||x||^2) or 'value' (c3 V(x))")
         self.V = V
         self.V_batch = V_batch
+        # whether V (without V_batch) runs on transposed batches (dtcbf.engines.vectorise)
+        self.transposition = Transposition()
         self.c3 = _positive(c3, "c3")
         self.weight = _positive(weight, "weight")
         self.rate = rate
@@ -189,20 +192,20 @@ class CLF(ConstraintBlock):
                     f"states, expected ({X.shape[0]},); V_batch must return one number per state"
                 )
             return out.reshape(X.shape[0])
-        vals = []
-        for i, x in enumerate(X):
-            v = returned_array(
-                self._eval(self.V, x, "V", None if K is None else int(K[i])),
-                f"CLF {self.name!r} (V)",
-                "one real number V(x)",
+        # V on transposed batches where that gives the same values (dtcbf.engines.vectorise)
+        times = None if K is None else np.asarray(K, dtype=np.int64).reshape(-1)
+        return map_states(self.transposition, self.V, X, times, self._value)
+
+    def _value(self, x: np.ndarray, k: int | None) -> float:
+        """``V(x)`` (``V(x, k)``) of one state, checked: one real number."""
+        v = returned_array(self._eval(self.V, x, "V", k), f"CLF {self.name!r} (V)",
+                           "one real number V(x)")  # fmt: skip
+        if v.size != 1:
+            raise ShapeError(
+                f"CLF {self.name!r}: V returned shape {v.shape}; V must return one number "
+                "V(x) per state (a scalar Lyapunov function)"
             )
-            if v.size != 1:
-                raise ShapeError(
-                    f"CLF {self.name!r}: V returned shape {v.shape}; V must return one number "
-                    "V(x) per state (a scalar Lyapunov function)"
-                )
-            vals.append(float(v.reshape(())))
-        return np.array(vals)
+        return float(v.reshape(()))
 
     def _of_error(self, X: np.ndarray, K: np.ndarray) -> np.ndarray:
         """``V(x_i - x_ref(k_i), k_i)`` on the rows of ``X (B, nx)`` at the times ``K (B,)``."""

@@ -4,6 +4,32 @@ The *host* evaluator predicts with the system's own Python/NumPy code: a batch o
 ``Z (B, nz)`` is rolled out ``horizon`` steps (one ``step_batch`` per step for all candidates)
 and every block turns the predictions into its rows. Derivatives are central differences.
 Verification uses :meth:`HostEvaluator.rows_exact`, which predicts with the plant's ``step``.
+
+Batching the user's calls
+-------------------------
+A step evaluates the rows at many candidates (probes, stencils, SQP iterates), so the user's
+functions are called once per batch wherever that gives the same numbers:
+
+* the user's batched forms when given (``step_batch``, ``fn_batch``, ``V_batch``; the first
+  two are compared with the one-state functions once, as before);
+* otherwise, for a system's ``step`` and a barrier's ``h``, **automatic vectorisation by transposition** (:mod:`dtcbf.engines.vectorise`): the
+  one-state function is called on the batch transposed -- ``step(x, u, k)`` with ``x`` of
+  shape ``(nx, B)`` and ``u`` of shape ``(nu, B)`` must return ``(nx, B)``; ``h(x)`` with ``x``
+  ``(nx, B)`` must return ``(B,)`` -- so that ``x[0]`` is a row of ``B`` values,
+  ``np.cos(x[2])`` works and ``np.array([...])`` stacks rows. The call is accepted only if it
+  returns a float64 array of exactly that shape and, checked once per function at its first
+  batch of two or more distinct candidates, equals the one-at-a-time calls to rounding
+  (relative 1e-12). Otherwise (an exception such as "truth value ambiguous" from
+  ``if x[0] > 0:``, ``float(x[0])`` or ``math.cos``, a wrong shape or dtype, different values)
+  that function is called one candidate at a time from then on, silently;
+* a step called one candidate at a time sees each distinct input of a batch once.
+
+What every candidate of one step shares is computed once per step (kept while the step's
+:class:`~dtcbf.filter.problem.StepContext` is the one evaluated): ``control_affine``'s
+``(f0, G)`` at ``x_k``, the blocks' values at ``x_k`` (a CLF's ``V(x_k)``) and their flattened
+auxiliary states. The ψ chains of linear class-K functions run in one compiled call
+(:func:`linear_chain`, the arithmetic of :func:`~dtcbf.constraints.blocks.psi_table` in its
+order: the same numbers).
 """
 
 from __future__ import annotations
@@ -11,6 +37,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numba
 import numpy as np
 
 from ..constraints.blocks import ConstraintBlock, evaluate_rows
@@ -26,7 +53,6 @@ class HostEvaluator:
 
     name = "host"
     #: the compiled engine's C entry is wanted (never on the host: see CompiledEvaluator)
-    entry_wanted = False
     entry: Any = None  # the rows kernel's C entry (the compiled engine's)
 
     @property
@@ -40,7 +66,7 @@ class HostEvaluator:
         return False
 
     def make_entry(self) -> Any:
-        """The rows kernel's C entry: none on the host (:attr:`entry_wanted` is never set)."""
+        """The rows kernel's C entry: none on the host."""
         return None
 
     def sqp_entry(self, ctx: StepContext) -> tuple[int, np.ndarray, np.ndarray] | None:
@@ -66,41 +92,69 @@ class HostEvaluator:
         self.described = [b.describes_rows for b in self.blocks]  # rows from emit_rows
         self.horizon = max([b.horizon for b in self.blocks], default=0)
         self._batch_checked = False
+        # the system's own rollout is overridden: call it (else predict, arguments known good)
+        self._own_rollout = type(system).rollout is not DiscreteSystem.rollout
+        # the system predicts with DiscreteSystem's own evaluation (then `batched` applies)
+        self._batched = system.evaluates_as_given() and not self._own_rollout
+        # what the candidates of the step being solved share, kept while its context is the
+        # one evaluated (_hold): (f0, G) of control_affine at x_k, and the blocks' values at
+        # x_k and flattened auxiliary states (HostRows' `shared`)
+        # per block: the block, its extras' columns, its rows' columns, the states it reads
+        # (horizon + 1) and whether its rows come from emit_rows
+        self._table = [
+            (b, sl, rs, b.horizon + 1, d)
+            for b, sl, rs, d in zip(self.blocks, self.slices, self.row_slices, self.described)
+        ]
+        self._held: StepContext | None = None
+        self._held_affine: tuple[np.ndarray, np.ndarray] | None = None
+        self._shared: dict[Any, tuple[Any, Any]] = {}
         self._stencils: dict[float, tuple[np.ndarray, list[tuple[int, int]]]] = {}
 
-    def _block_rows(
-        self, xs: np.ndarray, Z: np.ndarray, aux: tuple[Any, ...], k: int
-    ) -> np.ndarray:
+    def _hold(self, ctx: StepContext) -> None:
+        """Keep what the candidates of ``ctx``'s step share (forgetting the previous step's)."""
+        if self._held is not ctx:
+            self._held, self._held_affine, self._shared = ctx, None, {}
+
+    def _block_rows(self, xs: np.ndarray, Z: np.ndarray, ctx: StepContext) -> np.ndarray:
         """Every block's rows (:func:`~dtcbf.constraints.blocks.evaluate_rows`: its
         description, evaluated with NumPy, or its own ``rows``), ``(B, n_rows)``."""
         out = np.empty((Z.shape[0], self.n_rows))
-        U = Z[:, : self.system.nu]
+        U, k, shared = Z[:, : self.system.nu], ctx.k, self._shared
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            for b, sl, rs, a, d in zip(
-                self.blocks, self.slices, self.row_slices, aux, self.described
-            ):
-                evaluate_rows(b, out, xs[: b.horizon + 1], U, Z[:, sl], a, k, rs, d)
+            for (b, sl, rs, n, d), a in zip(self._table, ctx.aux):
+                evaluate_rows(b, out, xs[:n], U, Z[:, sl], a, k, rs, d, shared)
         return out
 
     def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:
         """Rows of the candidates ``Z (B, nz)``, shape ``(B, n_rows)`` (batched prediction)."""
-        nu = self.system.nu
-        U, inverse = np.unique(Z[:, :nu], axis=0, return_inverse=True)
-        xs = self.system.rollout(ctx.x, U, ctx.k, self.horizon)
-        g = self._block_rows(xs[:, inverse.reshape(-1)], Z, ctx.aux, ctx.k)
+        self._hold(ctx)
+        U, inverse = Z[:, : self.system.nu].copy(), None
+        if not (self._batched and self.system.batched):  # one call per input: each once
+            U, inverse = unique_rows(U)
+        xs = self._predict(ctx, U)
+        g = self._block_rows(xs if inverse is None else xs[:, inverse], Z, ctx)
         if not self._batch_checked and np.isfinite(g[0]).all():
             self._check_batch_agrees(ctx, Z[0], g[0])
         return g
 
+    def _predict(self, ctx: StepContext, U: np.ndarray) -> np.ndarray:
+        """The rollout ``(horizon + 1, B, nx)`` of the distinct inputs ``U (B, nu)``."""
+        system, horizon = self.system, self.horizon
+        if self._own_rollout:
+            return system.rollout(ctx.x, U, ctx.k, horizon)
+        affine = None
+        if system.uses_affine(U.shape[0], horizon):
+            if self._held_affine is None:
+                self._held_affine = system.affine_at(ctx.x, ctx.k)
+            affine = self._held_affine
+        return system.predict(ctx.x, U, ctx.k, horizon, affine=affine)
+
     def rows_exact(self, ctx: StepContext, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows at one point predicted with the system's own ``step`` (the plant's reference
         map, not ``step_batch``), and the prediction ``(horizon + 1, 1, nx)``."""
-        u = z[: self.system.nu]
-        xs = np.empty((self.horizon + 1, 1, self.system.nx))
-        xs[0, 0] = ctx.x
-        for i in range(self.horizon):
-            xs[i + 1, 0] = self.system.step(xs[i, 0], u, ctx.k + i)
-        return self._block_rows(xs, z[None, :], ctx.aux, ctx.k)[0], xs
+        self._hold(ctx)
+        xs = self.system.exact_rollout(ctx.x, z[: self.system.nu], ctx.k, self.horizon)
+        return self._block_rows(xs, z[None, :], ctx)[0], xs
 
     def tangent(
         self, ctx: StepContext, z: np.ndarray, step: float
@@ -169,6 +223,51 @@ class HostEvaluator:
         variable pairs as an ``(n, 2)`` int64 array."""
         offsets, pairs = self._hessian_stencil(step)
         return offsets, np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+@numba.njit(error_model="numpy", cache=True)
+def linear_chain(hs, gains, timed):  # type: ignore[no-untyped-def]
+    """The last level of the ψ chain (16) of ``hs (n, B)`` with the linear class-K functions
+    ``alpha_j(r) = gains[j - 1] r`` (``m`` gains), ``(n - m, B)``; with the multipliers of
+    (23) when ``timed`` is not empty: ``timed[j - 1, i, b]`` multiplies ``alpha_j`` at row ``i``.
+    The arithmetic of :func:`~dtcbf.constraints.blocks.psi_table`, term by term in its order
+    (the same numbers), in one compiled call instead of a few NumPy operations per level."""
+    n, B = hs.shape
+    m = gains.shape[0]
+    cur = hs.copy()
+    for j in range(m):
+        g = gains[j]
+        for i in range(n - 1 - j):  # row i of level j + 1 from rows i, i + 1 of level j
+            for b in range(B):
+                now = cur[i, b]
+                a = g * now
+                if timed.shape[0]:
+                    a = timed[j, i, b] * a
+                cur[i, b] = (cur[i + 1, b] - now) + a
+    return cur[: n - m]
+
+
+def unique_rows(U: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The distinct rows of ``U (B, n)`` in the order they first appear, and where each row
+    of ``U`` is among them (``None`` when every row is distinct: ``U`` itself, contiguous).
+    Rows are compared bit for bit."""
+    U = np.ascontiguousarray(U, dtype=float)
+    B = U.shape[0]
+    if B < 2:
+        return U, None
+    width = U.shape[1] * U.itemsize
+    raw = U.tobytes()
+    seen: dict[bytes, int] = {}
+    firsts: list[int] = []
+    inverse = [0] * B
+    for b in range(B):
+        j = seen.setdefault(raw[b * width : (b + 1) * width], len(firsts))
+        if j == len(firsts):
+            firsts.append(b)
+        inverse[b] = j
+    if len(firsts) == B:
+        return U, None
+    return U[firsts], np.array(inverse, dtype=np.intp)
 
 
 def difference_jacobian(

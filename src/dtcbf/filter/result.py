@@ -172,12 +172,7 @@ _RESULT_DEFAULTS = {
 
 @dataclass(frozen=True)
 class Outcome:
-    """What the solve decided: the verdict of the returned point and how it was reached.
-
-    ``first_pass_decides``: the step was decided the way the compiled first pass decides
-    steps (the exact QP, or SQP converging from the first start): such steps are what make
-    the first pass worth compiling (:mod:`dtcbf.filter.fast_path`).
-    """
+    """What the solve decided: the verdict of the returned point and how it was reached."""
 
     verdict: Verdict
     status: Status
@@ -186,7 +181,6 @@ class Outcome:
     diagnosis: str | None
     starts: int = 0
     budget_hit: bool = False
-    first_pass_decides: bool = False
 
 
 @dataclass

@@ -79,20 +79,17 @@ class StepSolver:
             found, proven, failure, its = self._exact(ctx, lin, evaluated)
             iterations += its
             if found is not None:
-                decides = self.ev.kernel_ready  # the first pass decides such a step
-                return Outcome(found, Status.SOLVED, "optimal", iterations, None,
-                               first_pass_decides=decides)  # fmt: skip
+                return Outcome(found, Status.SOLVED, "optimal", iterations, None)
             if not proven:
                 tried.append("the exact QP's solution failed the final check")
         if not proven and not affine.all():
             its, proven = self._affine_rows_infeasible(ctx, lin)
             iterations += its
         if not proven and failure is None:
-            found, its, first = self._search(ctx, lin, probe.scales, t0, evaluated, tried, log)
+            found, its = self._search(ctx, lin, probe.scales, t0, evaluated, tried, log)
             iterations += its
             if found is not None:
-                return Outcome(found, Status.SOLVED, "optimal", iterations, None,
-                               first_pass_decides=first)  # fmt: skip
+                return Outcome(found, Status.SOLVED, "optimal", iterations, None)
             found, its = self._restored(ctx, evaluated, probe.scales)
             iterations += its
             if found is not None:
@@ -262,10 +259,9 @@ class StepSolver:
     def _search(
         self, ctx: StepContext, lin: LinearModel, row_scale: np.ndarray, t0: float,
         evaluated: list[Verdict], tried: list[str], log: SearchLog,
-    ) -> tuple[Verdict | None, int, bool]:  # fmt: skip
+    ) -> tuple[Verdict | None, int]:  # fmt: skip
         """SQP from several starts; the first verified feasible end point is returned, with
-        the SQP iterations and whether the first start converged to it (what the compiled
-        first pass decides too)."""
+        the SQP iterations."""
         ev, opts = self.ev, self.options
         iterations = 0
         curved = not bool(lin.affine.all())
@@ -292,9 +288,9 @@ class StepSolver:
                     break
                 v = w
             if v.feasible:
-                return v, iterations, i == 0 and r.converged and ev.kernel_ready
+                return v, iterations
             tried.append(f"SQP from {label}: {r.reason}")
-        return None, iterations, False
+        return None, iterations
 
     def _restored(
         self, ctx: StepContext, evaluated: list[Verdict], row_scale: np.ndarray

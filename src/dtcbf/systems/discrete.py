@@ -8,7 +8,9 @@ control-affine. It may additionally expose
   relative-degree probes, parameter sweeps);
 * ``control_affine(x, k) -> (f0, G)``: the structure ``x_{k+1} = f0 + G u`` when it holds.
 
-When ``step_batch`` is missing the library loops over ``step``.
+When ``step_batch`` is missing the library calls ``step`` on the batch transposed (``x`` of
+shape ``(nx, B)``, ``u`` of shape ``(nu, B)``) where that is checked to give the same values,
+and otherwise loops over ``step`` (:mod:`dtcbf.engines.vectorise`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from .._interrupts import reraise_interrupt
+from ..engines.vectorise import Transposition
 from ..errors import (
+    DTCBFError,
     ShapeError,
     ValidationError,
     as_matrix,
@@ -99,6 +104,8 @@ class DiscreteSystem:
         self.dt = dt
         self._step = step
         self._step_batch = step_batch
+        # whether step runs on transposed batches (without step_batch; dtcbf.engines.vectorise)
+        self.transposition = Transposition()
         self._control_affine = control_affine
         self.nx = int(nx)
         self.nu = int(nu)
@@ -169,11 +176,14 @@ class DiscreteSystem:
         u = self._arg(u, "u", (self.nu,))
         out = self._checked_state(self._call(self._step, "step", x, u, k), "step")
         if not np.isfinite(out).all():
-            raise ValidationError(
-                f"{self.name}.step returned a non-finite state {out} at k={k} "
-                f"from x={np.asarray(x)} and u={np.asarray(u)}"
-            )
+            raise self._non_finite(out, x, u, k)
         return out
+
+    def _non_finite(self, out: np.ndarray, x: Any, u: Any, k: int) -> ValidationError:
+        return ValidationError(
+            f"{self.name}.step returned a non-finite state {out} at k={k} "
+            f"from x={np.asarray(x)} and u={np.asarray(u)}"
+        )
 
     def step_batch(self, X: np.ndarray, U: np.ndarray, k: int = 0) -> np.ndarray:
         """Apply the step to a batch: ``X (B, nx)``, ``U (B, nu)`` -> ``(B, nx)``.
@@ -205,11 +215,50 @@ class DiscreteSystem:
                     f"{self.name}.step_batch returned shape {out.shape}, expected {X.shape}"
                 )
             return out
-        rows = [
-            self._checked_state(self._call(self._step, "step", x, u, k), "step")
-            for x, u in zip(X, U)
-        ]
-        return np.array(rows).reshape(X.shape)
+        auto = self.transposition
+        if auto.refused:
+            return self._each(X, U, k)
+        out = auto.evaluate(
+            self._step, (np.ascontiguousarray(X.T), np.ascontiguousarray(U.T)), (k,),
+            (self.nx, X.shape[0]), lambda: self._each(X, U, k).T,
+        )  # fmt: skip
+        return np.ascontiguousarray(out.T)  # (B, nx), not a view of what step returned
+
+    def _each(self, X: np.ndarray, U: np.ndarray, k: int) -> np.ndarray:
+        """``step`` on each row of ``X`` and ``U`` (checked), ``(B, nx)``."""
+        out = np.empty(X.shape)
+        step, shape = self._step, (self.nx,)
+        b = 0
+        try:
+            for b in range(X.shape[0]):
+                r = step(X[b], U[b], k)
+                if type(r) is np.ndarray and r.dtype == np.float64 and r.shape == shape:
+                    out[b] = r
+                else:
+                    out[b] = self._checked_state(r, "step")
+        except DTCBFError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - as call_user: the user's step failed
+            reraise_interrupt(exc)
+            raise self._failed(exc, "step", (X[b], U[b], k)) from exc
+        return out
+
+    def exact_rollout(self, x: np.ndarray, u: np.ndarray, k: int, horizon: int) -> np.ndarray:
+        """``horizon`` steps of :meth:`step` from ``x`` holding ``u`` (float arrays of the
+        right shapes), ``(horizon + 1, 1, nx)``: the plant's own map, one state at a time, with
+        :meth:`step`'s checks and messages (a non-finite state raises)."""
+        xs = np.empty((horizon + 1, 1, self.nx))
+        xs[0, 0] = x
+        if type(self).step is not DiscreteSystem.step:  # a subclass's own step
+            for i in range(horizon):
+                xs[i + 1, 0] = self.step(xs[i, 0], u, k + i)
+            return xs
+        for i in range(horizon):
+            out = self._each(xs[i], u[None, :], k + i)[0]
+            if not np.isfinite(out).all():
+                raise self._non_finite(out, xs[i, 0], u, k + i)
+            xs[i + 1, 0] = out
+        return xs
 
     def _affine(self, x: np.ndarray, k: int, *, finite: bool) -> tuple[np.ndarray, np.ndarray]:
         """``(f0, G)`` from ``control_affine``, checked: real numbers of shapes ``(nx,)`` and
@@ -278,15 +327,38 @@ class DiscreteSystem:
             raise ShapeError(f"U has shape {U.shape}, expected (B, {self.nu})")
         if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 0:
             raise ValidationError(f"horizon = {horizon!r}; it must be an integer >= 0")
+        return self.predict(x, U, k, int(horizon))
+
+    @property
+    def batched(self) -> bool:
+        """Whether a batch is predicted in one call (``step_batch``, or ``step`` accepted on
+        transposed batches): then evaluating a few candidates more costs next to nothing."""
+        return self._step_batch is not None or self.transposition.accepted
+
+    def uses_affine(self, B: int, horizon: int) -> bool:
+        """Whether :meth:`predict` of ``B`` candidates takes the first step from ``(f0, G)``."""
+        return self._control_affine is not None and horizon > 0 and B > 1
+
+    def affine_at(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(f0, G)`` at ``x`` and ``k`` as :meth:`predict` reads them: shapes checked, values
+        not (non-finite predictions are the callers')."""
+        return self._affine(x, k, finite=False)
+
+    def predict(
+        self, x: np.ndarray, U: np.ndarray, k: int, horizon: int, *,
+        affine: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """:meth:`rollout` of arguments already checked (``x (nx,)``, ``U (B, nu)`` float
+        arrays, ``horizon >= 0``); ``affine``: :meth:`affine_at` at ``(x, k)`` when the caller
+        has it (it does not change between the candidates of one step)."""
         B = U.shape[0]
         out = np.empty((horizon + 1, B, self.nx))
         out[0] = x
         start = 0
         with np.errstate(over="ignore", invalid="ignore"):  # callers check finiteness
-            if self._control_affine is not None and horizon > 0 and B > 1:
-                # one evaluation of (f0, G) gives x_{k+1} for every candidate input; its shapes
-                # are checked, its values are not (non-finite predictions are the callers')
-                f0, G = self._affine(x, k, finite=False)
+            if self.uses_affine(B, horizon):
+                # one evaluation of (f0, G) gives x_{k+1} for every candidate input
+                f0, G = self._affine(x, k, finite=False) if affine is None else affine
                 out[1] = f0 + U @ G.T
                 start = 1
             for i in range(start, horizon):
