@@ -159,3 +159,47 @@ def test_warmup_compiles_the_library_kernels(capsys):
 @pytest.mark.parametrize("value", [np.float32(0.5), 7, True])
 def test_fingerprints_of_scalars_keep_their_type(value):
     assert fingerprint(value) != fingerprint(float(value))
+
+
+def test_a_cold_sqp_is_compiled_in_a_second_process_meanwhile(monkeypatch):
+    """With the SQP not in Numba's cache and a second CPU, the first filter of a process starts
+    one process compiling it (the same interpreter and path), once; generic_kernels waits for
+    it before loading the SQP. Cached, or on one CPU, no process is started."""
+    from dtcbf.engines.compiled import warmup
+
+    started = []
+
+    class Proc:
+        def __init__(self, args, **kwargs):
+            started.append((args, kwargs["env"]["PYTHONPATH"]))
+            self.waited = False
+
+        def poll(self):
+            return None if not self.waited else 0
+
+        def wait(self):
+            self.waited = True
+            return 0
+
+    monkeypatch.setattr(warmup.subprocess, "Popen", Proc)
+    monkeypatch.setattr(warmup, "_BACKGROUND", [])
+    monkeypatch.setattr(warmup, "is_cached", lambda d: False)
+    monkeypatch.setattr(warmup.os, "cpu_count", lambda: 2)
+    warmup.start_background()
+    warmup.start_background()  # once per process
+    assert len(started) == 1
+    args, path = started[0]
+    assert args[0] == sys.executable and "sqp_compiled import load" in args[-1]
+    assert all(p in path.split(os.pathsep) for p in sys.path if p)
+    seconds = warmup.generic_kernels(first_pass=False)
+    assert warmup._BACKGROUND[0].waited and set(seconds) == {
+        "decision kernels",
+        "DAQP entry",
+        "SQP",
+    }
+    for cached, cpus in [(True, 2), (False, 1)]:
+        monkeypatch.setattr(warmup, "_BACKGROUND", [])
+        monkeypatch.setattr(warmup, "is_cached", lambda d, c=cached: c)
+        monkeypatch.setattr(warmup.os, "cpu_count", lambda n=cpus: n)
+        warmup.start_background()
+        assert warmup._BACKGROUND == [None] and len(started) == 1
