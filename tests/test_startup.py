@@ -150,7 +150,7 @@ def test_warmup_compiles_the_library_kernels(capsys):
     out = capsys.readouterr().out
     for part in ("decision kernels", "DAQP entry", "first pass", "SQP", "batched step"):
         assert part in out
-    from dtcbf.engines.compiled.warmup import is_cached
+    from dtcbf.engines.compiled.kernel_cache import is_cached
     from dtcbf.solvers.sqp_compiled import sqp_kernel
 
     assert is_cached(sqp_kernel)
@@ -165,7 +165,7 @@ def test_a_cold_sqp_is_compiled_in_a_second_process_meanwhile(monkeypatch):
     """With the SQP not in Numba's cache and a second CPU, the first filter of a process starts
     one process compiling it (the same interpreter and path), once; generic_kernels waits for
     it before loading the SQP. Cached, or on one CPU, no process is started."""
-    from dtcbf.engines.compiled import warmup
+    from dtcbf.engines.compiled import kernel_cache, warmup
 
     started = []
 
@@ -183,7 +183,7 @@ def test_a_cold_sqp_is_compiled_in_a_second_process_meanwhile(monkeypatch):
 
     monkeypatch.setattr(warmup.subprocess, "Popen", Proc)
     monkeypatch.setattr(warmup, "_BACKGROUND", [])
-    monkeypatch.setattr(warmup, "is_cached", lambda d: False)
+    monkeypatch.setattr(kernel_cache, "is_cached", lambda d: False)
     monkeypatch.setattr(warmup.os, "cpu_count", lambda: 2)
     warmup.start_background()
     warmup.start_background()  # once per process
@@ -199,7 +199,7 @@ def test_a_cold_sqp_is_compiled_in_a_second_process_meanwhile(monkeypatch):
     }
     for cached, cpus in [(True, 2), (False, 1)]:
         monkeypatch.setattr(warmup, "_BACKGROUND", [])
-        monkeypatch.setattr(warmup, "is_cached", lambda d, c=cached: c)
+        monkeypatch.setattr(kernel_cache, "is_cached", lambda d, c=cached: c)
         monkeypatch.setattr(warmup.os, "cpu_count", lambda n=cpus: n)
         warmup.start_background()
         assert warmup._BACKGROUND == [None] and len(started) == 1

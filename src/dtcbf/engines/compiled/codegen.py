@@ -44,7 +44,7 @@ import numpy as np
 
 from ...constraints.blocks import ConstraintBlock, RowEmitter, flatten_aux
 from ...filter.problem import StepContext
-from .kernel_cache import kernel_key, kernel_module
+from .kernel_cache import is_cached, kernel_key, kernel_module
 from .parts import (
     EMPTY,
     KERNEL_CACHE_SIZE,
@@ -519,8 +519,6 @@ def _compile_kernel(
     keyed, so that Numba loads it in a later process, else in memory. The user's functions'
     compilations and checks (``checks``, raising :class:`NotCompilable` naming the part) run
     first, unless Numba's cache holds the kernel (which needs neither)."""
-    from .warmup import is_cached
-
     numba = numba_module()
     bound = {"np": np, "carray": numba.carray, **names}
     key = kernel_key(source, bound)

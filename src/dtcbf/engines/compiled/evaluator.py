@@ -39,7 +39,7 @@ class CompiledEvaluator(HostEvaluator):
         self.kernel = kernel
         self.fallback: str | None = None
         self._agreed = False
-        self.entry: Any = None  # the kernel's C entry, once wanted
+        self.entry: Any = None  # the kernel's C entry, made after the filter's first step
         self._pairs: dict[float, np.ndarray] = {}
         self._aux_key: Any = None
         self._aux_flat = EMPTY
@@ -54,9 +54,10 @@ class CompiledEvaluator(HostEvaluator):
         return self._agreed and self.fallback is None
 
     def make_entry(self) -> Any:
-        """The kernel's C entry (:mod:`dtcbf.engines.compiled.rows_abi`), compiled on first use
-        (about 0.5 s per structure); the compiled first pass and the SQP kernel call the rows
-        kernel through it (:meth:`sqp_entry`)."""
+        """The kernel's C entry (:mod:`dtcbf.engines.compiled.rows_abi`), made after the filter's
+        first step (about 0.5 s per structure, or loaded from the cache with the kernel) with the
+        generic kernels; the compiled first pass and the SQP kernel call the rows kernel through
+        it (:meth:`sqp_entry`)."""
         if self.entry is None:
             from .rows_abi import c_entry
             from .warmup import generic_kernels

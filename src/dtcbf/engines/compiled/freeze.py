@@ -355,12 +355,9 @@ def _numba_knows(fn: Any) -> bool:
 
 def _native_values(fn: pytypes.FunctionType) -> dict[str, object]:
     """The global and closure values of ``fn`` that Numba freezes when it compiles it as it is."""
-    stack, names = [fn.__code__], set[str]()
-    while stack:
-        c = stack.pop()
-        names.update(c.co_names)
-        stack.extend(k for k in c.co_consts if isinstance(k, pytypes.CodeType))
-    scope = {n: fn.__globals__[n] for n in names if n in fn.__globals__}
+    from .kernel_cache import global_names
+
+    scope = {n: fn.__globals__[n] for n in global_names(fn.__code__) if n in fn.__globals__}
     for name, cell in zip(fn.__code__.co_freevars, fn.__closure__ or ()):
         with contextlib.suppress(ValueError):  # not assigned yet
             scope[name] = cell.cell_contents

@@ -39,10 +39,27 @@ import numpy as np
 
 from ..._version import __version__
 
-__all__ = ["cache_dir", "fingerprint", "kernel_key", "kernel_module", "FORMAT"]
+__all__ = [
+    "cache_dir",
+    "fingerprint",
+    "global_names",
+    "is_cached",
+    "kernel_key",
+    "kernel_module",
+    "FORMAT",
+]
 
 #: Bumped when the generated files change form (part of every key).
 FORMAT = 1
+
+
+def is_cached(dispatcher: Any) -> bool:
+    """Whether Numba's cache holds a fresh entry for ``dispatcher`` (its index is read; when
+    that cannot be told, ``True``: no second process)."""
+    try:
+        return bool(dispatcher._cache._cache_file._load_index())
+    except Exception:  # noqa: BLE001 - Numba's cache internals: unknown means cached
+        return True
 
 
 def cache_dir() -> Path | None:
@@ -112,7 +129,7 @@ def _function(fn: types.FunctionType, h: Any, seen: set[int], put: Any) -> None:
         return
     seen.add(id(fn))
     _code(fn.__code__, h, seen, put)
-    for name in sorted(_global_names(fn.__code__)):
+    for name in sorted(global_names(fn.__code__)):
         if name in fn.__globals__:
             put("global", name)
             _describe(fn.__globals__[name], h, seen)
@@ -135,11 +152,12 @@ def _code(code: types.CodeType, h: Any, seen: set[int], put: Any) -> None:
         _describe(const, h, seen)
 
 
-def _global_names(code: types.CodeType) -> set[str]:
+def global_names(code: types.CodeType) -> set[str]:
+    """The names ``code`` and the code nested in it look up (globals, attributes)."""
     names = set(code.co_names)
     for const in code.co_consts:
         if isinstance(const, types.CodeType):
-            names |= _global_names(const)
+            names |= global_names(const)
     return names
 
 

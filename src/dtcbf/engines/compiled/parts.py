@@ -169,9 +169,8 @@ def _user(fn: Any, kind: str, label: str) -> Any:
         else:
             frozen = freeze(fn, len(names))  # defaults past the kind's arguments frozen too
             jf = numba.njit(**JIT_OPTIONS)(frozen.fn)
-            if plain:
-                with LOCK:
-                    _USER.setdefault(fn, {})[kind] = (jf, frozen, False)
+            with LOCK:
+                _USER.setdefault(fn, {})[kind] = (jf, frozen, False)
 
     def check() -> None:
         _check(jf, fn, frozen, kind, label)

@@ -6,7 +6,7 @@ The compiled step (:mod:`dtcbf.engines.compiled.first_pass`) and the SQP kernel
 Numba optimise them anew for every structure (seconds each); instead each kernel gets a small C
 adapter (:func:`c_entry`, a ``numba.cfunc``) and the generic code, compiled once per machine
 into Numba's cache, calls the adapter at its address (runtime data) through
-:func:`call_rows`.
+:func:`rows_ok` (:func:`call_address`).
 
 The adapter's C signature::
 
@@ -34,7 +34,6 @@ from numba.extending import intrinsic
 __all__ = [
     "adapter_source",
     "c_entry",
-    "call_rows",
     "rows_ok",
     "call_address",
     "float_pointer",
@@ -46,23 +45,6 @@ SIGNATURE = types.int64(_F, types.int64, _F, types.int64, _F, types.int64, _F, t
 
 _ADAPTERS: OrderedDict[Any, Any] = OrderedDict()
 _LOCK = threading.Lock()
-
-
-@intrinsic
-def call_rows(typingctx, fn, x, k, Z, nb, aux, naux, P, nP, G, xs):  # type: ignore[no-untyped-def]
-    """Call the adapter at address ``fn`` with the addresses and sizes of the arrays
-    (module docstring); returns its status."""
-    sig = types.int64(*([types.int64] * 11))
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        i8p, i64 = ir.IntType(8).as_pointer(), ir.IntType(64)
-        fnty = ir.FunctionType(i64, [i8p, i64, i8p, i64, i8p, i64, i8p, i64, i8p, i8p])
-        f = builder.inttoptr(args[0], fnty.as_pointer())
-        kinds = (i8p, i64, i8p, i64, i8p, i64, i8p, i64, i8p, i8p)
-        vals = [builder.inttoptr(v, t) if t is i8p else v for v, t in zip(args[1:], kinds)]
-        return builder.call(f, vals)
-
-    return sig, codegen
 
 
 def adapter_source(nx: int, nz: int, n_rows: int, horizon: int) -> str:
@@ -83,7 +65,7 @@ def adapter_source(nx: int, nz: int, n_rows: int, horizon: int) -> str:
 def c_entry(kernel: Any) -> Any:
     """The C adapter of a :class:`~dtcbf.engines.compiled.codegen.RowsKernel` (one per
     kernel, an LRU of 256; from Numba's cache when the kernel's source is kept in a file);
-    its ``.address`` is what :func:`call_rows` takes."""
+    its ``.address`` is what :func:`rows_ok` calls."""
     key = kernel.fn
     with _LOCK:
         entry = _ADAPTERS.get(key)
@@ -101,9 +83,9 @@ def c_entry(kernel: Any) -> Any:
 @intrinsic
 def call_address(typingctx, fn, args):  # type: ignore[no-untyped-def]
     """Call the C function at address ``fn`` with the tuple ``args`` -- integers (addresses,
-    sizes) passed as ``int64``, floats as ``double`` -- returning its ``int64``: how the
-    compiled first pass calls the SQP's C entry (:func:`dtcbf.solvers.sqp_compiled.entry`)
-    without linking the SQP's code into its own."""
+    sizes) passed as ``int64``, floats as ``double`` -- returning its ``int64``: how generic
+    compiled code calls a rows kernel's entry (:func:`rows_ok`) and the first pass the SQP's
+    (:func:`dtcbf.solvers.sqp_compiled.entry`), without linking their code into its own."""
     kinds = []
     for a in args:
         if isinstance(a, types.Float):
@@ -158,8 +140,8 @@ def int_pointer(typingctx, address):  # type: ignore[no-untyped-def]
 def rows_ok(rows, x, k, Z, aux, P, G, xs):  # type: ignore[no-untyped-def]
     """The rows kernel at address ``rows`` (:mod:`dtcbf.engines.compiled.rows_abi`) on the candidates ``Z``;
     ``False`` when it raised."""
-    status = call_rows(
-        rows, x.ctypes.data, k, Z.ctypes.data, Z.shape[0], aux.ctypes.data, aux.shape[0],
+    status = call_address(rows, (
+        x.ctypes.data, k, Z.ctypes.data, Z.shape[0], aux.ctypes.data, aux.shape[0],
         P.ctypes.data, P.shape[0], G.ctypes.data, xs.ctypes.data,
-    )  # fmt: skip
+    ))  # fmt: skip
     return status == 0

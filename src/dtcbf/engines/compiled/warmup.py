@@ -25,26 +25,18 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Warmup", "warmup", "start_background", "generic_kernels", "is_cached"]
+__all__ = ["Warmup", "warmup", "start_background", "generic_kernels"]
 
 _BACKGROUND: list[Any] = []  # the process compiling the SQP, once started
 _LOCK = threading.Lock()
 _SQP_LOAD = "from dtcbf.solvers.sqp_compiled import load; load()"
 
 
-def is_cached(dispatcher: Any) -> bool:
-    """Whether Numba's cache holds a fresh entry for ``dispatcher`` (its index is read; when
-    that cannot be told, ``True``: no second process)."""
-    try:
-        return bool(dispatcher._cache._cache_file._load_index())
-    except Exception:  # noqa: BLE001 - Numba's cache internals: unknown means cached
-        return True
-
-
 def start_background() -> None:
     """Start compiling the SQP in a second process when it is not cached and a second CPU
     is there (module docstring); nothing otherwise, or once started."""
     from ...solvers import sqp_compiled
+    from .kernel_cache import is_cached
 
     with _LOCK:
         if _BACKGROUND or (os.cpu_count() or 1) < 2 or is_cached(sqp_compiled.sqp_kernel):
