@@ -14,8 +14,9 @@ from numpy.testing import assert_allclose
 
 import dtcbf
 from dtcbf.constraints.blocks import psi_table
-from dtcbf.engines.host import linear_chain, unique_rows
+from dtcbf.engines.host import unique_rows
 from dtcbf.engines.vectorise import Transposition, agree
+from dtcbf.numerics import linear_chain
 
 BOTH_ENGINES = False  # the host engine is the subject; the filters say engine="host"
 

@@ -1,7 +1,8 @@
 """Compiled array routines of the step's decision path, shared by both engines.
 
 The filter's own numerics (not the user's functions): the overflow-free row norms and the
-affinity test of the probes. They take and return float arrays only, so they compile once per
+affinity test of the probes; and the host engine's ψ chain of linear class-K functions
+(:func:`linear_chain`, the arithmetic of :func:`~dtcbf.constraints.blocks.psi_table`). They take and return float arrays only, so they compile once per
 machine (Numba's cache) whatever the system, and the host and compiled engines run the same
 code: one implementation of every number a verdict reads.
 """
@@ -16,6 +17,7 @@ import numpy as np
 
 __all__ = [
     "HELPER_JIT",
+    "linear_chain",
     "row_norms_kernel",
     "affinity_kernel",
     "random_probes",
@@ -304,3 +306,25 @@ def warm_up() -> None:
     rows_hold(one, one, one, one, 1e-9, np.empty(1), flag)
     normalise_rows(one, two, one, one, np.empty(1), flag)
     _WARM[0] = True
+
+
+@numba.njit(error_model="numpy", cache=True)
+def linear_chain(hs, gains, timed):  # type: ignore[no-untyped-def]
+    """The last level of the ψ chain (16) of ``hs (n, B)`` with the linear class-K functions
+    ``alpha_j(r) = gains[j - 1] r`` (``m`` gains), ``(n - m, B)``; with the multipliers of
+    (23) when ``timed`` is not empty: ``timed[j - 1, i, b]`` multiplies ``alpha_j`` at row ``i``.
+    The arithmetic of :func:`~dtcbf.constraints.blocks.psi_table`, term by term in its order
+    (the same numbers), in one compiled call instead of a few NumPy operations per level."""
+    n, B = hs.shape
+    m = gains.shape[0]
+    cur = hs.copy()
+    for j in range(m):
+        g = gains[j]
+        for i in range(n - 1 - j):  # row i of level j + 1 from rows i, i + 1 of level j
+            for b in range(B):
+                now = cur[i, b]
+                a = g * now
+                if timed.shape[0]:
+                    a = timed[j, i, b] * a
+                cur[i, b] = (cur[i + 1, b] - now) + a
+    return cur[: n - m]

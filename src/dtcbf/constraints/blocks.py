@@ -173,7 +173,7 @@ def _linear_gains(alphas: Sequence[Any]) -> np.ndarray | None:
     return np.array(gains, dtype=float)
 
 
-_CHAIN: list[Any] = []  # dtcbf.engines.host.linear_chain, imported on first use
+_CHAIN: list[Any] = []  # dtcbf.numerics.linear_chain, imported on first use (Numba)
 
 
 _UNTIMED = np.zeros((0, 0, 0))
@@ -183,10 +183,10 @@ def _linear_chain(
     seq: np.ndarray, gains: np.ndarray, timed: Sequence[np.ndarray] | None
 ) -> np.ndarray:
     """:func:`psi_table`'s last level for linear class-K functions, compiled
-    (:func:`dtcbf.engines.host.linear_chain`: the same arithmetic in one call); ``timed``:
+    (:func:`dtcbf.numerics.linear_chain`: the same arithmetic in one call); ``timed``:
     the multipliers of (23), ``timed[j - 1]`` broadcast to the ``n - j`` rows it multiplies."""
     if not _CHAIN:
-        from ..engines.host import linear_chain
+        from ..numerics import linear_chain
 
         _CHAIN.append(linear_chain)
     n, B = seq.shape

@@ -28,7 +28,7 @@ What every candidate of one step shares is computed once per step (kept while th
 :class:`~dtcbf.filter.problem.StepContext` is the one evaluated): ``control_affine``'s
 ``(f0, G)`` at ``x_k``, the blocks' values at ``x_k`` (a CLF's ``V(x_k)``) and their flattened
 auxiliary states. The ψ chains of linear class-K functions run in one compiled call
-(:func:`linear_chain`, the arithmetic of :func:`~dtcbf.constraints.blocks.psi_table` in its
+(:func:`dtcbf.numerics.linear_chain`, the arithmetic of :func:`~dtcbf.constraints.blocks.psi_table` in its
 order: the same numbers).
 """
 
@@ -37,7 +37,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numba
 import numpy as np
 
 from ..constraints.blocks import ConstraintBlock, evaluate_rows
@@ -223,28 +222,6 @@ class HostEvaluator:
         variable pairs as an ``(n, 2)`` int64 array."""
         offsets, pairs = self._hessian_stencil(step)
         return offsets, np.array(pairs, dtype=np.int64).reshape(-1, 2)
-
-
-@numba.njit(error_model="numpy", cache=True)
-def linear_chain(hs, gains, timed):  # type: ignore[no-untyped-def]
-    """The last level of the ψ chain (16) of ``hs (n, B)`` with the linear class-K functions
-    ``alpha_j(r) = gains[j - 1] r`` (``m`` gains), ``(n - m, B)``; with the multipliers of
-    (23) when ``timed`` is not empty: ``timed[j - 1, i, b]`` multiplies ``alpha_j`` at row ``i``.
-    The arithmetic of :func:`~dtcbf.constraints.blocks.psi_table`, term by term in its order
-    (the same numbers), in one compiled call instead of a few NumPy operations per level."""
-    n, B = hs.shape
-    m = gains.shape[0]
-    cur = hs.copy()
-    for j in range(m):
-        g = gains[j]
-        for i in range(n - 1 - j):  # row i of level j + 1 from rows i, i + 1 of level j
-            for b in range(B):
-                now = cur[i, b]
-                a = g * now
-                if timed.shape[0]:
-                    a = timed[j, i, b] * a
-                cur[i, b] = (cur[i + 1, b] - now) + a
-    return cur[: n - m]
 
 
 def unique_rows(U: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
