@@ -827,6 +827,31 @@ def test_relative_degree_too_high_and_unreachable():
     assert info.value.detected == 1 and info.value.declared == 2 and info.value.barrier == "v"
 
 
+def test_a_filters_relative_degree_check_rolls_the_system_once():
+    """The blocks probed at one state share one rollout (the same inputs give the same
+    states), and each block's verdict is its own: a wrong degree is still named."""
+    calls = []
+
+    def step(x, u, k):
+        calls.append(1)
+        return np.array([x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]])
+
+    sys_ = dtcbf.DiscreteSystem(step, nx=2, nu=1, name="di")
+    blocks = [dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name=f"p{i}"), gammas=(0.5, 0.5))
+              for i in range(3)]  # fmt: skip
+    flt = dtcbf.SafetyFilter(sys_, blocks, u_min=-1, u_max=1)
+    flt.check_relative_degree(np.zeros(2))  # the first also checks the step's vectorisation
+    calls.clear()
+    flt.check_relative_degree(np.zeros(2))
+    once = len(calls)
+    calls.clear()
+    blocks[0].check_relative_degree(sys_, np.zeros(2), input_scale=1.0)  # D: half the range
+    assert once == len(calls) > 0  # three blocks cost one block's rollout
+    wrong = [*blocks, dtcbf.HighOrderCBF(dtcbf.upper_limit(1, 1.0, name="v"), gammas=(0.5, 0.5))]
+    with pytest.raises(dtcbf.RelativeDegreeError, match=r"^barrier 'v' has relative degree 1"):
+        dtcbf.SafetyFilter(sys_, wrong, u_min=-1, u_max=1).check_relative_degree(np.zeros(2))
+
+
 def test_detect_relative_degree_bad_arguments():
     sys1 = one_state()
     with pytest.raises(dtcbf.ValidationError, match=r"^x must be an array of numbers, got 'a'"):

@@ -17,7 +17,9 @@ independent of later inputs). ``psi_m = h(x_{k+m}) + c(x_k)`` with ``c`` indepen
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
+from contextvars import ContextVar
 from typing import Any
 
 import numpy as np
@@ -38,7 +40,43 @@ from .barriers import Barrier
 from .blocks import ConstraintBlock, RowEmitter, psi_table
 from .classk import ClassK, as_class_k
 
-__all__ = ["HighOrderCBF", "psi_table", "detect_relative_degree", "require_relative_degree"]
+__all__ = [
+    "HighOrderCBF",
+    "psi_table",
+    "detect_relative_degree",
+    "require_relative_degree",
+    "shared_rollouts",
+]
+
+#: The rollouts made inside :func:`shared_rollouts`, by their arguments (``None`` outside).
+_ROLLOUTS: ContextVar[dict[Any, tuple[DiscreteSystem, np.ndarray]] | None] = ContextVar(
+    "dtcbf_rollouts", default=None
+)
+
+
+@contextlib.contextmanager
+def shared_rollouts() -> Iterator[None]:
+    """Within the block, :func:`detect_relative_degree` rolls a system forward once per
+    state, time, input set and horizon, whichever barrier asks (a filter's blocks probed at
+    one state share the system's rollout: the same inputs give the same states)."""
+    token = _ROLLOUTS.set({})
+    try:
+        yield
+    finally:
+        _ROLLOUTS.reset(token)
+
+
+def _rollout(system: DiscreteSystem, x: np.ndarray, U: np.ndarray, k: int, n: int) -> np.ndarray:
+    """``system.rollout(x, U, k, n)``, shared within :func:`shared_rollouts` (read only)."""
+    memo = _ROLLOUTS.get()
+    if memo is None:
+        return system.rollout(x, U, k, n)
+    key = (id(system), x.tobytes(), U.tobytes(), int(k), n)
+    if key not in memo:  # the system is kept with its states: its id is not reused meanwhile
+        xs = system.rollout(x, U, k, n)
+        xs.flags.writeable = False
+        memo[key] = (system, xs)
+    return memo[key][1]
 
 
 def _times(k: int, m: int) -> np.ndarray:
@@ -85,7 +123,7 @@ def detect_relative_degree(
     barrier.check_state_size(system.nx, f"probing its relative degree for {system.name!r}")
     rng = np.random.default_rng(seed)
     U = np.vstack([np.zeros(nu), np.eye(nu) * scale, rng.standard_normal((3, nu)) * scale])
-    xs = system.rollout(x, U, k, horizon)
+    xs = _rollout(system, x, U, k, horizon)
     with np.errstate(invalid="ignore"):
         hs = barrier.batch(xs, k=_times(k, horizon))  # (horizon + 1, B)
     for i in range(1, horizon + 1):

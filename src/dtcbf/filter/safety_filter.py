@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from ..constraints.blocks import ConstraintBlock
+from ..constraints.cbf import shared_rollouts
 from ..engines.compiled.first_pass import REDO, SOLVED
 from ..engines.compiled.notice import compiling
 from ..engines.compiled.warmup import start_background
@@ -262,8 +263,9 @@ class SafetyFilter:
         """Check every CBF's declared relative degree against the system at ``x``."""
         x = as_vector(x, "x", self.system.nx)
         scale = self._constants.D[: self.system.nu]
-        for b in self.blocks:
-            b.check_relative_degree(self.system, x, k, input_scale=scale)
+        with shared_rollouts():  # one rollout of the system for all the blocks' barriers
+            for b in self.blocks:
+                b.check_relative_degree(self.system, x, k, input_scale=scale)
         self._rd_checked = True
 
     # -- inspection -------------------------------------------------------------------------
