@@ -16,7 +16,8 @@ Every point is checked before any run starts (an unknown key, an empty grid, a v
 experiment's configuration or its filter rejects: one :class:`~dtcbf.errors.ConfigError`
 naming the point). Runs go to a process pool over the cores (``workers``); each finished row
 is written at once, atomically, to ``DIR/rows/``, so an interrupted sweep (Ctrl-C, a killed
-worker) loses nothing, and ``resume=True`` skips the rows already there. The table is
+worker) loses nothing, and ``resume=True`` skips the rows already there -- only when they are
+this sweep's (the same spec; every file checked: :mod:`dtcbf.sim.sweep_store`). The table is
 ``DIR/sweep.parquet`` (pyarrow) or, without pyarrow, ``DIR/sweep.csv``; both load with pandas.
 Rows are deterministic except the step times: whichever way a sweep ran, the same points give
 the same rows.
@@ -45,6 +46,7 @@ import numpy as np
 
 from ..errors import ConfigError, DTCBFError
 from ..io import atomic_write
+from .sweep_store import SweepStore, spec_identity
 
 __all__ = ["sweep", "SweepResult", "points", "CHUNK"]
 
@@ -197,10 +199,6 @@ def _chunks(todo: list[int], n_workers: int, batch: bool) -> list[list[int]]:
     return [todo[a : a + size] for a in range(0, len(todo), size)]
 
 
-def _row_path(out: Path, index: int) -> Path:
-    return out / "rows" / f"{index:06d}.json"
-
-
 def sweep(
     experiment: str,
     *,
@@ -245,14 +243,19 @@ def sweep(
     base = _nested(dict(settings or {}))
     if runs is not None:
         runs = list(runs)
-    overrides = _checked_points(experiment, pts, base, runs)
+    overrides, runs_at = _checked_points(experiment, pts, base, runs)
     folder = Path(out) if out is not None else None
-    done = _resumed_rows(experiment, pts, folder, resume) if folder is not None else {}
+    cells = [{k: _label(v) for k, v in p.items()} for p in pts]
+    store = None
+    if folder is not None:
+        identity = spec_identity(experiment, grid, sample, n, seed, runs, base, cells)
+        store = SweepStore(folder, identity, cells, runs_at)
+    done = store.open(resume) if store is not None else {}
     todo = [i for i in range(len(pts)) if i not in done]
     from ..experiments.common import progress_bar
 
     bar = progress_bar(f"sweep {experiment}", len(pts), unit="point") if progress else None
-    record = _Recorder(experiment, pts, folder, done, bar)
+    record = _Recorder(cells, store, done, bar)
     try:
         if client is not None:
             _execute_dask(client, experiment, overrides, runs, todo, folder, record, batch)
@@ -283,12 +286,14 @@ def _check_arguments(experiment: Any, seed: Any, workers: Any, runs: Any) -> Non
 
 def _checked_points(
     experiment: str, pts: list[dict[str, Any]], base: dict[str, Any], runs: list[str] | None
-) -> list[dict[str, Any]]:
+) -> tuple[list[dict[str, Any]], list[list[str]]]:
     """Each point's overrides (``base`` and the point merged), every point's configuration and
-    filters built once to check them, and ``runs`` checked against the runs they have."""
+    filters built once to check them, and ``runs`` checked against the runs they have; with
+    the runs each point will record (in order)."""
     from ..experiments.common import merge_settings
 
     overrides = []
+    runs_at: list[list[str]] = []
     seen: list[str] = []
     for i, p in enumerate(pts):
         ov = merge_settings(base, _nested(p))
@@ -301,6 +306,7 @@ def _checked_points(
             raise ConfigError(f"sweep point {i} ({where}): {exc}") from exc
         seen += [n for n in names if n not in seen]
         overrides.append(ov)
+        runs_at.append([n for n in names if runs is None or n in runs])
     if runs is not None:  # (a run may exist at some points only: adaptive's are named by u1_min)
         unknown = [r for r in runs if r not in seen]
         if unknown:
@@ -308,57 +314,29 @@ def _checked_points(
                 f"runs {unknown} are not runs of {experiment} at any point of the sweep; its "
                 f"runs: {', '.join(seen)}"
             )
-    return overrides
-
-
-def _resumed_rows(
-    experiment: str, pts: list[dict[str, Any]], folder: Path, resume: bool
-) -> dict[int, list[dict]]:
-    """``folder/rows/`` created, and the rows of the points already there (refused unless
-    ``resume``, and when they are another sweep's)."""
-    done: dict[int, list[dict]] = {}
-    (folder / "rows").mkdir(parents=True, exist_ok=True)
-    for i, p in enumerate(pts):
-        path = _row_path(folder, i)
-        if not path.exists():
-            continue
-        if not resume:
-            raise ConfigError(
-                f"{path} exists (a previous sweep's row); pass resume=True (--resume) to "
-                "keep it, or a new folder"
-            )
-        saved = json.loads(path.read_text())
-        if (
-            saved.get("point") != {k: _label(v) for k, v in p.items()}
-            or saved.get("experiment") != experiment
-        ):
-            raise ConfigError(f"{path} is a row of another sweep; use a new folder to run this one")
-        done[i] = saved["rows"]
-    return done
+    return overrides, runs_at
 
 
 class _Recorder:
     """``record(i, rows)`` as point ``i`` finishes: its rows (with the point's cells) kept in
-    ``rows_of`` and written atomically to ``folder/rows/``, and the progress bar advanced."""
+    ``rows_of`` and written to the sweep's folder (``store``), and the progress bar advanced."""
 
     def __init__(
-        self, experiment: str, pts: list[dict[str, Any]], folder: Path | None,
+        self, cells: list[dict[str, Any]], store: SweepStore | None,
         done: dict[int, list[dict]], bar: Any,
     ) -> None:  # fmt: skip
-        self.experiment, self.pts, self.folder, self.bar = experiment, pts, folder, bar
+        self.cells, self.store, self.bar = cells, store, bar
         self.rows_of = dict(done)
         self.finished = len(done)
 
     def __call__(self, i: int, rows: list[dict]) -> None:
-        cells = {k: _label(v) for k, v in self.pts[i].items()}
-        full = [{"point": i, **cells, **r} for r in rows]
+        full = [{"point": i, **self.cells[i], **r} for r in rows]
         self.rows_of[i] = full
-        if self.folder is not None:
-            text = json.dumps({"experiment": self.experiment, "point": cells, "rows": full})
-            atomic_write(_row_path(self.folder, i), lambda fh: fh.write(text.encode()))
+        if self.store is not None:
+            self.store.write(i, full)
         self.finished += 1
         if self.bar is not None:
-            self.bar(self.finished, len(self.pts))
+            self.bar(self.finished, len(self.cells))
 
 
 def _execute_dask(
