@@ -27,14 +27,12 @@ from ..errors import (
 from ..filter.safety_filter import SafetyFilter
 from ..io import atomic_write
 from ..systems.discrete import DiscreteSystem
+from .npz_guard import BadFile as _BadFile
+from .npz_guard import check_members
 
 __all__ = ["simulate", "Trajectory", "SimulationInterrupted"]
 
 NominalFn = Callable[[int, np.ndarray], Any]
-
-
-class _BadFile(Exception):
-    """Internal: a file read by :meth:`Trajectory.load` is not a saved trajectory."""
 
 
 @dataclass
@@ -145,8 +143,10 @@ class Trajectory:
                 permission error or a folder, pass through as well).
             ValidationError: if ``path`` is not a str or ``os.PathLike`` file path, or the file
                 is not a trajectory written by :meth:`save` (not an ``.npz`` archive, an archive
-                without the trajectory's arrays, arrays of inconsistent shapes, or an unreadable
-                ``meta``).
+                without the trajectory's arrays, arrays of inconsistent shapes or of the wrong
+                dtype -- complex, text or objects for numbers, not bool for ``feasible`` --, a
+                member declaring more data than it holds or than the memory available, or an
+                unreadable ``meta``); checked from the headers before any array is read.
             OSError: for the file system's own errors about ``path`` (``FileNotFoundError``, a
                 folder, no permission, a name too long, an I/O error, ...), unchanged.
         """
@@ -180,11 +180,14 @@ class Trajectory:
 
     @classmethod
     def _from_npz(cls, data: Any) -> Trajectory:
-        """The trajectory in an open ``.npz`` archive; :class:`_BadFile` says what is wrong."""
+        """The trajectory in an open ``.npz`` archive; :class:`_BadFile` says what is wrong.
+        Every member's header is checked first (:mod:`~dtcbf.sim.npz_guard`: dtypes, shapes,
+        sizes against the file and the memory), before any array is decompressed."""
         files = list(data.files)
         missing = [k for k in cls._REQUIRED if k not in files]
         if missing:
             raise _BadFile(f"it has no {', '.join(missing)} array{'s' if len(missing) > 1 else ''}")
+        n = check_members(data.zip, cls._GROUPS, available_memory)
         groups: dict[str, dict[str, np.ndarray]] = {g: {} for g in cls._GROUPS}
         for key in files:
             if "/" in key:
@@ -194,27 +197,8 @@ class Trajectory:
         meta = json.loads(str(data["meta"])) if "meta" in files else {}
         if not isinstance(meta, dict):
             raise _BadFile(f"its meta is {type(meta).__name__}, not a JSON object")
-        t, x, u = data["t"], data["x"], data["u"]
-        if x.ndim != 2 or u.ndim != 2:
-            raise _BadFile(f"x has shape {x.shape} and u {u.shape}; both must be 2-D")
-        n = u.shape[0]
-        if x.shape[0] != n + 1 or t.shape != (n + 1,):
-            raise _BadFile(
-                f"t has shape {t.shape}, x {x.shape} and u {u.shape}: they must hold N + 1 "
-                "times and states for N inputs"
-            )
-        per_step = ["u_nom", "feasible", "status", "policy", "solve_time"]
-        per_step += [k for k in ("diagnosis", "gave_way") if k in files]
-        for key in per_step:
-            if data[key].shape[:1] != (n,):
-                raise _BadFile(f"{key} has shape {data[key].shape}, expected {n} steps")
-        for g, arrays in groups.items():
-            want = n + 1 if g == "barriers" else n
-            for name, arr in arrays.items():
-                if arr.shape[:1] != (want,):
-                    raise _BadFile(f"{g}/{name} has shape {arr.shape}, expected {want} rows")
         return cls(
-            t=t, x=x, u=u, u_nom=data["u_nom"],
+            t=data["t"], x=data["x"], u=data["u"], u_nom=data["u_nom"],
             feasible=data["feasible"].astype(bool), status=data["status"],
             policy=data["policy"], solve_time=data["solve_time"],
             diagnosis=data["diagnosis"] if "diagnosis" in files else np.full(n, ""),
@@ -340,7 +324,7 @@ def _fspath(path: Any) -> Any:
         return None
 
 
-def _available_memory() -> int | None:
+def available_memory() -> int | None:
     """Bytes of memory available now: ``MemAvailable`` of ``/proc/meminfo`` when it exists,
     else the physical memory; ``None`` when neither can be read."""
     try:
@@ -358,7 +342,7 @@ def _available_memory() -> int | None:
         return None
 
 
-def _format_bytes(n: float) -> str:
+def format_bytes(n: float) -> str:
     for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
         if n < 1000 or unit == "PB":
             return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
@@ -385,11 +369,11 @@ def check_memory(N: int, nx: int, nu: int, filter: Any, n_barriers: int) -> None
     need = _trajectory_bytes(N, nx, nu, filter, n_barriers)
     if need < 64 * 2**20:  # small runs: not worth reading /proc
         return
-    have = _available_memory()
+    have = available_memory()
     if have is not None and need > have:
         raise ValidationError(
-            f"steps = {N} needs at least {_format_bytes(need)} for the trajectory, more than "
-            f"the {_format_bytes(have)} of memory available; simulate fewer steps (e.g. in "
+            f"steps = {N} needs at least {format_bytes(need)} for the trajectory, more than "
+            f"the {format_bytes(have)} of memory available; simulate fewer steps (e.g. in "
             "chunks: pass the last state as x0)"
         )
 
