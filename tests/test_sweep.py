@@ -218,8 +218,11 @@ def test_the_progress_bar_counts_points(monkeypatch):
     monkeypatch.setattr(common, "progress_bar", lambda label, total, unit: calls.append(
         (label, total, unit)) or (lambda done, n: calls.append((done, n))))  # fmt: skip
     sweeps.sweep("example1", grid={"gamma1": [0.2, 0.3, 0.4]}, settings=FAST, workers=1)
-    assert calls[0] == ("sweep example1", 3, "point")
-    assert calls[1:4] == [(1, 3), (2, 3), (3, 3)] and calls[-1] == (3, 3)
+    # the points' check (shown only when it takes over a second), then the runs
+    assert calls[0] == ("checking the example1 sweep's points", 3, "point")
+    assert calls[1:4] == [(1, 3), (2, 3), (3, 3)]
+    assert calls[4] == ("sweep example1", 3, "point")
+    assert calls[5:8] == [(1, 3), (2, 3), (3, 3)] and calls[-1] == (3, 3)
     calls.clear()
     sweeps.sweep("example1", grid={"gamma1": [0.2]}, settings=FAST, workers=1, progress=False)
     assert calls == []
@@ -257,8 +260,9 @@ def test_an_unreachable_scheduler_is_one_line_exit_2(tmp_path, capsys, monkeypat
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"experiment": "example1", "grid": {"gamma1": [0.2]}}))
     from dtcbf import cli
+    from dtcbf.cli import sweep as sweep_command
 
-    monkeypatch.setattr(cli, "SCHEDULER_TIMEOUT_S", 2)
+    monkeypatch.setattr(sweep_command, "SCHEDULER_TIMEOUT_S", 2)
 
     code = cli.main(["sweep", str(spec), "--out", str(tmp_path / "o"),
                      "--scheduler", "tcp://127.0.0.1:9"])  # fmt: skip

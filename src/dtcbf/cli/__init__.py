@@ -18,7 +18,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from . import _interrupts as _io
+from .. import _interrupts as _io
 
 TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (mypy reads the name)
 
@@ -47,7 +47,7 @@ def _reason(exc: BaseException) -> str:
     return one_line(f"{type(exc).__name__}: {exc}")
 
 
-def _check_writable(out: Path) -> str | None:
+def check_writable(out: Path) -> str | None:
     """Create ``out`` and write (then remove) a file in it; the problem, or ``None``."""
     import tempfile
 
@@ -67,8 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     import argparse
     from pathlib import Path
 
-    from ._version import __version__
-    from .experiments import EXTRA, REGISTRY
+    from .._version import __version__
+    from ..experiments import EXTRA, REGISTRY
 
     class _Parser(argparse.ArgumentParser):
         def error(self, message: str) -> Any:  # one line, no usage dump
@@ -158,13 +158,11 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load_overrides(
-    config_file: Path | None, items: Sequence[str], label: str = "--config"
-) -> dict:
+def load_overrides(config_file: Path | None, items: Sequence[str], label: str = "--config") -> dict:
     import json
 
-    from .errors import ConfigError
-    from .experiments.common import merge_settings, parse_assignments
+    from ..errors import ConfigError
+    from ..experiments.common import merge_settings, parse_assignments
 
     data: dict = {}
     if config_file is not None:
@@ -202,7 +200,7 @@ def _reproduce(names: Sequence[str], out: Path, fmt: str, overrides: dict) -> in
     configs = _reproduce_configs(names, overrides)
     if isinstance(configs, int):
         return configs
-    problem = _check_writable(out)
+    problem = check_writable(out)
     if problem is not None:
         print(
             f"dtcbf: error: --out {one_line(out, 80)}: cannot create or write to it ({problem})",
@@ -243,9 +241,9 @@ def _check_reproduce_output(out: Path) -> int | None:
 def _reproduce_configs(names: Sequence[str], overrides: dict) -> dict[str, Any] | int:
     """Each experiment's configuration with ``overrides`` applied; or, at the first that fails,
     its message printed and the exit code."""
-    from .errors import ConfigError
-    from .experiments import get
-    from .experiments.common import apply_overrides
+    from ..errors import ConfigError
+    from ..experiments import get
+    from ..experiments.common import apply_overrides
 
     configs = {}
     for name in names:
@@ -269,9 +267,9 @@ def _reproduce_one(name: str, out: Path, config: Any, fmt: str) -> int:
     import time
     import warnings
 
-    from .errors import DTCBFError, ValidationError
-    from .experiments import get
-    from .experiments.common import ExperimentFailed, ExperimentInterrupted, format_table
+    from ..errors import DTCBFError, ValidationError
+    from ..experiments import get
+    from ..experiments.common import ExperimentFailed, ExperimentInterrupted, format_table
 
     t0 = time.perf_counter()
     # Numerical warnings of a diverging run would break the one-line report: the failure,
@@ -324,68 +322,8 @@ def _reproduce_one(name: str, out: Path, config: Any, fmt: str) -> int:
     return EXIT_OK
 
 
-_SWEEP_KEYS = ("experiment", "grid", "sample", "n", "seed", "runs", "settings")
-SCHEDULER_TIMEOUT_S = 30  # how long --scheduler waits to connect
-
-
-def _sweep(args: argparse.Namespace) -> int:
-    from .errors import ConfigError, DTCBFError
-    from .sim.sweeps import sweep
-
-    try:
-        spec = _load_overrides(args.spec, [], label="sweep spec")
-        unknown = [k for k in spec if k not in _SWEEP_KEYS]
-        if unknown or "experiment" not in spec:
-            raise ConfigError(
-                f"{args.spec}: "
-                + (f"unknown keys {unknown}" if unknown else "no experiment")
-                + f"; a sweep spec has {', '.join(_SWEEP_KEYS)}"
-            )
-        if args.workers is not None and args.workers < 1:
-            raise ConfigError(f"--workers {args.workers}: give at least 1")
-        problem = _check_writable(args.out)
-        if problem is not None:
-            raise ConfigError(f"--out {one_line(args.out, 80)}: {problem}")
-        client = None
-        if args.scheduler is not None:
-            try:
-                from distributed import Client
-            except ImportError as exc:
-                raise ConfigError(
-                    "--scheduler needs dask.distributed: pip install 'dtcbf[dask]'"
-                ) from exc
-            try:
-                client = Client(args.scheduler, timeout=SCHEDULER_TIMEOUT_S)
-            except Exception as exc:  # noqa: BLE001 - unreachable, refused, a bad address
-                raise ConfigError(
-                    f"--scheduler {args.scheduler}: cannot connect ({type(exc).__name__}: {exc})"
-                ) from exc
-        try:
-            result = sweep(
-                spec.pop("experiment"), **spec, out=args.out, workers=args.workers,
-                resume=args.resume, client=client,
-            )  # fmt: skip
-        finally:
-            if client is not None:
-                client.close()
-    except ConfigError as exc:
-        print(f"dtcbf: error: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
-        return EXIT_USAGE
-    except DTCBFError as exc:
-        print(f"dtcbf: sweep failed: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
-        return EXIT_FAILED
-    except TypeError as exc:  # a spec value of the wrong kind (e.g. "n": "ten")
-        print(f"dtcbf: error: {args.spec}: {one_line(exc, MAX_MESSAGE)}", file=sys.stderr)
-        return EXIT_USAGE
-    print(
-        f"{len(result.rows)} rows ({result.computed} points run, "
-        f"{len({r['point'] for r in result.rows}) - result.computed} resumed) -> {result.table}"
-    )
-    return EXIT_OK
-
-
 def _bench(args: argparse.Namespace) -> int:
-    from .bench import CASES, format_bench, run_bench
+    from ..bench import CASES, format_bench, run_bench
 
     cases = [c.strip() for c in str(args.cases).split(",") if c.strip()]
     unknown = [c for c in cases if c not in CASES]
@@ -399,7 +337,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.states < 1:
         print(f"dtcbf: error: --states {args.states}: give at least 1", file=sys.stderr)
         return EXIT_USAGE
-    problem = _check_writable(args.out)
+    problem = check_writable(args.out)
     if problem is not None:
         print(f"dtcbf: error: --out {one_line(args.out, 80)}: {problem}", file=sys.stderr)
         return EXIT_USAGE
@@ -503,8 +441,9 @@ def main(argv: Sequence[str] | None = None, *, _restore_handler: bool = True) ->
             code = _main(argv)
             if _io.take_swallowed():  # postponed, and the command ended before its delivery
                 raise KeyboardInterrupt
-        except KeyboardInterrupt:
-            print("\ndtcbf: interrupted" + _acknowledged(), file=sys.stderr)
+        except KeyboardInterrupt as exc:  # its text, if any, says what was kept
+            detail = f"; {one_line(exc)}" if str(exc) else ""
+            print("\ndtcbf: interrupted" + detail + _acknowledged(), file=sys.stderr)
             code = EXIT_INTERRUPTED
         except Exception:
             # an interrupt that arrived inside an import comes back as another error (NumPy's
@@ -550,7 +489,7 @@ def _main(argv: Sequence[str] | None) -> int:
         _parser().print_help()
         return EXIT_USAGE
     if args.command == "list":
-        from .experiments import EXTRA, REGISTRY, get
+        from ..experiments import EXTRA, REGISTRY, get
 
         for name in [*REGISTRY, *EXTRA]:
             print(f"{name:<10} {getattr(get(name), 'DESCRIPTION', '')}")
@@ -559,42 +498,30 @@ def _main(argv: Sequence[str] | None) -> int:
         import dataclasses
         import json
 
-        from .experiments import get
-        from .experiments.common import finite_or_none
+        from ..experiments import get
+        from ..experiments.common import finite_or_none
 
         cfg = get(args.experiment).Config()
         print(json.dumps(finite_or_none(dataclasses.asdict(cfg)), indent=2))
         return EXIT_OK
     if args.command == "warmup":
-        from .engines.compiled.warmup import warmup
+        from ..engines.compiled.warmup import warmup
 
         print("\n".join(warmup(experiments=not args.no_experiments).lines()))
         return EXIT_OK
     if args.command == "bench":
         return _bench(args)
     if args.command == "sweep":
-        return _sweep(args)
-    from .errors import ConfigError
-    from .experiments import REGISTRY
+        from .sweep import run_sweep
+
+        return run_sweep(args)
+    from ..errors import ConfigError
+    from ..experiments import REGISTRY
 
     names = list(REGISTRY) if args.experiment == "all" else [args.experiment]
     try:
-        overrides = _load_overrides(args.config, args.overrides)
+        overrides = load_overrides(args.config, args.overrides)
     except ConfigError as exc:
         print(f"dtcbf: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     return _reproduce(names, args.out, args.format, overrides)
-
-
-if __name__ == "__main__":  # pragma: no cover - python -m dtcbf.cli
-    # Under ``python -m`` CPython ends the process by SIGINT if a KeyboardInterrupt was ever
-    # raised inside code that an extension module ran while importing (its "unhandled
-    # interrupt" flag is then never reset), even though main handled it and returned 130:
-    # leave with the status main returned, after flushing what was written.
-    _code = console_main()
-    for _stream in (sys.stdout, sys.stderr):
-        try:
-            _stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(_code)

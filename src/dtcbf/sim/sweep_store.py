@@ -27,10 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from .._version import __version__
-from ..errors import ConfigError, short_repr
+from ..errors import ConfigError, DTCBFError, short_repr
 from ..io import atomic_write, write_json
 
-__all__ = ["FORMAT", "SweepStore", "spec_identity", "checked_rows", "ROW_COLUMNS"]
+__all__ = ["FORMAT", "SweepStore", "spec_identity", "checked_rows", "ROW_COLUMNS", "unwritable"]
 
 FORMAT = 1  # the layout of the manifest and the row files
 MAX_ROW_FILE_BYTES = 4 * 2**20  # a point's rows take a few kB: larger is not a row file
@@ -120,8 +120,11 @@ class SweepStore:
         """The folder made ready for this sweep; the rows of the points already finished
         (``resume``), each file checked. Refuses a folder with rows unless ``resume``, and
         rows of another spec or damaged ones (module docstring)."""
-        self.rows_dir.mkdir(parents=True, exist_ok=True)
-        found = self._row_files()
+        try:
+            self.rows_dir.mkdir(parents=True, exist_ok=True)
+            found = self._row_files()
+        except OSError as exc:
+            raise ConfigError(f"cannot use {self.rows_dir}: {exc.strerror or exc}") from exc
         if found and not resume:
             first = self.path(min(found))
             raise ConfigError(
@@ -136,7 +139,10 @@ class SweepStore:
                 self.path(i), i, self.identity["spec_hash"], self.identity["spec"]["experiment"],
                 self.cells[i], self.runs_at[i],
             )  # fmt: skip
-        write_json(self.manifest, self.identity)
+        try:
+            write_json(self.manifest, self.identity)
+        except OSError as exc:
+            raise ConfigError(f"cannot write {self.manifest}: {exc.strerror or exc}") from exc
         return done
 
     def _row_files(self) -> set[int]:
@@ -186,7 +192,19 @@ class SweepStore:
             "cells": self.cells[i], "rows": rows,
         }  # fmt: skip
         text = json.dumps(doc)
-        atomic_write(self.path(i), lambda fh: fh.write(text.encode()))
+        try:
+            atomic_write(self.path(i), lambda fh: fh.write(text.encode()))
+        except OSError as exc:
+            raise unwritable(self.path(i), exc) from exc
+
+
+def unwritable(path: Path, exc: OSError) -> DTCBFError:
+    """The one-line error of a row file or table that could not be written (a full disk, a
+    read-only folder): what, why, and that the rows written so far are kept."""
+    return DTCBFError(
+        f"cannot write {path} ({exc.strerror or exc}): free space or fix the folder's "
+        "permissions, then run the sweep again with --resume (the rows written are kept)"
+    )
 
 
 def _read_json(path: Path, what: str) -> Any:

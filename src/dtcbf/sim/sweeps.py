@@ -35,6 +35,8 @@ import itertools
 import json
 import math
 import os
+import signal
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -46,22 +48,25 @@ import numpy as np
 
 from ..errors import ConfigError, DTCBFError
 from ..io import atomic_write
-from .sweep_store import SweepStore, spec_identity
+from .sweep_store import SweepStore, spec_identity, unwritable
 
 __all__ = ["sweep", "SweepResult", "points", "CHUNK"]
 
 CHUNK = 32  # points advanced together in one task (batch=True)
+POINT_BYTES = 8192  # memory of one point's rows (a few runs of about 20 cells), generously
+MAX_POINTS = 10**7  # a sweep's points at most (checking them alone takes hours)
 
 
 @dataclass(frozen=True)
 class SweepResult:
     """What :func:`sweep` produced: the rows (dicts, in point order, then run order), the
-    table's path (``None`` without ``out``) and how many rows this call computed (the others
-    were resumed from disk)."""
+    table's path (``None`` without ``out``), how many points this call ran and how many it
+    resumed from disk."""
 
     rows: list[dict[str, Any]]
     table: Path | None
     computed: int
+    resumed: int = 0
 
     def to_pandas(self) -> Any:
         import pandas as pd
@@ -85,6 +90,7 @@ def points(
         for key, values in grid.items():
             if not isinstance(values, (list, tuple)) or len(values) == 0:
                 raise ConfigError(f"grid.{key} = {values!r}; give a non-empty list of values")
+        _refuse_too_many(math.prod(len(v) for v in grid.values()), "grid")
         keys = list(grid)
         return [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
     assert sample is not None
@@ -92,6 +98,7 @@ def points(
         raise ConfigError('sample is empty; give {key: [lo, hi]}, e.g. {"gamma2_star": [0, 1]}')
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ConfigError(f"n = {n!r}; a sample needs the number of points, an integer >= 1")
+    _refuse_too_many(n, "sample")
     ranges = {}
     for key, rng in sample.items():
         ok = isinstance(rng, (list, tuple)) and len(rng) == 2
@@ -104,6 +111,23 @@ def points(
     gen = np.random.default_rng(seed)
     U = gen.uniform(size=(n, len(ranges)))
     return [{k: lo + u * (hi - lo) for (k, (lo, hi)), u in zip(ranges.items(), row)} for row in U]
+
+
+def _refuse_too_many(count: int, what: str) -> None:
+    """Refuse a sweep of ``count`` points whose rows cannot be held in memory (each point's
+    rows take about :data:`POINT_BYTES`), or beyond :data:`MAX_POINTS`, with the number."""
+    from .simulation import available_memory, format_bytes
+
+    have = available_memory()
+    limit = MAX_POINTS if have is None else min(MAX_POINTS, have // POINT_BYTES)
+    if count > limit:
+        need = f"about {format_bytes(count * POINT_BYTES)} for its rows"
+        room = f"{format_bytes(have)} of memory available" if have is not None else "memory"
+        raise ConfigError(
+            f"the {what} has {count:.3g} points, more than {limit:,} ({need}, {room}; every "
+            "point is also checked and run, at about a millisecond each or more); sweep fewer "
+            "points, e.g. a coarser grid or a sample of n points"
+        )
 
 
 def _nested(flat: dict[str, Any]) -> dict[str, Any]:
@@ -137,6 +161,16 @@ def _run_points(
     """The rows of each point: its runs simulated and summarised (in a worker process). With
     ``batch``, the points' filtered runs are advanced together (:func:`dtcbf.simulate_batch`:
     the same results to rounding, one compiled call per step for all of them)."""
+    # a run that diverges is reported by the library (a non-finite state, named): NumPy's
+    # own overflow warnings on the way there are not printed
+    with warnings.catch_warnings(), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _run_points_quietly(experiment, overrides, runs, batch)
+
+
+def _run_points_quietly(
+    experiment: str, overrides: list[dict[str, Any]], runs: list[str] | None, batch: bool
+) -> list[list[dict]]:
     from .batch import simulate_batch
     from .simulation import simulate
 
@@ -243,7 +277,7 @@ def sweep(
     base = _nested(dict(settings or {}))
     if runs is not None:
         runs = list(runs)
-    overrides, runs_at = _checked_points(experiment, pts, base, runs)
+    overrides, runs_at = _checked_points(experiment, pts, base, runs, progress)
     folder = Path(out) if out is not None else None
     cells = [{k: _label(v) for k, v in p.items()} for p in pts]
     store = None
@@ -265,8 +299,13 @@ def sweep(
         if bar is not None:
             bar(len(pts), len(pts))
     rows = [r for i in range(len(pts)) for r in record.rows_of[i]]
-    table = write_table(folder, rows) if folder is not None else None
-    return SweepResult(rows, table, len(todo))
+    table = None
+    if folder is not None:
+        try:
+            table = write_table(folder, rows)
+        except OSError as exc:
+            raise unwritable(folder / "sweep.parquet", exc) from exc
+    return SweepResult(rows, table, len(todo), len(done))
 
 
 def _check_arguments(experiment: Any, seed: Any, workers: Any, runs: Any) -> None:
@@ -282,31 +321,52 @@ def _check_arguments(experiment: Any, seed: Any, workers: Any, runs: Any) -> Non
             raise ConfigError(f"{label} = {value!r}; give an integer >= {low}")
     if runs is not None and (isinstance(runs, str) or not all(isinstance(r, str) for r in runs)):
         raise ConfigError(f'runs = {runs!r}; give a list of run names, e.g. ["hocbf"]')
+    if runs is not None and len(runs) == 0:
+        raise ConfigError(
+            'runs = []: the sweep would record nothing; name the runs to keep (e.g. ["hocbf"]) '
+            "or leave runs out for all of them"
+        )
+
+
+def _check_run_memory(spec: Any) -> None:
+    """Refuse a run whose trajectory cannot fit in memory (``steps`` named), before any run."""
+    from .simulation import barriers_of, check_memory
+
+    bars = spec.barriers if spec.barriers is not None else barriers_of(spec.filter)
+    check_memory(spec.steps, spec.system.nx, spec.system.nu, spec.filter, len(bars))
 
 
 def _checked_points(
-    experiment: str, pts: list[dict[str, Any]], base: dict[str, Any], runs: list[str] | None
-) -> tuple[list[dict[str, Any]], list[list[str]]]:
+    experiment: str, pts: list[dict[str, Any]], base: dict[str, Any], runs: list[str] | None,
+    progress: bool = True,
+) -> tuple[list[dict[str, Any]], list[list[str]]]:  # fmt: skip
     """Each point's overrides (``base`` and the point merged), every point's configuration and
     filters built once to check them, and ``runs`` checked against the runs they have; with
     the runs each point will record (in order)."""
-    from ..experiments.common import merge_settings
+    from ..experiments.common import merge_settings, progress_bar
 
     overrides = []
     runs_at: list[list[str]] = []
     seen: list[str] = []
+    module = __import__(f"dtcbf.experiments.{experiment}", fromlist=["run_specs"])
+    label = f"checking the {experiment} sweep's points"
+    bar = progress_bar(label, len(pts), unit="point") if progress else None
     for i, p in enumerate(pts):
         ov = merge_settings(base, _nested(p))
         where = ", ".join(f"{k}={_label(v)}" for k, v in p.items())
         try:
-            cfg = _config(experiment, ov)
-            module = __import__(f"dtcbf.experiments.{experiment}", fromlist=["run_specs"])
-            names = [s.name for s in module.run_specs(cfg)]  # builds every filter: checks it
+            specs = module.run_specs(_config(experiment, ov))  # builds every filter: checks it
+            for spec in specs:
+                if runs is None or spec.name in runs:
+                    _check_run_memory(spec)
         except DTCBFError as exc:
             raise ConfigError(f"sweep point {i} ({where}): {exc}") from exc
+        names = [s.name for s in specs]
         seen += [n for n in names if n not in seen]
         overrides.append(ov)
         runs_at.append([n for n in names if runs is None or n in runs])
+        if bar is not None:
+            bar(i + 1, len(pts))
     if runs is not None:  # (a run may exist at some points only: adaptive's are named by u1_min)
         unknown = [r for r in runs if r not in seen]
         if unknown:
@@ -369,12 +429,27 @@ def _execute_dask(
         raise
     except Exception as exc:  # a killed worker, a lost scheduler
         kept = f"; the finished rows are in {folder / 'rows'}" if folder else ""
-        raise DTCBFError(
-            f"the Dask cluster failed the sweep ({type(exc).__name__}: {exc}){kept}; run the "
-            "sweep again with resume=True (--resume) to finish it"
+        raise DTCBFError(  # the fix before the folder: a long path may be cut, not the fix
+            f"the Dask cluster failed the sweep ({_brief(exc, 80)}); run the sweep again "
+            f"with resume=True (--resume) to finish it{kept}"
         ) from exc
     finally:
         client.cancel(list(futures))
+
+
+def _brief(exc: BaseException, limit: int = 120) -> str:
+    """``exc`` as a short one-line text (a cluster's error can be pages long: the fix after
+    it must stay on the line)."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _worker_started() -> None:
+    """A pool worker leaves at once on Ctrl-C (the terminal sends it to the whole process
+    group): the sweep's own process handles the interrupt and keeps the finished rows; a
+    worker writes nothing, so nothing of it is lost, and an interrupt inside a callback of
+    compiled code is not printed as "Exception ignored"."""
+    signal.signal(signal.SIGINT, lambda signum, frame: os._exit(130))
 
 
 def _execute(
@@ -400,7 +475,8 @@ def _execute(
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads
-        with ProcessPoolExecutor(max_workers=min(n_workers, len(chunks)), mp_context=ctx) as pool:
+        size = min(n_workers, len(chunks))
+        with ProcessPoolExecutor(size, mp_context=ctx, initializer=_worker_started) as pool:
             futures = {
                 pool.submit(_run_points, experiment, [overrides[i] for i in c], runs, batch): c
                 for c in chunks
