@@ -41,10 +41,10 @@ C3 = 1.0
 P1, P2, P3, P4 = 1e-8, 1.0, 1.0, 1.0
 U_LO = np.array([np.nan, -1600.0, -800.0])  # u1_min set per instance
 U_HI = np.array([400.0, 1400.0, 1000.0])
-# The filter returns the optimum of the rows tightened by 0.1 * tol = 1e-10 (normalised rows,
-# scaled variables): `b + 0.1 * self.tol` in SafetyFilter.solve. The cost comparison uses a
-# reference tightened by the same amount (see test_problem31_cost).
-FILTER_BACKOFF = 1e-10
+# The filter returns the optimum of the rows tightened by its back-off, margin * tol (normalised
+# rows, scaled variables; FilterOptions.margin). The cost comparison uses a reference tightened
+# by the same amount (see test_problem31_cost).
+FILTER_BACKOFF = dtcbf.FilterOptions().margin * dtcbf.FilterOptions().tol
 
 SYSTEM = build_system(ArmSetup())
 N_INSTANCES = 45
@@ -360,7 +360,8 @@ def test_problem31_cost(arm_outcomes):
         assert c_lib >= c_ref * (1 - 1e-9) - 1e-15, (
             f"library cost {c_lib!r} below the optimum {c_ref!r} of (31)"
         )
-        assert c_lib <= c_ref * (1 + 1e-8), f"library cost {c_lib!r} vs optimum {c_ref!r}"
+        # within a hundred back-offs of the optimum (the back-off moves the active rows)
+        assert c_lib <= c_ref * (1 + 100 * FILTER_BACKOFF), f"library cost {c_lib!r} vs {c_ref!r}"
 
 
 def test_problem31_feasibility_is_decided_exactly(arm_outcomes):

@@ -33,6 +33,9 @@ def test_bench_writes_its_schema(tmp_path):
         assert case["host"]["ratio"] > 0
         for method in ("daqp_only", "slsqp"):
             assert np.isfinite(case[method]["median_us"]) and case[method]["ratio"] > 0
+        # where SLSQP succeeds it agrees with the filter (it fails on a feasible set thinner
+        # than its resolution: "Inequality constraints incompatible"; counted, not compared)
+        assert case["slsqp"]["failed"] < 3, "SLSQP solved at least one sampled state"
         assert case["slsqp"]["max_du_rel"] < 1e-3, "SLSQP and the filter agree on u"
         cv = case["cvxpy"]
         assert "missing" in cv or (cv["median_us"] > 0 and cv["ratio"] > 0)

@@ -131,8 +131,11 @@ def test_constraint_row_sign_matches_b_a12():
     assert -5 < u_bound < 3.0, "test setup: the bound must be active and within the box"
     res = flt.solve(x, np.array([3.0]))
     assert res.feasible
-    # The filter keeps a margin of 0.1 tol in scaled units (tol = 1e-9 of the half range 5).
-    assert_allclose(res.u, [u_bound], rtol=0, atol=5e-9, err_msg="u must sit on the bound of (21)")
+    # The filter keeps its back-off, margin * tol in scaled units (of the half range 5).
+    back = 5.0 * dtcbf.FilterOptions().margin * dtcbf.FilterOptions().tol
+    assert_allclose(
+        res.u, [u_bound], rtol=0, atol=1.01 * back, err_msg="u must sit on (21)'s bound"
+    )
     assert res.u[0] <= u_bound, "u must be on the safe side of (21)"
     res = flt.solve(x, np.array([u_bound - 1.0]))
     assert_allclose(res.u, [u_bound - 1.0], rtol=1e-12, err_msg="inactive (21) must leave u_nom")

@@ -100,8 +100,11 @@ def test_affine_rows_need_one_qp_per_step(rng):
         assert res.feasible and res.policy == "optimal"
         exact = np.clip(min(u_nom[0], bound), -5, 5)
         n_active += bool(u_nom[0] > bound)
-        # 5e-9: the filter's 0.1 tol margin in scaled units (half range 5)
-        assert_allclose(res.u, [exact], rtol=0, atol=5e-9, err_msg=f"not the optimum at x={x}")
+        # the filter's back-off, margin * tol in scaled units (half range 5)
+        back = 5.0 * dtcbf.FilterOptions().margin * dtcbf.FilterOptions().tol
+        assert_allclose(
+            res.u, [exact], rtol=0, atol=1.01 * back, err_msg=f"not the optimum at x={x}"
+        )
     assert n_active > 10, f"only {n_active} states had an active row"
 
 
@@ -553,8 +556,9 @@ def test_a_soft_cbf_gives_way_by_the_least_it_must(engine_name):
     soft = dtcbf.SafetyFilter(system, [hi, lo(soft=1e3)], u_min=[-5.0], u_max=[5.0],
                               engine=engine_name)  # fmt: skip
     res = soft.solve([0.5], [0.0])
-    assert res.feasible and res.u[0] == pytest.approx(0.5, abs=1e-8)
-    assert res.extras["slack[lo2]"] == pytest.approx(0.31, abs=1e-8)
+    back = 1.01 * 5.0 * dtcbf.FilterOptions().margin * dtcbf.FilterOptions().tol  # half range 5
+    assert res.feasible and res.u[0] == pytest.approx(0.5, abs=back)
+    assert res.extras["slack[lo2]"] == pytest.approx(0.31, abs=back)
     assert res.constraints["psi1[hi1]"] >= -1e-9
     assert res.report["psi1[lo2]"] == pytest.approx(-0.31, abs=1e-8)  # the true psi, given way
     hard = dtcbf.SafetyFilter(system, [hi, lo()], u_min=[-5.0], u_max=[5.0], engine=engine_name)

@@ -1351,11 +1351,11 @@ def test_simulate_too_many_steps_fails_fast_without_allocating():
 
 
 def test_simulate_memory_check_uses_the_available_memory(monkeypatch):
-    monkeypatch.setattr(simulation, "_available_memory", lambda: 50 * 10**6)
+    monkeypatch.setattr(simulation, "available_memory", lambda: 50 * 10**6)
     with pytest.raises(dtcbf.ValidationError, match=r"more than the 50\.0 MB of memory available"):
         dtcbf.simulate(one_state(), None, [0.0], steps=10**7, nominal=zero_nominal)
     # a small run is not checked at all (whatever the memory reported)
-    monkeypatch.setattr(simulation, "_available_memory", lambda: 0)
+    monkeypatch.setattr(simulation, "available_memory", lambda: 0)
     assert dtcbf.simulate(one_state(), None, [0.0], steps=3, nominal=zero_nominal).steps == 3
 
 

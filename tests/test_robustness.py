@@ -209,7 +209,9 @@ def test_optimum_does_not_drift_with_the_nominal_input(u_nom):
     cbf = dtcbf.HighOrderCBF(dtcbf.upper_limit(0, 1.0, name="h"), gammas=(0.5,))
     res = dtcbf.SafetyFilter(system, [cbf]).solve([0.0], [u_nom])
     assert res.feasible and res.policy == "optimal"
-    np.testing.assert_allclose(res.u, [0.5], rtol=0, atol=1e-9, err_msg="u must not back off")
+    # not backed off by more than the filter's margin (2 tol of the unit input scale)
+    back = dtcbf.FilterOptions().margin * dtcbf.FilterOptions().tol
+    np.testing.assert_allclose(res.u, [0.5], rtol=0, atol=1.01 * back, err_msg="u drifted")
     assert res.tol[0] <= 1e-8, "the tolerance must not grow with u_nom"
 
 

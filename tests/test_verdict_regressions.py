@@ -590,7 +590,8 @@ def test_extreme_nominal_inputs_within_bounds(u_nom, u_star):
     warning (the suite turns RuntimeWarnings from dtcbf into errors)."""
     res = _upper_limit_filter(u_min=[-1.0], u_max=[1.0]).solve([0.5], [u_nom])
     assert res.feasible, res.message
-    np.testing.assert_allclose(res.u, [u_star], rtol=1e-9, atol=1e-9)
+    back = dtcbf.FilterOptions().margin * dtcbf.FilterOptions().tol  # half range 1
+    np.testing.assert_allclose(res.u, [u_star], rtol=1e-9, atol=1.01 * back)
 
 
 def test_a_row_constant_near_the_nominal_is_not_called_proven_for_unbounded_inputs():

@@ -12,7 +12,9 @@ along the compiled run, the same step is solved by
   case records it as missing, with the reason).
 
 ``ratio`` is a method's median over the compiled engine's median on the same states; ``max_du_rel`` the largest difference
-of its ``u`` from the filter's, relative to each input's scale (half its bound range, or 1).
+of its ``u`` from the filter's, relative to each input's scale (half its bound range, or 1),
+over the states where SLSQP reported success (``failed``: the states where it did not, e.g.
+"Inequality constraints incompatible" on a feasible set thinner than its resolution).
 Cases: ``hocbf`` (Sec. V-D), ``adaptive`` (problem (31), adaptive-400), ``example1`` and
 ``unicycle`` (a user-style system written with plain ``math``: circular obstacle with an
 m = 2 HOCBF, speed limits, bounded inputs). Timings depend on the machine: this is not a test.
@@ -229,7 +231,7 @@ def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, 
     flt = case.filter
     nu = flt.system.nu
     idx = np.unique(np.linspace(0, len(visited) - 1, min(n_states, len(visited))).astype(int))
-    full, daqp_us, slsqp_us, du = [], [], [], []
+    full, daqp_us, slsqp_us, du, failed = [], [], [], [], 0
     cvxpy_note: dict[str, Any] | None = None
     try:
         import cvxpy  # noqa: F401
@@ -274,14 +276,21 @@ def _baselines(case: BenchCase, visited, n_states: int, reps: int) -> dict[str, 
 
         t, sol = _best_us(slsqp, max(1, reps // 2))
         slsqp_us.append(t)
-        du.append(float(np.max(np.abs(sol.x[:nu] - z_ref[:nu]) / D[:nu], initial=0.0)))
+        if sol.success:
+            du.append(float(np.max(np.abs(sol.x[:nu] - z_ref[:nu]) / D[:nu], initial=0.0)))
+        else:
+            failed += 1
     f_med = float(np.median(full))
     out: dict[str, Any] = {
         "states": int(idx.size),
         "filter_on_states": _stats(np.array(full)),
         "daqp_only": _stats(np.array(daqp_us)) | {"ratio": float(np.median(daqp_us)) / f_med},
         "slsqp": _stats(np.array(slsqp_us))
-        | {"ratio": float(np.median(slsqp_us)) / f_med, "max_du_rel": float(np.max(du))},
+        | {
+            "ratio": float(np.median(slsqp_us)) / f_med,
+            "max_du_rel": float(np.max(du)) if du else float("nan"),
+            "failed": failed,
+        },
     }
     out["cvxpy"] = cvxpy_note if cvxpy_note is not None else _cvxpy(case, visited, idx, f_med, reps)
     return out

@@ -27,6 +27,9 @@ __all__ = [
     "row_scale",
     "clip_to_box",
     "rows_hold",
+    "rounding_step",
+    "rounding_noise",
+    "ROUNDING_ULPS",
     "normalise_rows",
     "warm_up",
 ]
@@ -240,6 +243,36 @@ def clip_to_box(z, lower, upper, tol, D, excess, zc):  # type: ignore[no-untyped
     return ok
 
 
+#: How far the rounding probe moves each variable: this many ulps of its size (or of its scale).
+ROUNDING_ULPS = 8.0
+
+
+@numba.njit(error_model="numpy", cache=True)
+def rounding_step(z, D, s):  # type: ignore[no-untyped-def]
+    """The rounding probe's step ``s`` at ``z``: :data:`ROUNDING_ULPS` ulps of each variable's
+    size (its scale ``D`` where it is smaller), every variable moved together."""
+    for i in range(z.shape[0]):
+        s[i] = ROUNDING_ULPS * _EPS * max(abs(z[i]), D[i])
+
+
+@numba.njit(error_model="numpy", cache=True)
+def rounding_noise(g, Gp, Gm, J, s, noise):  # type: ignore[no-untyped-def]
+    """Each row's rounding noise at ``z``, measured: four times the largest change of ``g``
+    between ``z`` and ``z +- s`` (a few ulps, :func:`rounding_step`) beyond its tangent
+    ``J s`` (``J`` unscaled, its non-finite entries skipped). Over a few ulps a row changes by
+    what its evaluation rounds -- terms far larger than its value round by far more than its
+    own ulps -- and not by a kink or a curve (they move it by their slope change times the
+    step), so neither can pass for noise. Writes ``noise`` (0 where not finite)."""
+    for r in range(g.shape[0]):
+        js = 0.0
+        for c in range(s.shape[0]):
+            v = J[r, c] * s[c]
+            if abs(v) < math.inf:
+                js += v
+        d = max(abs(Gp[r] - g[r] - js), abs(Gm[r] - g[r] + js))
+        noise[r] = 4.0 * d if abs(d) < math.inf else 0.0
+
+
 @numba.njit(error_model="numpy", cache=True)
 def rows_hold(g, grad_norm, mag, noise, tol, tols, ok):  # type: ignore[no-untyped-def]
     """Row ``j`` holds when ``g_j >= -(tol ||grad_j|| + 64 eps mag_j + noise_j)``, with
@@ -304,6 +337,8 @@ def warm_up() -> None:
     row_scale(two, two, one, np.empty(1))
     clip_to_box(one, -one, one, 1e-9, one, np.empty(1), np.empty(1))
     rows_hold(one, one, one, one, 1e-9, np.empty(1), flag)
+    rounding_step(one, one, np.empty(1))
+    rounding_noise(one, one, one, two, one, np.empty(1))
     normalise_rows(one, two, one, one, np.empty(1), flag)
     _WARM[0] = True
 

@@ -78,8 +78,8 @@ class FilterResult:
         report: named barrier / ψ / V / gain values at ``x_k`` under ``u`` (a property,
             computed when first read).
         starts: SQP starts the search for nonlinear rows ran (0: decided by the exact QP).
-        search_budget_hit: the search stopped at ``FilterOptions.search_time`` with starts
-            left (the step's time bound was used).
+        search_budget_hit: the search stopped with starts left, at its QP budget
+            (``FilterOptions.search_qps``) or at the wall-clock safety net (``search_time``).
         gave_way: the rows violated at ``u`` (empty for a feasible step); with priorities
             (``HighOrderCBF(priority=...)``) the least-violation policy lets the lowest give
             way first.

@@ -102,7 +102,7 @@ class SafetyFilter:
             starting points themselves are checked).
         check_relative_degree: verify each CBF's relative degree on the first solve.
         options: further numbers of the solve (:class:`FilterOptions`: stencils, the affinity
-            test, the search's starts and time budget); ``tol`` and ``max_iter`` override it.
+            test, the search's starts and QP budget, the back-off); ``tol`` and ``max_iter`` override it.
         engine: how the rows are evaluated (:mod:`dtcbf.engines`): ``"auto"`` (the compiled
             engine when every part compiles with Numba, else the host engine with one
             :class:`EngineWarning` naming the part), ``"compiled"`` (an error if a part does

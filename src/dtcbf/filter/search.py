@@ -7,8 +7,9 @@
    by :func:`~dtcbf.filter.verify.verify`; DAQP's "infeasible" of the rows relaxed by ``tol``
    is a proof once :meth:`StepSolver.certified` confirms the rows' affinity further);
 3. curved rows: the affine rows alone relaxed by ``tol`` admitting no point is a proof; else
-   SQP from several starts (:meth:`StepSolver.starts`), the first verified feasible end point
-   returned; else each slack row restored (a soft CBF's slack, a relaxed CLF's delta);
+   SQP from several starts (:meth:`StepSolver.starts`, within a budget of QPs, not of time:
+   the step's result does not depend on the machine's load), the first verified feasible end
+   point returned; else each slack row restored (a soft CBF's slack, a relaxed CLF's delta);
 4. otherwise the infeasibility policy (:mod:`dtcbf.filter.policy`) decides what is returned.
 
 Whatever produced an input, only :func:`~dtcbf.filter.verify.verify` declares it feasible.
@@ -26,7 +27,8 @@ from ..engines.host import affinity, box_vertices, probe_points
 from ..engines.protocol import Evaluator
 from ..options import FilterOptions
 from ..solvers.qp import solve_qp
-from ..solvers.sqp import min_max_violation, sqp
+from ..solvers.sqp import min_max_violation, normalised_rows, sqp
+from ..solvers.sqp_compiled import TINY_STEP
 from .infeasibility import best_over_box
 from .layout import ProblemLayout
 from .policy import InfeasibilityPolicy
@@ -58,13 +60,14 @@ class StepSolver:
         )  # fmt: skip
 
     def solve(self, ctx: StepContext, t0: float, probe: Probe) -> Outcome:
-        """The step's :class:`~dtcbf.filter.result.Outcome` (``t0``: when the step started,
-        for the search's time budget)."""
+        """The step's :class:`~dtcbf.filter.result.Outcome`. ``t0`` (when the step started)
+        is not read: the search's budget counts QPs (``FilterOptions.search_qps``), and its
+        wall-clock safety net starts after the first start."""
         log = SearchLog()
-        out = self._decide(ctx, t0, log, probe)
+        out = self._decide(ctx, log, probe)
         return replace(out, starts=log.starts, budget_hit=log.budget_hit)
 
-    def _decide(self, ctx: StepContext, t0: float, log: SearchLog, probe: Probe) -> Outcome:
+    def _decide(self, ctx: StepContext, log: SearchLog, probe: Probe) -> Outcome:
         lin = linear_model(probe, ctx)
         g0, J, affine = lin.g0, lin.J, lin.affine
         iterations = 0
@@ -86,7 +89,7 @@ class StepSolver:
             its, proven = self._affine_rows_infeasible(ctx, lin)
             iterations += its
         if not proven and failure is None:
-            found, its = self._search(ctx, lin, probe.scales, t0, evaluated, tried, log)
+            found, its = self._search(ctx, lin, probe.scales, evaluated, tried, log)
             iterations += its
             if found is not None:
                 return Outcome(found, Status.SOLVED, "optimal", iterations, None)
@@ -257,17 +260,31 @@ class StepSolver:
                 yield "a random point", p
 
     def _search(
-        self, ctx: StepContext, lin: LinearModel, row_scale: np.ndarray, t0: float,
+        self, ctx: StepContext, lin: LinearModel, row_scale: np.ndarray,
         evaluated: list[Verdict], tried: list[str], log: SearchLog,
     ) -> tuple[Verdict | None, int]:  # fmt: skip
         """SQP from several starts; the first verified feasible end point is returned, with
-        the SQP iterations."""
+        the SQP iterations (QPs). No new start begins once the starts so far used
+        ``search_qps`` QPs (the budget that decides), or -- the safety net against a runaway
+        user function -- once ``search_time`` seconds passed since the first start ended."""
         ev, opts = self.ev, self.options
         iterations = 0
         curved = not bool(lin.affine.all())
-        for i, (label, start) in enumerate(self.starts(ctx, lin)):
-            if i > 0 and time.perf_counter() - t0 > opts.search_time:
-                tried.append(f"search time {opts.search_time:g} s used up")
+        clock = np.inf  # the safety net's origin: the end of the first start
+        for label, start in self.starts(ctx, lin):
+            if log.starts and iterations >= opts.search_qps:
+                tried.append(
+                    f"QP budget of {opts.search_qps} used up ({iterations} QPs in "
+                    f"{log.starts} starts; FilterOptions.search_qps)"
+                )
+                log.budget_hit = True
+                break
+            if time.perf_counter() - clock > opts.search_time:
+                tried.append(
+                    f"search time {opts.search_time:g} s used up after {log.starts} starts (the "
+                    "wall-clock safety net FilterOptions.search_time: this result depends on "
+                    "the machine's speed)"
+                )
                 log.budget_hit = True
                 break
             log.starts += 1
@@ -288,9 +305,41 @@ class StepSolver:
                     break
                 v = w
             if v.feasible:
-                return v, iterations
+                v, its = self._backed_off(ctx, v, evaluated)
+                return v, iterations + its
             tried.append(f"SQP from {label}: {r.reason}")
+            clock = min(clock, time.perf_counter())
         return None, iterations
+
+    def _backed_off(
+        self, ctx: StepContext, v: Verdict, evaluated: list[Verdict]
+    ) -> tuple[Verdict, int]:
+        """A feasible SQP end point with a row below zero (within the check's tolerance: SQP
+        stopped at its resolution, or converged on the boundary): one QP on the rows' tangent
+        model there, every row kept ``margin * tol`` inside (the back-off), within
+        ``TINY_STEP`` scaled units of ``v`` (a local correction: SQP's resolution, never a
+        jump to another part of the feasible set). Its point, checked, replaces ``v`` when it
+        is feasible and its worst row (normalised) is higher -- ``>= 0`` up to rounding
+        whenever the tightened rows admit a point that near. Returns the point kept and the
+        QPs solved (0 or 1)."""
+        if np.all(v.g >= 0):
+            return v, 0
+        opts, D = self.options, ctx.D
+        g, J = self.ev.tangent(ctx, v.z, opts.grad_step)
+        if not (np.isfinite(g).all() and np.isfinite(J).all()):
+            return v, 0
+        norms, _, A, b = normalised_rows(g, J, v.z, D)
+        near = v.z / D
+        lbs = np.maximum(ctx.lbs, near - TINY_STEP)
+        ubs = np.minimum(ctx.ubs, near + TINY_STEP)
+        sol = solve_qp(self.H, ctx.fs, A, b + opts.margin * opts.tol, lbs, ubs)
+        if sol.status != "optimal":
+            return v, 1
+        w = verify(ctx, self.ev, sol.z * D, opts)
+        evaluated.append(w)
+        scale = np.where(norms > 0, norms, 1.0)
+        worst = min(0.0, float(np.min(v.g / scale)))
+        return (w if w.feasible and float(np.min(w.g / scale)) > worst else v), 1
 
     def _restored(
         self, ctx: StepContext, evaluated: list[Verdict], row_scale: np.ndarray

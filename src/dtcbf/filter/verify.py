@@ -9,9 +9,12 @@ A candidate is *feasible* when every row and every bound holds at it:
   returned input always satisfies its bounds exactly, and the rows are checked at it;
 * rows: ``g_j(z) >= -(tol * ||grad_zeta g_j(z)|| + r_j)``, with ``g_j`` predicted by the plant's
   own ``step``, the gradient a local tangent at ``z`` in scaled variables, and ``r_j`` the
-  rounding level of ``g_j``: ``64 eps`` times its largest value nearby, plus four times its
-  measured noise (the tangent stencil's second differences), for a row computed from terms
-  much larger than itself. The tolerance is the distance
+  rounding level of ``g_j``: ``64 eps`` times its largest value nearby, plus its rounding
+  noise measured over a few ulps (:func:`dtcbf.numerics.rounding_noise`: four times the
+  change of ``g_j`` between ``z`` and ``z +- s``, ``s`` 8 ulps of each variable, beyond its
+  tangent), for a row computed from terms much larger than itself. A kink or a curve of the
+  row does not widen it (over a few ulps they move the row by their slope change times the
+  step). The tolerance is the distance
   ``tol`` (a fraction of the input range) converted into the row's own units at ``z``:
   multiplying a barrier by any positive constant multiplies ``g_j`` and its tolerance alike.
 """
@@ -24,7 +27,7 @@ import numpy as np
 
 from ..engines.host import difference_jacobian
 from ..engines.protocol import Evaluator
-from ..numerics import clip_to_box, rows_hold
+from ..numerics import clip_to_box, rounding_noise, rounding_step, rows_hold
 from ..options import FilterOptions
 from .problem import StepContext, row_norms
 
@@ -97,20 +100,23 @@ def verify(
         # rounding noise at this point
     h = options.grad_step * D
     E = np.diag(h)
-    G = evaluator.rows(ctx, np.vstack([zc + E, zc - E]))
     nz = zc.shape[0]
-    Jz = difference_jacobian(g, G[:nz], G[nz:], h) * D[None, :]  # (rows, nz), scaled
+    s = np.empty(nz)
+    rounding_step(zc, D, s)
+    G = evaluator.rows(ctx, np.vstack([zc + E, zc - E, zc + s, zc - s]))
+    J = difference_jacobian(g, G[:nz], G[nz : 2 * nz], h)  # (rows, nz)
+    Jz = J * D[None, :]  # scaled
     grad_norm = row_norms(np.where(np.isfinite(Jz), Jz, 0.0))
     # the rounding level: 64 eps times the largest |g_j| nearby (the stencil's finite values)
-    mag = np.max(np.abs(np.vstack([g[None, :], np.where(np.isfinite(G), G, 0.0)])), axis=0)
-    # the rows' rounding noise here, measured: the central stencil's second differences (for
-    # an affine row nothing but rounding; for a curved one curvature times 1e-12 as well).
-    # A row computed from terms far larger than its value (states of 1e5 in h, differences of
-    # h along the rollout) cannot be decided below this level, whatever its gradient.
-    with np.errstate(invalid="ignore", over="ignore"):
-        second = np.abs(G[:nz] + G[nz:] - 2.0 * g[None, :])
-    noise = np.max(np.where(np.isfinite(second), second, 0.0), axis=0, initial=0.0)
-    every = rows_hold(g, grad_norm, mag, 4.0 * noise, options.tol, tol, rows_ok)
+    Gt = G[: 2 * nz]
+    mag = np.max(np.abs(np.vstack([g[None, :], np.where(np.isfinite(Gt), Gt, 0.0)])), axis=0)
+    # the rows' rounding noise here, measured over a few ulps (a row computed from terms far
+    # larger than its value -- states of 1e5 in h, differences of h along the rollout --
+    # cannot be decided below it, whatever its gradient), so that a kink or a curve of the
+    # row, which the tangent stencil's second differences would show, cannot widen it
+    noise = np.empty(g.shape[0])
+    rounding_noise(g, G[2 * nz], G[2 * nz + 1], J, s, noise)
+    every = rows_hold(g, grad_norm, mag, noise, options.tol, tol, rows_ok)
     feasible = bool(bounds_ok and every)
     return Verdict(
         z=zc, feasible=feasible, g=g, tol=tol, grad_norm=grad_norm, xs=xs,

@@ -313,8 +313,8 @@ def shifted_qp(qp, settings, Hq, grad_f, zeta, A, b, lbs, ubs, shifts, first):  
     point (rows kept ``margin * tol`` inside; where that admits nothing -- rows tight
     against each other, a feasible set that is a single point along some direction -- on the
     boundary, then relaxed). ``(flag, zeta', lam, b + shift, first', qps)``: ``first'`` the
-    index of the shift an optimum needed (rows tight at one iteration stay tight, and
-    retrying the margin would double the QPs of every later iteration), else ``first``."""
+    index of the shift an optimum needed (kept: retrying the margin at every iteration would
+    double the QPs; a point converged without it tries it once more), else ``first``."""
     nz = zeta.shape[0]
     rhs0 = np.empty(nz)
     for i in range(nz):
@@ -456,13 +456,12 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
     nz, R = D.shape[0], row_scale.shape[0]
     xs = np.empty((horizon + 1, x.shape[0]))  # the rows entry's prediction: not read here
     zeta = _start(z_start, D, lbs, ubs)
-    mu, lam, iterations, flag = INITIAL_PENALTY, np.zeros(R), 0, 0
+    mu, lam, iterations, flag, again = INITIAL_PENALTY, np.zeros(R), 0, 0, True
     first = np.int64(0)  # not the literal 0: shifted_qp is compiled for an int64 only
     alphas = np.empty(HALVINGS)
     for a in range(HALVINGS):
         alphas[a] = 0.5**a
-    shifts = np.empty(3)
-    shifts[0], shifts[1], shifts[2] = margin * tol, 0.0, -RELAXATION * tol
+    shifts = np.array([margin * tol, 0.0, -RELAXATION * tol])
     h = np.empty(nz)
     for i in range(nz):
         h[i] = grad_step * D[i]
@@ -516,8 +515,11 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
             d[i] = target[i] - zeta[i]
             dmax = max(dmax, abs(d[i]))
         if dmax <= CONVERGED_STEP and not restoring:
-            reason = _CONVERGED
-            break
+            if first == 0 or not again:
+                reason = _CONVERGED
+                break
+            first, again = np.int64(0), False  # converged without the back-off: try it again
+            continue
         for a in range(HALVINGS):
             for i in range(nz):
                 Zt[a, i] = (zeta[i] + alphas[a] * d[i]) * D[i]
@@ -528,8 +530,9 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
                                restoring)  # fmt: skip
         tiny = not restoring and dmax <= TINY_STEP
         if first_ok < 0 or (tiny and first_ok > 0):
-            # tiny: the merit's change is rounding, a KKT point to the model's resolution
+            # tiny: the merit's change is rounding, the model's KKT point (its QP's, whole)
             reason = _RESOLUTION if tiny else (_STALLED if restoring else _LINE_SEARCH)
+            zeta = _start(_mul(target, D), D, lbs, ubs) if tiny else zeta
             break
         a = alphas[first_ok]
         step = 0.0

@@ -36,6 +36,8 @@ from ...numerics import (
     clip_to_box,
     normalise_rows,
     probe_design,
+    rounding_noise,
+    rounding_step,
     row_norms_kernel,
     row_scale,
     rows_hold,
@@ -278,7 +280,7 @@ def _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs, tol)
 @numba.njit(**HELPER_JIT)
 def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok, xs):  # type: ignore[no-untyped-def]
     """The full check of :func:`dtcbf.filter.verify.verify` at ``zc`` (the rows, their
-    prediction into ``xs``, the tangent stencil's gradients and noise), writing ``g``,
+    prediction into ``xs``, the tangent stencil's gradients, the rounding noise), writing ``g``,
     ``norms``, ``tols`` and ``rows_ok``: :data:`REDO` (the rows kernel raised, or the
     prediction is not finite: the host's step names it), else :data:`SOLVED` when every row
     holds and :data:`PROBED` when one does not."""
@@ -296,19 +298,22 @@ def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, ro
     h = np.empty(nz)
     for i in range(nz):
         h[i] = grad_step * D[i]
-    Zt = np.empty((2 * nz, nz))
+    s = np.empty(nz)
+    rounding_step(zc, D, s)
+    Zt = np.empty((2 * nz + 2, nz))  # the tangent stencil, then the rounding probe z +- s
     for p in range(2 * nz):
         for c in range(nz):
             Zt[p, c] = zc[c]
     for i in range(nz):
         Zt[i, i] = zc[i] + h[i]
         Zt[nz + i, i] = zc[i] - h[i]
-    Gt = np.empty((2 * nz, nrows))
+        Zt[2 * nz, i] = zc[i] + s[i]
+        Zt[2 * nz + 1, i] = zc[i] - s[i]
+    Gt = np.empty((2 * nz + 2, nrows))
     if not _rows(rows, x, k, Zt, aux, P, Gt, np.empty(xs.shape)):
         return REDO
     Gs = np.empty((1 + 2 * nz, nrows))
     mag = np.empty(nrows)
-    noise = np.zeros(nrows)
     for r in range(nrows):
         g[r] = G1[0, r]
         Gs[0, r] = g[r]
@@ -318,13 +323,10 @@ def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, ro
             Gs[1 + p, r] = v
             if abs(v) < np.inf:
                 mag[r] = max(mag[r], abs(v))
-        for p in range(nz):
-            second = abs(Gt[p, r] + Gt[nz + p, r] - 2.0 * g[r])
-            if abs(second) < np.inf:
-                noise[r] = max(noise[r], second)
-        noise[r] = 4.0 * noise[r]
     Jz = np.empty((nrows, nz))
     tangent_jacobian(Gs, h, Jz)
+    noise = np.empty(nrows)
+    rounding_noise(g, Gt[2 * nz], Gt[2 * nz + 1], Jz, s, noise)  # Jz still unscaled here
     for r in range(nrows):
         for i in range(nz):
             v = Jz[r, i] * D[i]
@@ -384,6 +386,8 @@ def _curved(  # type: ignore[no-untyped-def]
         return PROBED
     violation, input_violation = 0.0, 0.0
     for r in range(nrows):
+        if g[r] < 0:  # within the tolerance only: the Python path backs it off (search.py)
+            return PROBED
         rows_ok_f[r] = 1.0
         violation = max(violation, -g[r])
     for i in range(nu):
