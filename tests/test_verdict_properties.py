@@ -188,12 +188,12 @@ class Case:
         sx, su, sh = float(self.sx), float(self.su), float(self.sh)
         return self.step_of(sx, su), self.h_of(sx, sh)
 
-    def make_filter(self) -> dtcbf.SafetyFilter:
+    def make_filter(self, engine: str | None = None) -> dtcbf.SafetyFilter:
         step, h = self.sample_fns()
         system = dtcbf.DiscreteSystem(step, nx=self.nx, nu=self.nu)
         barrier = dtcbf.Barrier(h, name="h")
         cbf = dtcbf.HighOrderCBF(barrier, gammas=self.gammas)
-        return dtcbf.SafetyFilter(system, [cbf], u_min=self.lo, u_max=self.hi)
+        return dtcbf.SafetyFilter(system, [cbf], u_min=self.lo, u_max=self.hi, engine=engine)
 
 
 def _stack(*cols):
@@ -907,3 +907,27 @@ def test_verdict_and_u_do_not_depend_on_the_units_of_h(family, nu, data, engine)
         assert np.all(np.abs(res.u - base.u) <= 1e-6 * width), (
             f"h x {factor:.3g}: u = {res.u} vs {base.u}"
         )
+
+
+@pytest.mark.parametrize(("family", "nu"), FAMILIES, ids=[f"{f}-nu{n}" for f, n in FAMILIES])
+@_examples(100)
+@given(data=st.data())
+def test_both_engines_give_one_verdict(family, nu, data, engine):
+    """The same step on the compiled and the host engine (issue 22, item 4): the same status,
+    the same QP count and starts, and ``u`` equal to the rows' rounding (1e-9 of the box: the
+    two engines' rows differ in the last bits, NumPy's functions against the compiled ones)."""
+    if engine != "compiled":
+        pytest.skip("compares both engines: runs once, in the [compiled] copy")
+    args = data.draw(case_args((family, nu) in SYMMETRIC), label="case")
+    case = make_case(family, nu, **args)
+    a = case.make_filter("compiled").solve(case.x0, case.u_nom)
+    b = case.make_filter("host").solve(case.x0, case.u_nom)
+    event(f"{family}-nu{nu}: {_outcome(a)}")
+    assert (a.status, a.feasible, a.policy) == (b.status, b.feasible, b.policy), (
+        f"compiled {a.status} ({a.diagnosis}) vs host {b.status} ({b.diagnosis})"
+    )
+    assert (a.iterations, a.starts) == (b.iterations, b.starts), (
+        f"QPs/starts: compiled {a.iterations}/{a.starts}, host {b.iterations}/{b.starts}"
+    )
+    width = case.hi - case.lo
+    assert np.all(np.abs(a.u - b.u) <= 1e-9 * width), f"u: compiled {a.u}, host {b.u}"
