@@ -20,6 +20,9 @@ from hypothesis import strategies as st
 import dtcbf
 
 EPS = np.finfo(float).eps
+# each example of the property below builds new functions (its numbers are frozen into them):
+# on the compiled engine every example compiles a rows kernel (~0.6 s)
+COMPILED_EXAMPLES = 6
 TOL = dtcbf.FilterOptions().tol
 
 

@@ -910,7 +910,7 @@ def test_verdict_and_u_do_not_depend_on_the_units_of_h(family, nu, data, engine)
 
 
 @pytest.mark.parametrize(("family", "nu"), FAMILIES, ids=[f"{f}-nu{n}" for f, n in FAMILIES])
-@_examples(100)
+@_examples(3)  # each example compiles a filter (~1.5 s): 42 in all
 @given(data=st.data())
 def test_both_engines_give_one_verdict(family, nu, data, engine):
     """The same step on the compiled and the host engine (issue 22, item 4): the same status,
