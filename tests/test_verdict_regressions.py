@@ -696,3 +696,26 @@ def test_a_barrier_small_by_cancellation_passes_its_batch_check():
     wrong = dtcbf.Barrier(lambda x: x[0], fn_batch=lambda X: X[:, 0] * (1 + 1e-6), name="w")
     with pytest.raises(dtcbf.ValidationError, match="fn_batch disagrees with fn"):
         wrong.batch(np.array([[1.0], [2.0], [3.0]]))
+
+
+def test_an_input_whose_scale_the_probes_miss_voids_the_proof():
+    """Issue 22's fuzz: a unicycle whose turn rate is in units of 1e8 with no input_scale (the
+    probes, one unit wide, see psi1 flat along it). Turning around is feasible (psi1 = 0.15 at
+    u = (1e8, pi/dt 1e8)), so "infeasible" must not be claimed: far along the unbounded input
+    the row changes where its model is flat (it passed the affinity test's tolerance, which
+    grows with the distance times the whole gradient)."""
+    dt, s = 0.1, 1e8
+
+    def step(x, u, k):
+        th = x[1] + dt * u[1] / s
+        return np.array([x[0] + dt * u[0] / s * np.cos(th), th])
+
+    h = dtcbf.Barrier(lambda x: 1.0 - x[0], name="wall")
+    flt = dtcbf.SafetyFilter(
+        dtcbf.DiscreteSystem(step, nx=2, nu=2), [dtcbf.AdaptiveCBF(h, 1)],
+        u_min=[1e8, -np.inf], u_max=[2e8, np.inf],
+    )  # fmt: skip
+    x = np.array([0.9, 0.0])
+    assert flt.rows_at(x, np.array([1e8, np.pi / dt * s, 0.5]))[0] > 0.1  # a feasible input
+    res = flt.solve(x, np.array([2e8, 0.0]))
+    assert res.status is not dtcbf.Status.INFEASIBLE, res.diagnosis

@@ -207,7 +207,11 @@ class StepSolver:
         Z = np.vstack(pts)
         G = self.ev.rows(ctx, Z)
         ok, _ = affinity(g0[rows], J[rows], z0, D, Z, G[:, rows], self.options.affine_tol)
-        return bool(ok.all())
+        n_far = sum(p.shape[0] for p in pts[2:])
+        return bool(ok.all()) and _flat_where_modelled_flat(
+            g0[rows], J[rows], z0, Z[Z.shape[0] - n_far :], G[G.shape[0] - n_far :, rows],
+            self.options.affine_tol,
+        )  # fmt: skip
 
     def _qp_proof_holds(self, ctx: StepContext, lin: LinearModel, b: np.ndarray) -> bool:
         """Whether DAQP's "infeasible" on the (exact) affine rows is a proof.
@@ -371,3 +375,24 @@ class StepSolver:
         if w.feasible and ctx.cost(w.z[None, :])[0] <= best_cost:
             best = w
         return best, r.iterations
+
+
+def _flat_where_modelled_flat(
+    g0: np.ndarray, J: np.ndarray, z0: np.ndarray, Z: np.ndarray, G: np.ndarray, tol: float
+) -> bool:
+    """The rows at the far points ``Z`` along unbounded variables (one variable moved each)
+    equal their linear model within ``tol`` times the change the model predicts there, plus
+    rounding: along a variable the model calls flat (a row that does not change within the
+    probes' unit, such as an input whose real scale is 1e8 without ``input_scale``), any
+    change beyond rounding voids a proof. (The affinity test's own tolerance grows with the
+    distance times the whole gradient, so a bounded curve far away could pass it.)"""
+    if Z.shape[0] == 0:
+        return True
+    with np.errstate(over="ignore", invalid="ignore"):
+        moved = (Z - z0[None, :]) @ J.T  # (P, rows)
+        exercised = np.abs(Z - z0[None, :]) @ np.abs(J).T
+        pred = g0[None, :] + moved
+        err = np.abs(G - pred)
+        mag = np.abs(G) + np.abs(g0)[None, :] + np.abs(pred)
+        ok = err <= tol * exercised + 1e3 * np.finfo(float).eps * mag
+    return bool(np.all(ok | ~np.isfinite(err)))
