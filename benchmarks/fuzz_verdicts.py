@@ -786,24 +786,52 @@ def _check_feasible(st: Stats, p: Problem, rows: Rows, r: Any, eng: str, x: np.n
         status=r.status.value, iterations=r.iterations))  # fmt: skip
 
 
+def _rows_identical(filters: dict, res: dict, x: np.ndarray, k: int, aux: tuple,
+                    un: np.ndarray) -> bool:  # fmt: skip
+    """Whether the two engines evaluate this step's rows bit for bit alike: the probe's rows
+    and Jacobian (``SafetyFilter.build``) and the rows at both engines' answers
+    (``rows_at``). The host engine evaluates the user's functions with NumPy, the compiled
+    one with Numba: NumPy's SIMD ``tanh``, ``exp``, ``log``, ``arctan``... round differently
+    from the C library's that Numba calls (thousands of 1e5 arguments differ in the last
+    bit on an AVX-512 CPU), and the search amplifies a last-bit difference at a kink."""
+    fc, fh = filters["compiled"], filters["host"]
+    with np.errstate(all="ignore"):
+        try:
+            pc, ph = fc.build(x, un, k, aux=aux), fh.build(x, un, k, aux=aux)
+            same = np.array_equal(pc.g0, ph.g0) and np.array_equal(pc.J, ph.J)
+            for r in res.values():
+                same = same and np.array_equal(
+                    fc.rows_at(x, r.z, k, aux=aux), fh.rows_at(x, r.z, k, aux=aux)
+                )
+        except dtcbf.DTCBFError:
+            return False
+    return bool(same)
+
+
 def _compare(st: Stats, p: Problem, rows: Rows, res: dict, x: np.ndarray, k: int, aux: tuple,
-             un: np.ndarray) -> None:  # fmt: skip
-    """Verdict 4: the same step on both engines."""
+             un: np.ndarray, identical: bool = False) -> None:  # fmt: skip
+    """Verdict 4: the same step on both engines; each difference counted also apart for the
+    steps whose rows the engines evaluate bit for bit alike (``identical``: a difference
+    there is the library's, not the user functions' rounding)."""
     a, b = res["compiled"], res["host"]
     st.add("disagreements", "steps_compared")
+    if identical:
+        st.add("disagreements_identical_rows", "steps_compared")
     du = float(np.max(np.abs(a.u - b.u) / rows.D[: p.nu]))
     st.c["disagreements"]["max_du_scaled"] = max(
         st.c["disagreements"].get("max_du_scaled", 0.0), du
     )
     detail = {"status": (a.status.value, b.status.value), "iterations": (a.iterations, b.iterations),
               "starts": (a.starts, b.starts), "du_scaled": du, "u": (a.u.tolist(), b.u.tolist()),
-              "policy": (a.policy, b.policy)}  # fmt: skip
+              "policy": (a.policy, b.policy), "rows_identical": identical}  # fmt: skip
     for key, differ in (("status", a.status != b.status), ("feasible", a.feasible != b.feasible),
                         ("iterations", a.iterations != b.iterations), ("starts", a.starts != b.starts),
                         ("policy", a.policy != b.policy), ("du>1e-9", du > 1e-9),
                         ("du>1e-6", du > 1e-6), ("du>1e-3", du > 1e-3)):  # fmt: skip
         if differ:
             st.add("disagreements", key)
+            if identical:
+                st.add("disagreements_identical_rows", key)
     if a.status != b.status:
         st.add("disagreement_status_pairs", f"compiled {a.status.value}, host {b.status.value}")
     sev = {"engine_status": 10.0 * (a.status != b.status) + (a.feasible != b.feasible),
@@ -917,7 +945,7 @@ def run_problem(st: Stats, p: Problem, steps_left: int, args: Any) -> int:
             if r.feasible:
                 _check_feasible(st, p, rows, r, eng, x, k, aux, un, rng, args, memo)
         if compared:
-            _compare(st, p, rows, res, x, k, aux, un)
+            _compare(st, p, rows, res, x, k, aux, un, _rows_identical(filters, res, x, k, aux, un))
         st.time("checks_s", time.perf_counter() - t1)
         _check_unsolved(st, p, rows, res, x, k, aux, un, rng, args)
         r = res[primary]
@@ -1071,6 +1099,7 @@ def report(st: Stats, args: Any, steps: int, problems: int, wall: float) -> dict
         "feasible": c.get("feasible", {}), "infeasible": c.get("infeasible", {}),
         "no_feasible_found": nff, "searches": c.get("searches", {}),
         "disagreements": c.get("disagreements", {}),
+        "disagreements_identical_rows": c.get("disagreements_identical_rows", {}),
         "disagreement_status_pairs": c.get("disagreement_status_pairs", {}),
         "feasible_below_rounding_by_row": c.get("feasible_below_rounding_by_row", {}),
         "feasible_beyond_tolerance_by_row": c.get("feasible_beyond_tolerance_by_row", {}), "adaptive": c.get("adaptive", {}),

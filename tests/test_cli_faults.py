@@ -223,6 +223,15 @@ def test_interrupt_at_any_moment_keeps_the_contract(tmp_path, delays):
     out = tmp_path / "out"
     assert cli.main(["reproduce", "hocbf", "--set", "arm.steps=25", "--out", str(out)]) == 0
     code, err = _interrupt_at(out, list(delays), steps=300, start=start, sig=sig)
+    if code == -sig:
+        # the signal came before the interpreter could run any of the command (its start-up
+        # alone takes ~0.1 s, longer on a loaded machine): the default action ended it, and
+        # nothing of the earlier results may have been touched
+        assert err == "", err
+        summary = check_folder(out / "hocbf")
+        assert summary is not None and summary["partial"] is False
+        assert [r["steps"] for r in summary["runs"]] == [25, 25]
+        return
     assert code in EXITS, (code, err)
     assert "Traceback" not in err, err
     lines = message_lines(err)

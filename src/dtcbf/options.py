@@ -42,8 +42,8 @@ class FilterOptions:
             within ``affine_tol * ||grad|| * distance`` plus rounding.
         max_iter: SQP iterations from one starting point.
         max_starts: starting points of the search for nonlinear rows (clipped nominal first,
-            then the least-violation point, the box centre, corners nearest the nominal, and
-            random points).
+            then the least-violation point, the box centre, corners nearest the nominal,
+            points far along the inputs no box confines, and random points).
         search_qps: the search's budget, in QPs (the SQP subproblems it solves, its share of
             ``result.iterations``) over all its starts in one step: no new start begins once
             the starts so far used this many (the first start always runs; a start that has

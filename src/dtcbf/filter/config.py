@@ -174,9 +174,10 @@ def filter_config(
 
 
 def input_scales(config: FilterConfig) -> np.ndarray:
-    """The inputs' part of the scaling ``D``: ``input_scale``, else half the bound range where
-    both bounds are finite, else 1 (a scale taken from ``u_nom`` would make the tolerance grow
-    with the nominal input: pass ``input_scale`` for unbounded inputs far from unit size)."""
+    """The inputs' part of the scaling ``D`` at construction: ``input_scale``, else half the
+    bound range where both bounds are finite, else 1 until the first step reads the input's
+    scale off the rows (:mod:`dtcbf.filter.scaling`; a scale taken from each ``u_nom`` would
+    make the tolerance grow with the nominal input)."""
     if config.input_scale is not None:
         return config.input_scale
     half = 0.5 * (config.u_max - config.u_min)

@@ -64,6 +64,7 @@ from .policy import InfeasibilityPolicy
 from .probe import Probe, probe
 from .problem import StepConstants, StepContext, StepProblem
 from .result import FilterResult, Outcome, ResultBuilder, Status, raised_message
+from .scaling import inferred_scales, needs_scale
 from .search import StepSolver
 
 __all__ = ["SafetyFilter", "FilterResult", "Status", "StepProblem", "POLICIES"]
@@ -97,7 +98,8 @@ class SafetyFilter:
             No threshold is absolute: scaling a barrier, a state or an input by a positive
             constant changes neither ``u`` nor the verdict.
         input_scale: scaling ``D`` of the inputs; default half the bound range where both
-            bounds are finite, else 1. Pass it for unbounded inputs far from unit size.
+            bounds are finite, else the scale the rows show at the first step, read once and
+            kept (:mod:`dtcbf.filter.scaling`; 1 where they show none): ``scaling`` tells it.
         max_iter: SQP iterations from each starting point for nonlinear rows (0: only the
             starting points themselves are checked).
         check_relative_degree: verify each CBF's relative degree on the first solve.
@@ -155,25 +157,53 @@ class SafetyFilter:
         self.extra_names = list(L.extra_names)  # z after u: the extras' names
         # what every step's context shares: bounds, weights, scaling, the scaled cost, the
         # random probes' uniforms (seeded), the box widened by 1e6 units
-        self._constants = StepConstants.of(
+        self._ev: Evaluator | None = None
+        self._use_scaling(np.concatenate([input_scales(cfg), L.extra_scale]))
+        # inputs without input_scale nor a two-sided box: their scale is read off the rows
+        # at the first step (dtcbf.filter.scaling), then kept
+        self._unscaled = np.concatenate([
+            needs_scale(self.u_min, self.u_max, cfg.input_scale is not None),
+            np.zeros(L.nz - L.nu, dtype=bool),
+        ])  # fmt: skip
+        self._rd_checked = False
+        self.paths = {"first-pass": 0, "python": 0}
+        self.reset()
+
+    def _use_scaling(self, D: np.ndarray) -> None:
+        """What every step shares, for the scaling ``D``: bounds, weights, the scaled cost,
+        the random probes' uniforms (seeded), the box widened by 1e6 units; and what is built
+        on them (the results' builder, the policy, the compiled first pass's state)."""
+        L = self.layout
+        self._constants = c = StepConstants.of(
             lower=np.concatenate([self.u_min, L.extra_lower]),
             upper=np.concatenate([self.u_max, L.extra_upper]),
             weight=np.concatenate([np.full(L.nu, self.input_weight), L.extra_weight]),
-            x_target=L.extra_target, D=np.concatenate([input_scales(cfg), L.extra_scale]),
+            x_target=L.extra_target, D=D,
             probe_R=probe_uniforms(self.options.probes, self.nz, self.options.seed),
         )  # fmt: skip
-        c = self._constants
         self._results = ResultBuilder(
             self.blocks, L.nu, L.nx, L.horizon, L.var_names, L.row_names, L.delta_idx,
             c.lower, c.upper,
         )  # fmt: skip
-        self._policy = InfeasibilityPolicy(cfg.policy, L, c.H)
+        self._policy = InfeasibilityPolicy(self._config.policy, L, c.H)
         self._fast = FastPath(L, c)
-        self._ev: Evaluator | None = None
         self._solver: StepSolver | None = None
-        self._rd_checked = False
-        self.paths = {"first-pass": 0, "python": 0}
-        self.reset()
+
+    @property
+    def scaling(self) -> np.ndarray:
+        """The scaled unit of every variable of ``z`` (``D``): ``input_scale``, else half a
+        two-sided box, else read off the rows at the first step (:mod:`dtcbf.filter.scaling`);
+        the extras' own after the inputs."""
+        return self._constants.D.copy()
+
+    def _read_scales(self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray) -> None:
+        """Once, before the first step: the scales of the inputs that have none
+        (:func:`~dtcbf.filter.scaling.inferred_scales`, at this step's state)."""
+        which, self._unscaled = self._unscaled, np.zeros_like(self._unscaled)
+        ctx = self._constants.context(x, k, aux, u_nom)
+        D = inferred_scales(ctx, self._evaluator, which, self._constants.D)
+        if not np.array_equal(D, self._constants.D):
+            self._use_scaling(D)
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickled without its engine (compiled code is not data): a filter sent to another
@@ -357,10 +387,14 @@ class SafetyFilter:
             x, u_nom = self._inputs(x, u_nom)
         k = step_index(k)
         commit = as_flag(commit, "commit")
+        aux = self._aux(aux)
+        if self._unscaled.any():
+            x, u_nom = self._inputs(x, u_nom)
+            self._read_scales(x, k, aux, u_nom)
+            fast = self._fast
         if self._config.check_relative_degree and not self._rd_checked:
             x, u_nom = self._inputs(x, u_nom)
             self.check_relative_degree(x, k)
-        aux = self._aux(aux)
         first = fast.run(ev, self.options, x, k, aux, u_nom)
         if first is None or first[0] == REDO:
             if plain:

@@ -259,9 +259,44 @@ class StepSolver:
             for c in corners[order]:
                 if fresh(c):
                     yield "a corner of the box", c
+        for p in self._far_starts(ctx, lin, None if mm is None else mm[0]):
+            if fresh(p):
+                yield "a point far along the rows' sensitivities", p
         for p in probe_points(ctx, max_starts, self.options.seed + 2):
             if fresh(p):
                 yield "a random point", p
+
+    def _far_starts(
+        self, ctx: StepContext, lin: LinearModel, least: np.ndarray | None
+    ) -> np.ndarray:
+        """Up to ``FAR_STARTS`` of :func:`far_candidates`, ranked by one evaluation of the
+        rows at all of them (a slack row counted as held: its slack is raised to the row's
+        shortfall, as :meth:`_restored` does): those where every row holds first, nearest
+        first, then the least violated."""
+        Z = far_candidates(ctx, lin, least)
+        if Z.shape[0] == 0:
+            return Z
+        Z = self._slacks_raised(ctx, Z, self.ev.rows(ctx, Z))
+        with np.errstate(invalid="ignore"):
+            worst = np.min(self.ev.rows(ctx, Z) / np.where(lin.norms > 0, lin.norms, 1.0), axis=1)
+        worst = np.where(np.isfinite(worst), worst, -np.inf)
+        held = np.flatnonzero(worst >= 0)
+        rest = np.argsort(-worst[worst < 0], kind="stable")
+        order = np.concatenate([held, np.flatnonzero(worst < 0)[rest]])
+        return Z[order[:FAR_STARTS]]
+
+    def _slacks_raised(self, ctx: StepContext, Z: np.ndarray, G: np.ndarray) -> np.ndarray:
+        """``Z (P, nz)`` with each slack row's extra raised by the row's shortfall in ``G``
+        (a soft CBF's slack, a relaxed CLF's delta: the row then holds), within its bound."""
+        pairs = self.layout.slack_pairs
+        if not pairs.size:
+            return Z
+        Z = Z.copy()
+        with np.errstate(invalid="ignore"):
+            short = np.maximum(0.0, -G[:, pairs[:, 0]])
+        short = np.where(np.isfinite(short), short, 0.0)
+        Z[:, pairs[:, 1]] = np.minimum(Z[:, pairs[:, 1]] + short, ctx.upper[pairs[:, 1]])
+        return Z
 
     def _search(
         self, ctx: StepContext, lin: LinearModel, row_scale: np.ndarray,
@@ -308,12 +343,48 @@ class StepSolver:
                 if not (w.feasible and ctx.cost(w.z[None, :])[0] <= ctx.cost(v.z[None, :])[0]):
                     break
                 v = w
+            if not v.feasible:
+                held, its = self._held_start(ctx, start, row_scale, curved, evaluated)
+                iterations += its
+                if held is not None:
+                    v = held
             if v.feasible:
                 v, its = self._backed_off(ctx, v, evaluated)
                 return v, iterations + its
             tried.append(f"SQP from {label}: {r.reason}")
             clock = min(clock, time.perf_counter())
         return None, iterations
+
+    def _held_start(
+        self, ctx: StepContext, start: np.ndarray, row_scale: np.ndarray, curved: bool,
+        evaluated: list[Verdict],
+    ) -> tuple[Verdict | None, int]:  # fmt: skip
+        """SQP from ``start`` ended at an infeasible point: SQP's merit can walk off a feasible
+        start across a kink or a saturating row. A ``start`` that passes the check is a
+        feasible input: it is pulled in towards the clipped nominal ``z0`` (the nearest of
+        ``z0 + j/32 (start - z0)``, ``j = 1..32``, passing the check), SQP runs once more
+        from there, and its end point is kept when it passes the check and costs less.
+        Returns the point kept (``None`` when ``start`` fails the check) and the QPs."""
+        ev, opts, z0 = self.ev, self.options, ctx.z0
+        s = verify(ctx, ev, start, opts)
+        evaluated.append(s)
+        if not s.feasible:
+            return None, 0
+        T = np.arange(1, HOLD_POINTS + 1) / HOLD_POINTS
+        Z = np.clip(z0[None, :] + T[:, None] * (s.z - z0)[None, :], ctx.lower, ctx.upper)
+        G = ev.rows(ctx, Z)
+        for j in np.flatnonzero(np.all(G >= 0, axis=1))[:-1]:
+            w = verify(ctx, ev, Z[j], opts)
+            evaluated.append(w)
+            if w.feasible:
+                s = w
+                break
+        r = sqp(ctx, ev, s.z, opts, row_scale, curved=curved)
+        w = verify(ctx, ev, r.z, opts)
+        evaluated.append(w)
+        if w.feasible and ctx.cost(w.z[None, :])[0] < ctx.cost(s.z[None, :])[0]:
+            s = w
+        return s, r.iterations
 
     def _backed_off(
         self, ctx: StepContext, v: Verdict, evaluated: list[Verdict]
@@ -375,6 +446,43 @@ class StepSolver:
         if w.feasible and ctx.cost(w.z[None, :])[0] <= best_cost:
             best = w
         return best, r.iterations
+
+
+HOLD_POINTS = 32  # the points between z0 and a feasible start that StepSolver._held_start tries
+FAR_REACHES = (10.0, 100.0)  # scaled units from z0 of the far candidates
+FAR_MULTIPLES = (10.0, 100.0, 1000.0)  # ... and multiples of the linearised violation
+FAR_STARTS = 3  # the far candidates the search starts from, at most
+
+
+def far_candidates(ctx: StepContext, lin: LinearModel, least: np.ndarray | None) -> np.ndarray:
+    """Candidate starts far along the variables a box does not confine (unbounded or
+    one-sided), where the random starts (within one scaled unit) do not reach: towards the
+    least linearised violation ``least`` (scaled), along and against the most violated row's
+    gradient, each restricted to those variables, at ``FAR_REACHES`` scaled units and at
+    ``FAR_MULTIPLES`` of the row's linearised violation from ``z0``, clipped to the bounds,
+    nearest first. A curved row (a saturating ``tanh``) can need a move far beyond what its
+    linearisation at ``z0`` predicts, a kinked one a move against it (the row falls towards
+    the kink and rises past it), and an input without ``input_scale`` can have a real scale
+    far from its scaled unit. ``(0, nz)`` when every variable is boxed or no row is violated."""
+    D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
+    free = ~(np.isfinite(lower) & np.isfinite(upper))
+    zeta0 = z0 / D
+    with np.errstate(invalid="ignore", over="ignore"):
+        short = lin.b - lin.A @ zeta0  # each live row's violation, in scaled distance
+    if not (free.any() and short.size and np.nanmax(short, initial=-np.inf) > 0):
+        return np.zeros((0, z0.shape[0]))
+    worst = int(np.nanargmax(short))
+    grad = np.where(free, lin.A[worst], 0.0)
+    dirs = [] if least is None else [np.where(free, least - zeta0, 0.0)]
+    dirs += [grad, -grad]  # against it too: past a kink the row can rise the other way
+    units: list[np.ndarray] = []
+    for d in dirs:
+        n = float(np.linalg.norm(d))
+        if np.isfinite(n) and n > 0 and all(float(d @ u) < 0.99 * n for u in units):
+            units.append(d / n)
+    reaches = sorted({*FAR_REACHES, *(m * float(short[worst]) for m in FAR_MULTIPLES)})
+    pts = [np.clip(z0 + r * u * D, lower, upper) for r in reaches for u in units if r > 0]
+    return np.array(pts) if pts else np.zeros((0, z0.shape[0]))
 
 
 def _flat_where_modelled_flat(
