@@ -64,6 +64,11 @@ EPS = float(np.finfo(float).eps)
 LD = np.longdouble
 NDYN, NBAR = 14, 16  # parameters of the step, and of each barrier, stored in the state
 SCALES = (1.0, 1.0, 1.0, 1e-2, 1e2, 1e-4, 1e4, 1e-8, 1e8)
+# the problems' tanh: NumPy's (its SIMD loop rounds differently from the C library's that
+# Numba's compiled tanh calls), or with --libm-tanh the C library's math.tanh on both engines
+# (the host engine then calls the functions state by state): the engines' arithmetic is then
+# the same bit for bit, and any difference between them is the library's
+TANH: Any = np.tanh
 FAMILIES = (("chain", 1, 1), ("chain", 1, 2), ("chain", 2, 1), ("chain", 2, 2),
             ("chain", 3, 1), ("chain", 3, 2), ("planar", 1), ("planar", 2), ("unicycle",))  # fmt: skip
 
@@ -83,7 +88,7 @@ def chain_step(n: int, nu: int) -> Any:
         if nu == 2:
             u1 = u[1] / su
         g = (x[o + 3] * u0 + x[o + 4] * u0 * u0 * u0 + x[o + 5] * u0 * u1
-             + x[o + 6] * np.tanh(x[o + 7] * u1) + x[o + 8] * np.maximum(u0, x[o + 9])
+             + x[o + 6] * TANH(x[o + 7] * u1) + x[o + 8] * np.maximum(u0, x[o + 9])
              + x[o + 10] * np.abs(u1 - x[o + 11]))  # fmt: skip
         out = x.copy()
         for i in range(n - 1):
@@ -104,7 +109,7 @@ def planar_step(m: int) -> Any:
         u0, u1 = u[0] / su, u[1] / su
         g0 = (x[o + 3] * u0 + x[o + 4] * u0 * u0 * u0 + x[o + 5] * u0 * u1
               + x[o + 8] * np.maximum(u0, x[o + 9]))  # fmt: skip
-        g1 = (x[o + 3] * u1 + x[o + 4] * u1 * u1 * u1 + x[o + 6] * np.tanh(x[o + 7] * u0)
+        g1 = (x[o + 3] * u1 + x[o + 4] * u1 * u1 * u1 + x[o + 6] * TANH(x[o + 7] * u0)
               + x[o + 10] * np.abs(u1 - x[o + 11]))  # fmt: skip
         out = x.copy()
         if m == 1:
@@ -129,7 +134,7 @@ def unicycle_step() -> Any:
         sx, su, dt = x[o], x[o + 1], x[o + 2]
         u0, u1 = u[0] / su, u[1] / su
         v = x[o + 3] * u0 + x[o + 4] * u0 * u0 * u0 + x[o + 8] * np.maximum(u0, x[o + 9])
-        w = u1 + x[o + 6] * np.tanh(x[o + 7] * u1) + x[o + 10] * np.abs(u1 - x[o + 11])
+        w = u1 + x[o + 6] * TANH(x[o + 7] * u1) + x[o + 10] * np.abs(u1 - x[o + 11])
         th = x[2] + x[o + 13] * dt * w
         out = x.copy()
         out[0] = x[0] + sx * dt * v * np.cos(th)
@@ -149,7 +154,7 @@ def barrier_1d(o: int, j: int, tv: bool) -> Any:
     def core(x, L):
         y = x[b + 15] * x[0] / x[o]
         e = L - y
-        return x[b] * (x[b + 1] * (e - x[b + 2] * y * y * y) + x[b + 3] * np.tanh(x[b + 4] * e)
+        return x[b] * (x[b + 1] * (e - x[b + 2] * y * y * y) + x[b + 3] * TANH(x[b + 4] * e)
                        + x[b + 5] * np.minimum(e, x[b + 6] * e)
                        + x[b + 7] * (e - x[b + 8] * np.abs(y - x[b + 9])))  # fmt: skip
 
@@ -179,7 +184,7 @@ def barrier_2d(o: int, j: int, tv: bool) -> Any:
         return x[b] * (x[b + 6] * (d2 - r * r) + x[b + 7] * (np.sqrt(d2) - r)
                        + x[b + 8] * (x[b + 11] - x[b + 9] * p0 - x[b + 10] * p1)
                        + x[b + 12] * np.minimum(x[b + 11] - p0, x[b + 13] - p1)
-                       + x[b + 14] * np.tanh(x[b + 15] * (d2 - r * r)))  # fmt: skip
+                       + x[b + 14] * TANH(x[b + 15] * (d2 - r * r)))  # fmt: skip
 
     if tv:
 
@@ -487,7 +492,15 @@ class Rows:
 
     def __call__(self, X0: Any, k: int, aux: tuple, Z: Any, dtype: Any = LD) -> tuple[Any, Any]:
         """Rows ``(N, R)`` and their terms' magnitude at ``Z (N, nz)`` from ``X0 (nx,)`` or
-        ``(nx, N)``."""
+        ``(nx, N)``, always with NumPy's ``tanh`` (vectorised, in ``dtype``)."""
+        global TANH
+        saved, TANH = TANH, np.tanh
+        try:
+            return self._rows(X0, k, aux, Z, dtype)
+        finally:
+            TANH = saved
+
+    def _rows(self, X0: Any, k: int, aux: tuple, Z: Any, dtype: Any) -> tuple[Any, Any]:
         p, N = self.p, Z.shape[0]
         X0 = np.asarray(X0, dtype)
         xs = [np.repeat(X0[:, None], N, 1) if X0.ndim == 1 else X0]
@@ -1009,7 +1022,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-problem", type=int, default=0)
     ap.add_argument("--problems", type=str, default=None,
                     help="only these problem indices, e.g. 3,12 (a replay)")  # fmt: skip
+    ap.add_argument("--libm-tanh", action="store_true",
+                    help="the problems' tanh is math.tanh (the same arithmetic on both engines)")
     args = ap.parse_args(argv)
+    global TANH
+    TANH = math.tanh if args.libm_tanh else np.tanh
     only = [int(i) for i in args.problems.split(",")] if args.problems else None
     args.tol = dtcbf.FilterOptions().tol
     st, t0 = Stats(args.seed), time.perf_counter()
@@ -1091,6 +1108,7 @@ def report(st: Stats, args: Any, steps: int, problems: int, wall: float) -> dict
                   projected_1e5_steps_min=round(wall / max(steps, 1) * 1e5 / 60, 1))  # fmt: skip
     return {
         "tool": "benchmarks/fuzz_verdicts.py", "seed": args.seed, "steps_requested": args.steps,
+        "libm_tanh": bool(getattr(args, "libm_tanh", False)),
         "steps": steps, "problems_drawn": problems - args.first_problem,
         "code": _code_identity(), "machine": platform.platform(), "definitions": DEFINITIONS,
         "problems": c.get("problems", {}), "rejected": c.get("rejected", {}),

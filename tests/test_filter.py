@@ -490,7 +490,7 @@ def test_a_joint_conflict_names_each_rows_own_limit():
 def test_a_diagnosis_gives_one_number_per_quantity():
     """The best value found of a nonlinear row and the value at the least-violation point are
     the same quantity here (both at u = 1): printed once, then referred to; the search's
-    account folds repeated outcomes (nine random starts that stalled alike)."""
+    account folds repeated outcomes (nine sampled starts that stalled alike)."""
     cubic = dtcbf.DiscreteSystem(lambda x, u, k: x + u**3, nx=1, nu=1, name="cubic")
     cbf = dtcbf.HighOrderCBF(dtcbf.lower_limit(0, 2.0, name="h"), gammas=(1.0,))
     res = dtcbf.SafetyFilter(cubic, [cbf], u_min=[-1.0], u_max=[1.0]).solve([0.0], [0.0])
@@ -498,8 +498,8 @@ def test_a_diagnosis_gives_one_number_per_quantity():
     assert "its best value found is -1 at u = [1.]" in text
     assert "Least violation achievable: psi1[h] at that value" in text
     assert len(re.findall(r"-1(?![\d.e])", text)) == 1, text  # the row's value, once
-    assert text.count("SQP from a random point") <= 1
-    assert re.search(r"SQP from \d+ random points: ", text), text
+    assert text.count("SQP from a sampled point") <= 1
+    assert re.search(r"SQP from \d+ sampled points: ", text), text
 
 
 def test_a_clf_with_a_goal_drives_there_on_both_engines():

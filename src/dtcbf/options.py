@@ -43,7 +43,7 @@ class FilterOptions:
         max_iter: SQP iterations from one starting point.
         max_starts: starting points of the search for nonlinear rows (clipped nominal first,
             then the least-violation point, the box centre, corners nearest the nominal,
-            points far along the inputs no box confines, and random points).
+            points far along the inputs no box confines, and the best of 256 sampled points).
         search_qps: the search's budget, in QPs (the SQP subproblems it solves, its share of
             ``result.iterations``) over all its starts in one step: no new start begins once
             the starts so far used this many (the first start always runs; a start that has

@@ -131,8 +131,8 @@ class FilterResult:
 
 
 def counted(tried: list[str]) -> list[str]:
-    """The search's account with repeats folded: ``SQP from a random point: restoration
-    stalled`` nine times is ``SQP from 9 random points: restoration stalled``."""
+    """The search's account with repeats folded: ``SQP from a sampled point: restoration
+    stalled`` nine times is ``SQP from 9 sampled points: restoration stalled``."""
     counts: dict[str, int] = {}
     for t in tried:
         counts[t] = counts.get(t, 0) + 1

@@ -262,9 +262,9 @@ class StepSolver:
         for p in self._far_starts(ctx, lin, None if mm is None else mm[0]):
             if fresh(p):
                 yield "a point far along the rows' sensitivities", p
-        for p in probe_points(ctx, max_starts, self.options.seed + 2):
+        for p in self._sampled_starts(ctx, lin):
             if fresh(p):
-                yield "a random point", p
+                yield "a sampled point", p
 
     def _far_starts(
         self, ctx: StepContext, lin: LinearModel, least: np.ndarray | None
@@ -277,13 +277,31 @@ class StepSolver:
         if Z.shape[0] == 0:
             return Z
         Z = self._slacks_raised(ctx, Z, self.ev.rows(ctx, Z))
-        with np.errstate(invalid="ignore"):
+        return Z[self._ranked(ctx, lin, Z)[:FAR_STARTS]]
+
+    def _sampled_starts(self, ctx: StepContext, lin: LinearModel) -> np.ndarray:
+        """The search's last starts: ``SAMPLES`` seeded random points (:func:`sampled_points`)
+        ranked by one evaluation of the rows at all of them, highest worst row (normalised,
+        slack rows held as in :meth:`_far_starts`) first: where a kink or a fold hides the
+        feasible inputs from every tangent, the sample still lands among them."""
+        Z = sampled_points(ctx, SAMPLES, self.options.seed + 2)
+        Z = self._slacks_raised(ctx, Z, self.ev.rows(ctx, Z))
+        return Z[self._ranked(ctx, lin, Z)]
+
+    def _ranked(self, ctx: StepContext, lin: LinearModel, Z: np.ndarray) -> np.ndarray:
+        """The order of the points ``Z``: those where every row holds first, nearest to
+        ``z0`` (scaled) first; then the others by their worst row (normalised by the probe's
+        gradient norms), highest first; non-finite last."""
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             worst = np.min(self.ev.rows(ctx, Z) / np.where(lin.norms > 0, lin.norms, 1.0), axis=1)
+            dist = np.linalg.norm((Z - ctx.z0[None, :]) / ctx.D[None, :], axis=1)
         worst = np.where(np.isfinite(worst), worst, -np.inf)
         held = np.flatnonzero(worst >= 0)
-        rest = np.argsort(-worst[worst < 0], kind="stable")
-        order = np.concatenate([held, np.flatnonzero(worst < 0)[rest]])
-        return Z[order[:FAR_STARTS]]
+        rest = np.flatnonzero(~(worst >= 0))
+        return np.concatenate([
+            held[np.argsort(dist[held], kind="stable")],
+            rest[np.argsort(-worst[rest], kind="stable")],
+        ])  # fmt: skip
 
     def _slacks_raised(self, ctx: StepContext, Z: np.ndarray, G: np.ndarray) -> np.ndarray:
         """``Z (P, nz)`` with each slack row's extra raised by the row's shortfall in ``G``
@@ -452,6 +470,27 @@ HOLD_POINTS = 32  # the points between z0 and a feasible start that StepSolver._
 FAR_REACHES = (10.0, 100.0)  # scaled units from z0 of the far candidates
 FAR_MULTIPLES = (10.0, 100.0, 1000.0)  # ... and multiples of the linearised violation
 FAR_STARTS = 3  # the far candidates the search starts from, at most
+
+
+SAMPLES = 256  # the random points StepSolver._sampled_starts ranks
+
+
+def sampled_points(ctx: StepContext, n: int, seed: int) -> np.ndarray:
+    """``n`` seeded random points ``(n, nz)``: the first half :func:`probe_points` (uniform in
+    the box, within one scaled unit of ``z0`` along a variable no box confines, and midpoints
+    with ``z0``), the second with each such variable moved from ``z0`` by ``10^U(-1, 4)``
+    scaled units either way (clipped to a one-sided bound), the boxed ones uniform."""
+    D, z0, lower, upper = ctx.D, ctx.z0, ctx.lower, ctx.upper
+    half = n // 2
+    near = probe_points(ctx, (half + 1) // 2, seed)[:half]
+    rng = np.random.default_rng(seed)
+    free = ~(np.isfinite(lower) & np.isfinite(upper))
+    U = rng.uniform(0.0, 1.0, (n - half, z0.shape[0]))
+    reach = 10.0 ** rng.uniform(-1.0, 4.0, U.shape) * np.where(U < 0.5, -1.0, 1.0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        boxed = lower * (1.0 - U) + upper * U
+        far = np.where(free[None, :], z0[None, :] + reach * D[None, :], boxed)
+    return np.vstack([near, np.clip(far, lower, upper)])
 
 
 def far_candidates(ctx: StepContext, lin: LinearModel, least: np.ndarray | None) -> np.ndarray:
