@@ -46,6 +46,21 @@ def test_a_short_run_writes_every_key(fuzz, tmp_path):
     assert data["timing"]["per_step_ms"] > 0
 
 
+def test_the_engines_agree_exactly_when_their_arithmetic_does(fuzz, tmp_path):
+    """With the problems' tanh from the C library on both engines (``--libm-tanh``: NumPy's
+    SIMD tanh rounds differently from the libm tanh Numba calls), every step has the same
+    status, QP count, starts and u on both: each algorithm exists once, and the engines'
+    differences in the default runs are the user functions' rounding, not the library's."""
+    out = tmp_path / "fuzz.json"
+    assert fuzz.main(["--steps", "80", "--seed", "404", "--libm-tanh", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["libm_tanh"] is True
+    dis = data["disagreements"]
+    assert dis["steps_compared"] == 80
+    assert set(dis) == {"steps_compared", "max_du_scaled"}, dis  # no kind of difference counted
+    assert dis["max_du_scaled"] == 0.0
+
+
 def test_a_problem_is_rebuilt_from_its_seed_and_index(fuzz):
     a, b = fuzz.build_problem(7, 11), fuzz.build_problem(7, 11)
     assert a.family == b.family and a.features == b.features

@@ -409,9 +409,11 @@ class StepSolver:
     ) -> tuple[Verdict, int]:
         """A feasible SQP end point with a row below zero (within the check's tolerance: SQP
         stopped at its resolution, or converged on the boundary): one QP on the rows' tangent
-        model there, every row kept ``margin * tol`` inside (the back-off), within
-        ``TINY_STEP`` scaled units of ``v`` (a local correction: SQP's resolution, never a
-        jump to another part of the feasible set). Its point, checked, replaces ``v`` when it
+        model there, every row kept ``margin * tol`` inside (the back-off): the point nearest
+        ``v`` in the cost's metric, within ``TINY_STEP`` scaled units of it (a local
+        correction no longer than needed, so that the tangent holds -- the cheapest such
+        point can sit at the trust region's edge, across a kink; never a jump to another part
+        of the feasible set). Its point, checked, replaces ``v`` when it
         is feasible and its worst row (normalised) is higher -- ``>= 0`` up to rounding
         whenever the tightened rows admit a point that near. Returns the point kept and the
         QPs solved (0 or 1)."""
@@ -425,7 +427,9 @@ class StepSolver:
         near = v.z / D
         lbs = np.maximum(ctx.lbs, near - TINY_STEP)
         ubs = np.minimum(ctx.ubs, near + TINY_STEP)
-        sol = solve_qp(self.H, ctx.fs, A, b + opts.margin * opts.tol, lbs, ubs)
+        # the nearest such point to v (not the cheapest: a step no longer than needed keeps
+        # the tangent exact; the cost pulled it to the region's edge, across a kink)
+        sol = solve_qp(self.H, -(self.H @ near), A, b + opts.margin * opts.tol, lbs, ubs)
         if sol.status != "optimal":
             return v, 1
         w = verify(ctx, self.ev, sol.z * D, opts)
