@@ -1034,6 +1034,8 @@ def main(argv: list[str] | None = None) -> int:
     st.steps, st.index = 0, args.first_problem
 
     def stop(signum: int, frame: Any) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal (`timeout` passes its
+            signal.signal(sig, signal.SIG_IGN)  # own on) must not cut the report's writing
         raise KeyboardInterrupt
 
     before = {}

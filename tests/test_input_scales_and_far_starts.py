@@ -105,3 +105,26 @@ def test_a_row_that_rises_past_a_fold_is_found_far_on_the_other_side(s):
     psi = 0.5 - DT * (19.0 - (u - 2.0) ** 2)
     assert psi >= -1e-12, (u, psi)
     assert u == pytest.approx(2.0 + math.sqrt(14.0), rel=1e-6)
+
+
+def test_prepare_reads_the_scale():
+    flt = _filter(_saturating_step, "lower", 1e-6)
+    flt.prepare([0.9, 1e-6])
+    assert 1e-9 <= flt.scaling[0] <= 1e-6, flt.scaling
+
+
+@pytest.mark.parametrize("s", (1e-8, 1e8))
+def test_reading_the_scale_keeps_the_compiled_engine(s):
+    """The compiled engine compares its first batch of rows with the host's once; the scale
+    is read at moves up to 1e12, where the two round differently (NumPy's tanh against the C
+    library's): the probe comes first, so that comparison is made at the step's own points
+    and the filter stays on its engine, without a warning."""
+    import warnings
+
+    flt = _filter(_saturating_step, "none", s)
+    engine = flt.engine
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", dtcbf.EngineWarning)
+        flt.solve([0.9, s], [2.0 * s])
+        flt.solve([0.5, s], [-3.0 * s])
+    assert flt.engine == engine

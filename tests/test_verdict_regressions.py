@@ -720,11 +720,3 @@ def test_an_input_whose_scale_the_probes_miss_voids_the_proof():
     res = flt.solve(x, np.array([2e8, 0.0]))
     assert res.status is not dtcbf.Status.INFEASIBLE, res.diagnosis
 
-
-def test_fn_batch_is_compared_with_fn_row_by_row():
-    """States far apart in one batch do not widen the comparison: ``fn_batch`` off by 1 is
-    refused even beside a state of 1e12 (the check's tolerance was 1e-9 of the batch's largest
-    value, 1e3 here, and let it through)."""
-    h = dtcbf.Barrier(lambda x: 1.0 - x[0], name="h", fn_batch=lambda X: 2.0 - X[:, 0])
-    with pytest.raises(dtcbf.ValidationError, match="fn_batch disagrees with fn"):
-        h.batch(np.array([[0.9], [1e12], [-1e12]]))

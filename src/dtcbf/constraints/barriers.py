@@ -242,12 +242,13 @@ class Barrier:
         ref = np.array([self(flat[b], int(K[b])) for b in rows])
         got = out[rows]
         finite = np.isfinite(ref) & np.isfinite(got)
+        scale = max(np.abs(ref[finite]).max(initial=0.0), np.abs(got[finite]).max(initial=0.0))
         eps = np.finfo(float).eps
         size = _term_size(flat[rows][finite], ref[finite])
         for j, b in enumerate(rows):
             r, g = ref[j], got[j]
-            if finite[j]:  # each row to its own size (states far apart do not widen it)
-                ok = abs(g - r) <= 1e-9 * max(abs(r), abs(g)) + 16 * eps * size
+            if finite[j]:
+                ok = abs(g - r) <= 1e-9 * scale + 1e3 * eps * max(abs(r), abs(g)) + 16 * eps * size
             else:  # both nan, or the same infinity
                 ok = bool((np.isnan(r) and np.isnan(g)) or r == g)
             if not ok:

@@ -201,6 +201,9 @@ class SafetyFilter:
         (:func:`~dtcbf.filter.scaling.inferred_scales`, at this step's state)."""
         which, self._unscaled = self._unscaled, np.zeros_like(self._unscaled)
         ctx = self._constants.context(x, k, aux, u_nom)
+        # the probe first, as every step's first evaluation: the compiled engine compares its
+        # first finite batch with the host's, which at moves of 1e12 would differ in rounding
+        self._probe(ctx)
         D = inferred_scales(ctx, self._evaluator, which, self._constants.D)
         if not np.array_equal(D, self._constants.D):
             self._use_scaling(D)
@@ -336,7 +339,9 @@ class SafetyFilter:
 
     def prepare(self, x: Any, k: int = 0) -> None:
         """Do now what the first solve would do once: compile (or load from the cache) the
-        engine's kernels, check the relative degrees at ``x`` (when enabled), and solve one step
+        engine's kernels, read the scales of inputs no box or ``input_scale`` scales
+        (:mod:`dtcbf.filter.scaling`, at ``x`` with the clipped zero input), check the
+        relative degrees at ``x`` (when enabled), and solve one step
         at ``x`` twice without committing it (the first checks the compiled rows against the
         host's and makes the compiled paths, the second makes their first call). A control loop
         that calls this first has no slow first step."""
@@ -387,14 +392,14 @@ class SafetyFilter:
             x, u_nom = self._inputs(x, u_nom)
         k = step_index(k)
         commit = as_flag(commit, "commit")
+        if self._config.check_relative_degree and not self._rd_checked:
+            x, u_nom = self._inputs(x, u_nom)
+            self.check_relative_degree(x, k)
         aux = self._aux(aux)
         if self._unscaled.any():
             x, u_nom = self._inputs(x, u_nom)
             self._read_scales(x, k, aux, u_nom)
             fast = self._fast
-        if self._config.check_relative_degree and not self._rd_checked:
-            x, u_nom = self._inputs(x, u_nom)
-            self.check_relative_degree(x, k)
         first = fast.run(ev, self.options, x, k, aux, u_nom)
         if first is None or first[0] == REDO:
             if plain:
