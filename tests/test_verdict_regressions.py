@@ -719,4 +719,3 @@ def test_an_input_whose_scale_the_probes_miss_voids_the_proof():
     assert flt.rows_at(x, np.array([1e8, np.pi / dt * s, 0.5]))[0] > 0.1  # a feasible input
     res = flt.solve(x, np.array([2e8, 0.0]))
     assert res.status is not dtcbf.Status.INFEASIBLE, res.diagnosis
-
