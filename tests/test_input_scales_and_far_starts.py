@@ -128,3 +128,17 @@ def test_reading_the_scale_keeps_the_compiled_engine(s):
         flt.solve([0.9, s], [2.0 * s])
         flt.solve([0.5, s], [-3.0 * s])
     assert flt.engine == engine
+
+
+def test_a_clfs_squared_norm_is_the_same_bits_on_both_engines(rng):
+    """The rate ``c3 ||x||^2`` is summed entry by entry on the host, in the compiled engine's
+    order (a BLAS dot summed it in another, so the CLF rows differed in their last bits and
+    the search could take another path on the other engine)."""
+    nx = 40
+    system = dtcbf.LinearSystem(np.eye(nx), np.eye(nx)[:, :1])
+    clf = dtcbf.CLF(lambda x: x[0] * x[0] + x[1] * x[1], c3=0.37, rate="norm")
+    filters = [dtcbf.SafetyFilter(system, [], clf=clf, engine=e) for e in ("host", "compiled")]
+    for _ in range(20):
+        x = rng.standard_normal(nx) * 10.0 ** rng.uniform(-3, 3, nx)
+        g = [f.rows_at(x, np.array([0.3, 0.0])) for f in filters]
+        assert np.array_equal(g[0], g[1]), (x, g)

@@ -325,8 +325,11 @@ class LyapunovValue:
         every row, or ``None``: 0)."""
         k = np.zeros(1, dtype=np.int64) if K is None else np.asarray(K).reshape(-1)
         e = self.clf.error(X, k)  # one time: x_ref(k) read once
-        if self.norm:
-            return np.array([float(r @ r) for r in e])
+        if self.norm:  # summed entry by entry, in order, as the compiled engine does (a
+            acc = np.zeros(e.shape[0])  # BLAS dot sums in another order: other last bits)
+            for q in range(e.shape[1]):
+                acc = acc + e[:, q] * e[:, q]
+            return acc
         v = self.clf.values(e, np.full(X.shape[0], k[0]) if k.size == 1 else k)
         return -v if self.negate else v
 
