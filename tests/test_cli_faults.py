@@ -224,10 +224,15 @@ def test_interrupt_at_any_moment_keeps_the_contract(tmp_path, delays):
     assert cli.main(["reproduce", "hocbf", "--set", "arm.steps=25", "--out", str(out)]) == 0
     code, err = _interrupt_at(out, list(delays), steps=300, start=start, sig=sig)
     if code == -sig:
-        # the signal came before the interpreter could run any of the command (its start-up
-        # alone takes ~0.1 s, longer on a loaded machine): the default action ended it, and
-        # nothing of the earlier results may have been touched
-        assert err == "", err
+        # the signal came before the command's handler was installed, on the first line of
+        # main(): during the interpreter's start-up (the default action, silent) or while the
+        # cli module's first imports ran (Python's own KeyboardInterrupt; ~0.1 s alone, 0.14 s
+        # seen on a loaded CI machine). No code of the command ran: nothing of the earlier
+        # results may have been touched
+        before_main = err == "" or (
+            err.rstrip().endswith("KeyboardInterrupt") and ", in main" not in err
+        )
+        assert before_main, err
         summary = check_folder(out / "hocbf")
         assert summary is not None and summary["partial"] is False
         assert [r["steps"] for r in summary["runs"]] == [25, 25]
