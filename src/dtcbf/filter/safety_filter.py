@@ -159,12 +159,19 @@ class SafetyFilter:
         # random probes' uniforms (seeded), the box widened by 1e6 units
         self._ev: Evaluator | None = None
         self._use_scaling(np.concatenate([input_scales(cfg), L.extra_scale]))
+        c = self._constants
+        self._results = ResultBuilder(
+            self.blocks, L.nu, L.nx, L.horizon, L.var_names, L.row_names, L.delta_idx,
+            c.lower, c.upper,
+        )  # fmt: skip
         # inputs without input_scale nor a two-sided box: their scale is read off the rows
-        # at the first step (dtcbf.filter.scaling), then kept
-        self._unscaled = np.concatenate([
+        # at the first step (dtcbf.filter.scaling), then kept; None once read (or when there
+        # is none to read: the step tests only this)
+        unscaled = np.concatenate([
             needs_scale(self.u_min, self.u_max, cfg.input_scale is not None),
             np.zeros(L.nz - L.nu, dtype=bool),
         ])  # fmt: skip
+        self._unscaled: np.ndarray | None = unscaled if unscaled.any() else None
         self._rd_checked = False
         self.paths = {"first-pass": 0, "python": 0}
         self.reset()
@@ -172,7 +179,7 @@ class SafetyFilter:
     def _use_scaling(self, D: np.ndarray) -> None:
         """What every step shares, for the scaling ``D``: bounds, weights, the scaled cost,
         the random probes' uniforms (seeded), the box widened by 1e6 units; and what is built
-        on them (the results' builder, the policy, the compiled first pass's state)."""
+        on the scaled cost (the policy, the compiled first pass's state, the step solver)."""
         L = self.layout
         self._constants = c = StepConstants.of(
             lower=np.concatenate([self.u_min, L.extra_lower]),
@@ -180,10 +187,6 @@ class SafetyFilter:
             weight=np.concatenate([np.full(L.nu, self.input_weight), L.extra_weight]),
             x_target=L.extra_target, D=D,
             probe_R=probe_uniforms(self.options.probes, self.nz, self.options.seed),
-        )  # fmt: skip
-        self._results = ResultBuilder(
-            self.blocks, L.nu, L.nx, L.horizon, L.var_names, L.row_names, L.delta_idx,
-            c.lower, c.upper,
         )  # fmt: skip
         self._policy = InfeasibilityPolicy(self._config.policy, L, c.H)
         self._fast = FastPath(L, c)
@@ -199,7 +202,8 @@ class SafetyFilter:
     def _read_scales(self, x: np.ndarray, k: int, aux: tuple[Any, ...], u_nom: np.ndarray) -> None:
         """Once, before the first step: the scales of the inputs that have none
         (:func:`~dtcbf.filter.scaling.inferred_scales`, at this step's state)."""
-        which, self._unscaled = self._unscaled, np.zeros_like(self._unscaled)
+        which, self._unscaled = self._unscaled, None
+        assert which is not None  # called only while a scale is to be read
         ctx = self._constants.context(x, k, aux, u_nom)
         # the probe first, as every step's first evaluation: the compiled engine compares its
         # first finite batch with the host's, which at moves of 1e12 would differ in rounding
@@ -396,7 +400,7 @@ class SafetyFilter:
             x, u_nom = self._inputs(x, u_nom)
             self.check_relative_degree(x, k)
         aux = self._aux(aux)
-        if self._unscaled.any():
+        if self._unscaled is not None:
             x, u_nom = self._inputs(x, u_nom)
             self._read_scales(x, k, aux, u_nom)
             fast = self._fast

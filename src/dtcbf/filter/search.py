@@ -452,12 +452,10 @@ class StepSolver:
         ev, opts = self.ev, self.options
         best, best_cost = None, np.inf
         for v in [verify(ctx, ev, ctx.z0, opts), *evaluated]:
-            z = v.z.copy()
             short = np.maximum(0.0, -v.g[pairs[:, 0]])
             if not (np.isfinite(short).all() and short.any()):
                 continue
-            z[pairs[:, 1]] = np.minimum(z[pairs[:, 1]] + short, ctx.upper[pairs[:, 1]])
-            w = verify(ctx, ev, z, opts)
+            w = verify(ctx, ev, self._slacks_raised(ctx, v.z[None, :], v.g[None, :])[0], opts)
             cost = ctx.cost(w.z[None, :])[0]
             if w.feasible and cost < best_cost:
                 best, best_cost = w, cost
