@@ -491,10 +491,13 @@ def _startup_lines(st: dict[str, Any] | None) -> list[str]:
     if "reproduce_all_cold_s" in st:
         out.append(
             f"dtcbf reproduce all, fresh process: {st['reproduce_all_cold_s']:.1f} s with empty "
-            f"caches, {st['reproduce_all_cached_s']:.1f} s with them filled"
+            f"caches, {st['reproduce_all_cached_s']:.1f} s with them filled, "
+            f"{st.get('reproduce_all_cold_unshipped_s', float('nan')):.1f} s with empty caches "
+            f"and the shipped kernels ignored (shipped kernels apply here: {st.get('shipped')})"
         )
     for key, label in [("user_cold", "empty caches"), ("user_new_structure",
-                        "library cached, new structure"), ("user_warm", "warm caches")]:  # fmt: skip
+                        "library cached, new structure"), ("user_warm", "warm caches"),
+                       ("user_cold_unshipped", "empty caches, shipped kernels ignored")]:  # fmt: skip
         u = st.get(key, {})
         if "error" in u:
             out.append(f"new user's script ({label}): failed: {u['error']}")

@@ -2,13 +2,17 @@
 
 Each figure is measured in fresh processes, as a user meets it:
 
-* ``reproduce_all_cold_s``: ``dtcbf reproduce all`` with empty caches (every kernel of the
-  library and every rows kernel compiled), then ``reproduce_all_cached_s`` again with them;
+* ``reproduce_all_cold_s``: ``dtcbf reproduce all`` with empty caches (the shipped kernels
+  loaded where they apply, ``shipped``; every other kernel compiled), then
+  ``reproduce_all_cached_s`` again with them, and ``reproduce_all_cold_unshipped_s`` with
+  empty caches and the shipped kernels ignored (every kernel compiled);
 * a new user's script (:data:`USER_SCRIPT`: a 4-state Euler unicycle written with NumPy, an
   obstacle HOCBF of order 2 whose barrier reads a settings object's attributes, two speed
   limits) run three times: with empty caches (``cold``), with the library's kernels cached but
   the structure new (``new_structure``: after ``dtcbf warmup`` on a machine), and with both
-  cached (``warm``). Each run reports the seconds to import and build, its first
+  cached (``warm``); and once more with empty caches and the shipped kernels ignored
+  (``user_cold_unshipped``, ``DTCBF_NO_SHIPPED=1``: what a machine the shipped kernels do not
+  apply to meets, :mod:`dtcbf.engines.compiled.shipped`). Each run reports the seconds to import and build, its first
   ``simulate`` of 300 steps, the engine it ran on, ``simulate``'s recorded median step, and a
   plain ``solve`` loop of 300 steps on a second filter without ``prepare()``: its median, its
   largest step from the second on, and the median of the same loop prepared (the steady cost).
@@ -111,7 +115,9 @@ def _user_run(script: Path, env: dict[str, str]) -> dict[str, Any]:
 def measure_startup(reproduce: bool = True) -> dict[str, Any]:
     """The figures of the module docstring, each in fresh processes with caches of their own
     (a temporary ``NUMBA_CACHE_DIR`` and ``DTCBF_CACHE_DIR``)."""
-    doc: dict[str, Any] = {}
+    from .engines.compiled.shipped import manifest
+
+    doc: dict[str, Any] = {"shipped": manifest() is not None}
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"),
                    DTCBF_CACHE_DIR=str(Path(tmp) / "dtcbf"), DTCBF_QUIET="1")  # fmt: skip
@@ -125,6 +131,14 @@ def measure_startup(reproduce: bool = True) -> dict[str, Any]:
         other = Path(tmp) / "user_script_2.py"
         other.write_text(USER_SCRIPT.replace("SHIFT", "10.0"))
         doc["user_new_structure"] = _user_run(other, env)
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"),
+                   DTCBF_CACHE_DIR=str(Path(tmp) / "dtcbf"), DTCBF_QUIET="1",
+                   DTCBF_NO_SHIPPED="1")  # fmt: skip
+        env.pop("DTCBF_ENGINE", None)
+        script = Path(tmp) / "user_script.py"
+        script.write_text(USER_SCRIPT.replace("SHIFT", "0.0"))
+        doc["user_cold_unshipped"] = _user_run(script, env)
     if reproduce:
         with tempfile.TemporaryDirectory() as tmp:
             env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"),
@@ -132,5 +146,8 @@ def measure_startup(reproduce: bool = True) -> dict[str, Any]:
             cmd = [sys.executable, "-m", "dtcbf.cli", "reproduce", "all", "--out", tmp + "/out"]
             doc["reproduce_all_cold_s"], p1 = _run(cmd, env)
             doc["reproduce_all_cached_s"], p2 = _run(cmd, env)
-            doc["reproduce_all_exit"] = [p1.returncode, p2.returncode]
+            env = dict(env, NUMBA_CACHE_DIR=str(Path(tmp) / "numba2"),
+                       DTCBF_CACHE_DIR=str(Path(tmp) / "dtcbf2"), DTCBF_NO_SHIPPED="1")  # fmt: skip
+            doc["reproduce_all_cold_unshipped_s"], p3 = _run(cmd, env)
+            doc["reproduce_all_exit"] = [p1.returncode, p2.returncode, p3.returncode]
     return doc

@@ -15,6 +15,8 @@ from typing import Any
 import numba
 import numpy as np
 
+from .engines.compiled.shipped import ship_module
+
 __all__ = [
     "HELPER_JIT",
     "linear_chain",
@@ -363,3 +365,6 @@ def linear_chain(hs, gains, timed):  # type: ignore[no-untyped-def]
                     a = timed[j, i, b] * a
                 cur[i, b] = (cur[i + 1, b] - now) + a
     return cur[: n - m]
+
+
+ship_module(globals())  # the shipped fallback of Numba's cache (engines.compiled.shipped)

@@ -29,6 +29,8 @@ from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic
 
+from ..engines.compiled.shipped import ship_module
+
 __all__ = ["NativeDAQP", "native", "quadprog", "solve_ge", "VERIFIED", "PRIMAL_TOL"]
 
 #: DAQP versions (major, minor) whose struct layouts were read and match this module's.
@@ -195,3 +197,6 @@ def native() -> NativeDAQP | None:
                 nat = None
             _STATE.append(nat)
     return _STATE[0]
+
+
+ship_module(globals())  # the shipped fallback of Numba's cache (engines.compiled.shipped)

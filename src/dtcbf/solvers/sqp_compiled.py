@@ -29,6 +29,7 @@ import numpy as np
 from numba import carray
 
 from ..engines.compiled.rows_abi import float_pointer, int_pointer, rows_ok
+from ..engines.compiled.shipped import cfunc, ship_module
 from ..numerics import HELPER_JIT, central_stencil, normalise_rows
 from .daqp_native import solve_ge
 
@@ -589,7 +590,7 @@ def load() -> None:
         (i, v, i, v, v, v, v, v, v, v, v, v, f, f, f, f, m, t.int64[:, ::1], i, t.boolean, i, i, v)
     )
     if not _ENTRY:
-        _ENTRY.append(numba.cfunc(ENTRY_SIGNATURE, error_model="numpy", cache=True)(_entry))
+        _ENTRY.append(cfunc(ENTRY_SIGNATURE, _entry, error_model="numpy"))
 
 
 def entry() -> int:
@@ -598,3 +599,6 @@ def entry() -> int:
     so that compiling the first pass does not compile the SQP's code again."""
     load()
     return int(_ENTRY[0].address)
+
+
+ship_module(globals())  # the shipped fallback of Numba's cache (engines.compiled.shipped)

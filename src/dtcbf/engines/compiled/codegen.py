@@ -61,6 +61,7 @@ from .parts import (
     system_part,
 )
 from .rows_abi import adapter_source
+from .shipped import ship
 
 __all__ = ["RowsKernel", "KernelRows", "compile_rows"]
 
@@ -528,7 +529,7 @@ def _compile_kernel(
     else:
         ns, cached = dict(bound), False
         exec(compile(source, "<dtcbf rows kernel>", "exec"), ns)  # noqa: S102 - generated code
-    fn = numba.njit(error_model="numpy", cache=cached)(ns["kernel"])
+    fn = ship(numba.njit(error_model="numpy", cache=cached)(ns["kernel"]))
     ns["kernel_jit"] = fn
     if not (cached and is_cached(fn)):
         for check in checks:

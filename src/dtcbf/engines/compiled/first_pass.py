@@ -46,6 +46,7 @@ from ...numerics import (
 from ...solvers.sqp_compiled import RAISED, daqp_solve, tangent_jacobian
 from .rows_abi import call_address
 from .rows_abi import rows_ok as _rows
+from .shipped import ship_module
 
 __all__ = [
     "SOLVED",
@@ -483,3 +484,6 @@ def load_batch() -> None:
         (i, m, i, m, m, m, m, m, m, m, m, m, m, m3, m3, f, f, f, i, i, i, v, m, f, f, m,
          t.int64[:, ::1], i, f, i, m, t.int64[::1], m)
     )  # fmt: skip
+
+
+ship_module(globals())  # the shipped fallback of Numba's cache (engines.compiled.shipped)

@@ -54,10 +54,14 @@ FORMAT = 1
 
 
 def is_cached(dispatcher: Any) -> bool:
-    """Whether Numba's cache holds a fresh entry for ``dispatcher`` (its index is read; when
-    that cannot be told, ``True``: no second process)."""
+    """Whether Numba's cache, or the shipped folder (:mod:`~dtcbf.engines.compiled.shipped`),
+    holds a fresh entry for ``dispatcher`` (their indexes are read; when that cannot be told,
+    ``True``: no second process)."""
     try:
-        return bool(dispatcher._cache._cache_file._load_index())
+        cache = dispatcher._cache
+        if hasattr(cache, "has_entries"):
+            return bool(cache.has_entries())
+        return bool(cache._cache_file._load_index())
     except Exception:  # noqa: BLE001 - Numba's cache internals: unknown means cached
         return True
 

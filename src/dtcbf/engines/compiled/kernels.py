@@ -21,6 +21,8 @@ from typing import Any
 import numba
 import numpy as np
 
+from .shipped import ship_module
+
 __all__ = [
     "JIT",
     "linear_step",
@@ -266,3 +268,6 @@ def make_manipulator_step(inertia: Any, force: Any) -> tuple[Any, Any, Any]:
 def manipulator_scratch(n):  # type: ignore[no-untyped-def]
     """The floats :func:`make_manipulator_step`'s ``prepare`` writes for ``n`` joints."""
     return 5 * n + n * n + 1
+
+
+ship_module(globals())  # the shipped fallback of Numba's cache (engines.compiled.shipped)

@@ -31,6 +31,8 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
+from .shipped import cfunc
+
 __all__ = [
     "adapter_source",
     "c_entry",
@@ -72,7 +74,7 @@ def c_entry(kernel: Any) -> Any:
         if entry is not None:
             _ADAPTERS.move_to_end(key)
             return entry
-    entry = numba.cfunc(SIGNATURE, error_model="numpy", cache=kernel.cached)(kernel.adapter)
+    entry = cfunc(SIGNATURE, kernel.adapter, cache=kernel.cached, error_model="numpy")
     with _LOCK:
         _ADAPTERS[key] = entry
         while len(_ADAPTERS) > 256:
