@@ -574,18 +574,15 @@ def _entry(  # type: ignore[no-untyped-def]
 
 
 _I, _F = numba.types.int64, numba.types.float64
-#: :func:`_entry`'s C signature: every argument an int64 (addresses, sizes, flags) but
-#: ``tol``, ``margin``, ``grad_step`` and ``hess_step``.
+#: :func:`_entry`'s C signature: int64s (addresses, sizes, flags) but the four floats.
 ENTRY_SIGNATURE = _I(*([_I] * 17), _F, _F, _F, _F, *([_I] * 12))
 _ENTRY: list[Any] = []
 
 
 def load() -> None:
-    """Load :func:`sqp_kernel` and its C entry (from Numba's cache, or compiling them on a new
-    machine) before a step needs them."""
+    """Load :func:`sqp_kernel` and its C entry (from a cache, or compiled) before a step."""
     t = numba.types
-    v, m = t.float64[::1], t.float64[:, ::1]
-    f, i = t.float64, t.int64
+    v, m, f, i = t.float64[::1], t.float64[:, ::1], t.float64, t.int64
     sqp_kernel.compile(
         (i, v, i, v, v, v, v, v, v, v, v, v, f, f, f, f, m, t.int64[:, ::1], i, t.boolean, i, i, v)
     )
@@ -594,9 +591,8 @@ def load() -> None:
 
 
 def entry() -> int:
-    """The address of :func:`sqp_kernel`'s C entry (:func:`_entry`), loaded first: the compiled
-    first pass calls the SQP through it (:func:`~dtcbf.engines.compiled.rows_abi.call_address`),
-    so that compiling the first pass does not compile the SQP's code again."""
+    """The address of :func:`sqp_kernel`'s C entry, loaded first: the compiled first pass calls
+    the SQP through it (``rows_abi.call_address``), so as not to compile the SQP's code again."""
     load()
     return int(_ENTRY[0].address)
 

@@ -57,11 +57,10 @@ def is_cached(dispatcher: Any) -> bool:
     """Whether Numba's cache, or the shipped folder (:mod:`~dtcbf.engines.compiled.shipped`),
     holds a fresh entry for ``dispatcher`` (their indexes are read; when that cannot be told,
     ``True``: no second process)."""
+    from .shipped import cache_of
+
     try:
-        cache = dispatcher._cache
-        if hasattr(cache, "has_entries"):
-            return bool(cache.has_entries())
-        return bool(cache._cache_file._load_index())
+        return bool(cache_of(dispatcher).has_entries())
     except Exception:  # noqa: BLE001 - Numba's cache internals: unknown means cached
         return True
 

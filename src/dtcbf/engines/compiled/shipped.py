@@ -59,7 +59,11 @@ class ShippedCache(FunctionCache):
     def __init__(self, py_func: Any) -> None:
         super().__init__(py_func)
         self._module = py_func.__module__
+        self._cache_file = _Index(self._cache_path, self._impl.filename_base, self._stamp())
         _ATTACHED.append(self)
+
+    def _stamp(self) -> Any:
+        return self._impl.locator.get_source_stamp()
 
     def _load_overload(self, sig: Any, target_context: Any) -> Any:
         data = super()._load_overload(sig, target_context)
@@ -77,27 +81,24 @@ class ShippedCache(FunctionCache):
 
     def has_entries(self) -> bool:
         """Whether Numba's cache or the shipped folder holds a fresh entry for the function."""
-        if self._cache_file._load_index():
+        if self._cache_file.entries():
             return True
         shipped = self._shipped_file()
-        return shipped is not None and bool(shipped._load_index())
+        return shipped is not None and bool(shipped.entries())
 
-    def _shipped_file(self) -> IndexDataCacheFile | None:
+    def _shipped_file(self) -> _Index | None:
         if _disabled() or (not self._module.startswith(FINGERPRINTED) and manifest() is None):
             return None
         folder = FOLDER / "numba" / self._module
         if not folder.is_dir():
             return None
-        return IndexDataCacheFile(
-            cache_path=str(folder), filename_base=self._impl.filename_base,
-            source_stamp=self._impl.locator.get_source_stamp(),
-        )  # fmt: skip
+        return _Index(str(folder), self._impl.filename_base, self._stamp())
 
     def export(self, root: Path) -> int:
         """Copy this function's entries from Numba's cache to ``root``'s layout of the shipped
         folder: the number of data files copied."""
-        index = Path(self._cache_file._index_path)
-        overloads = self._cache_file._load_index()
+        index = self._cache_file.index_path()
+        overloads = self._cache_file.entries()
         if not overloads:
             return 0
         folder = root / "numba" / self._module
@@ -108,15 +109,36 @@ class ShippedCache(FunctionCache):
         return len(set(overloads.values()))
 
 
+class _Index(IndexDataCacheFile):
+    """Numba's index and data files of one function, with the two reads used here named."""
+
+    def entries(self) -> dict[Any, str]:
+        """The fresh entries (key -> data file); empty when stale or absent."""
+        return dict(self._load_index())
+
+    def index_path(self) -> Path:
+        return Path(self._index_path)
+
+
 def _portable(codegen: Any) -> tuple[str, str, str]:
-    return (codegen._llvm_module.triple, *PORTABLE_CPU)
+    return (codegen.magic_tuple()[0], *PORTABLE_CPU)
+
+
+def cache_of(compiled: Any) -> Any:
+    """The cache of a Numba dispatcher or ``CFunc`` (Numba keeps it private: read here only)."""
+    return compiled._cache
+
+
+def _give_cache(compiled: Any, py_func: Any) -> Any:
+    compiled._cache = ShippedCache(py_func)  # what enable_caching() does, with ours
+    return compiled
 
 
 def ship(dispatcher: Any) -> Any:
     """Give a ``cache=True`` Numba dispatcher the shipped fallback (before it compiles);
     returned for use as a decorator's last step."""
-    if isinstance(dispatcher._cache, FunctionCache):
-        dispatcher._cache = ShippedCache(dispatcher.py_func)
+    if isinstance(cache_of(dispatcher), FunctionCache):
+        _give_cache(dispatcher, dispatcher.py_func)
     return dispatcher
 
 
@@ -135,8 +157,7 @@ def cfunc(signature: Any, fn: Any, cache: bool = True, **options: Any) -> Any:
         return numba.cfunc(signature, **options)(fn)
     from numba.core import sigutils
 
-    res = CFunc(fn, sigutils.normalize_signature(signature), locals={}, options=options)
-    res._cache = ShippedCache(fn)  # type: ignore[attr-defined]  # CFunc.enable_caching, ours
+    res = _give_cache(CFunc(fn, sigutils.normalize_signature(signature), {}, options), fn)
     res.compile()
     return res
 
