@@ -322,6 +322,34 @@ def normalise_rows(g, J, z, D, norms, live):  # type: ignore[no-untyped-def]
     return A, b
 
 
+@numba.njit(error_model="numpy", cache=True)
+def backoff_data(g, J, z, D, lbs, ubs, H, tight, tiny, norms, live):  # type: ignore[no-untyped-def]
+    """The back-off's QP at a feasible point ``z`` with a row below zero (the rows' tangent
+    ``g``, ``J`` there, unscaled; :meth:`dtcbf.filter.search.StepSolver._backed_off`, and the
+    compiled first pass): the live rows normalised (:func:`normalise_rows`, writing ``norms``
+    and ``live``) and tightened by ``tight``, the scaled bounds ``lbs``/``ubs`` within
+    ``tiny`` scaled units of ``z``, and the linear term of the point nearest ``z`` in the
+    cost's metric ``H``: ``(A, b, f, lb, ub)`` for ``min 0.5 zeta'H zeta + f'zeta``."""
+    A, b = normalise_rows(g, J, z, D, norms, live)
+    for i in range(b.shape[0]):
+        b[i] += tight
+    nz = D.shape[0]
+    near = np.empty(nz)
+    lb = np.empty(nz)
+    ub = np.empty(nz)
+    f = np.empty(nz)
+    for i in range(nz):
+        near[i] = z[i] / D[i]
+        lb[i] = max(lbs[i], near[i] - tiny)
+        ub[i] = min(ubs[i], near[i] + tiny)
+    for i in range(nz):
+        s = 0.0
+        for j in range(nz):
+            s += H[i, j] * near[j]
+        f[i] = -s
+    return A, b, f, lb, ub
+
+
 _WARM = [False]
 
 
@@ -342,6 +370,7 @@ def warm_up() -> None:
     rounding_step(one, one, np.empty(1))
     rounding_noise(one, one, one, two, one, np.empty(1))
     normalise_rows(one, two, one, one, np.empty(1), flag)
+    backoff_data(one, two, one, one, -one, one, two, 1e-9, 1e-6, np.empty(1), flag)
     _WARM[0] = True
 
 

@@ -25,9 +25,10 @@ import numpy as np
 
 from ..engines.host import affinity, box_vertices, probe_points
 from ..engines.protocol import Evaluator
+from ..numerics import backoff_data
 from ..options import FilterOptions
 from ..solvers.qp import solve_qp
-from ..solvers.sqp import min_max_violation, normalised_rows, sqp
+from ..solvers.sqp import min_max_violation, sqp
 from ..solvers.sqp_compiled import TINY_STEP
 from .infeasibility import best_over_box
 from .layout import ProblemLayout
@@ -423,13 +424,14 @@ class StepSolver:
         g, J = self.ev.tangent(ctx, v.z, opts.grad_step)
         if not (np.isfinite(g).all() and np.isfinite(J).all()):
             return v, 0
-        norms, _, A, b = normalised_rows(g, J, v.z, D)
-        near = v.z / D
-        lbs = np.maximum(ctx.lbs, near - TINY_STEP)
-        ubs = np.minimum(ctx.ubs, near + TINY_STEP)
+        norms, live = np.empty(g.shape[0]), np.empty(g.shape[0], dtype=np.bool_)
         # the nearest such point to v (not the cheapest: a step no longer than needed keeps
-        # the tangent exact; the cost pulled it to the region's edge, across a kink)
-        sol = solve_qp(self.H, -(self.H @ near), A, b + opts.margin * opts.tol, lbs, ubs)
+        # the tangent exact; the cost pulled it to the region's edge, across a kink); the
+        # QP's data by the compiled first pass's own code (the same point bit for bit)
+        c = [np.ascontiguousarray(a, dtype=float) for a in (g, J, v.z, D, ctx.lbs, ctx.ubs, self.H)]
+        A, b, f, lbs, ubs = backoff_data(c[0], c[1], c[2], c[3], c[4], c[5], c[6],
+                                         opts.margin * opts.tol, TINY_STEP, norms, live)  # fmt: skip
+        sol = solve_qp(self.H, f, A, b, lbs, ubs)
         if sol.status != "optimal":
             return v, 1
         w = verify(ctx, self.ev, sol.z * D, opts)

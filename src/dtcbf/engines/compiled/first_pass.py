@@ -33,6 +33,7 @@ import numpy as np
 from ...numerics import (
     HELPER_JIT,
     affinity_kernel,
+    backoff_data,
     clip_to_box,
     normalise_rows,
     probe_design,
@@ -43,7 +44,7 @@ from ...numerics import (
     rows_hold,
     stencil_jacobian,
 )
-from ...solvers.sqp_compiled import RAISED, daqp_solve, tangent_jacobian
+from ...solvers.sqp_compiled import RAISED, TINY_STEP, daqp_solve, solved, tangent_jacobian
 from .rows_abi import call_address
 from .rows_abi import rows_ok as _rows
 from .shipped import ship_module
@@ -279,10 +280,10 @@ def _affine_rows_admit(qp, settings, A, b, live, affine_f, H, fs, lbs, ubs, tol)
 
 
 @numba.njit(**HELPER_JIT)
-def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok, xs):  # type: ignore[no-untyped-def]
+def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok, xs, Ju):  # type: ignore[no-untyped-def]
     """The full check of :func:`dtcbf.filter.verify.verify` at ``zc`` (the rows, their
     prediction into ``xs``, the tangent stencil's gradients, the rounding noise), writing ``g``,
-    ``norms``, ``tols`` and ``rows_ok``: :data:`REDO` (the rows kernel raised, or the
+    ``norms``, ``tols``, ``rows_ok`` and the tangent's Jacobian ``Ju`` (unscaled): :data:`REDO` (the rows kernel raised, or the
     prediction is not finite: the host's step names it), else :data:`SOLVED` when every row
     holds and :data:`PROBED` when one does not."""
     nz, nx, nrows = D.shape[0], x.shape[0], g.shape[0]
@@ -330,10 +331,60 @@ def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, ro
     rounding_noise(g, Gt[2 * nz], Gt[2 * nz + 1], Jz, s, noise)  # Jz still unscaled here
     for r in range(nrows):
         for i in range(nz):
+            Ju[r, i] = Jz[r, i]
             v = Jz[r, i] * D[i]
             Jz[r, i] = v if abs(v) < np.inf else 0.0
     row_norms_kernel(Jz, norms)
     return SOLVED if rows_hold(g, norms, mag, noise, tol, tols, rows_ok) else PROBED
+
+
+@numba.njit(**HELPER_JIT)
+def _backed_off(  # type: ignore[no-untyped-def]
+    rows, x, k, aux, P, D, H, lower, upper, lbs, ubs, grad_step, tol, margin, zc, g, norms,
+    tols, rows_ok, excess, Ju, xs, qp, settings,
+):  # fmt: skip
+    """:meth:`dtcbf.filter.search.StepSolver._backed_off` at the feasible SQP end point ``zc``
+    with a row below zero (its check's ``g``, ``norms``, ``Ju``): the QP of
+    :func:`~dtcbf.numerics.backoff_data`, its point checked, and kept -- written into ``zc``,
+    ``g``, ``norms``, ``tols``, ``rows_ok``, ``excess`` and ``xs`` -- when it is feasible and
+    its worst row (normalised) is higher; else ``zc`` stays, as on the Python path (a
+    feasible set thinner than the back-off). ``(outcome, QPs)``: :data:`SOLVED`, or
+    :data:`REDO` when the rows kernel raised."""
+    nz, nrows = D.shape[0], g.shape[0]
+    for r in range(nrows):
+        if not abs(g[r]) < np.inf:
+            return SOLVED, 0
+        for i in range(nz):
+            if not abs(Ju[r, i]) < np.inf:
+                return SOLVED, 0
+    scale = np.empty(nrows)
+    live = np.empty(nrows, dtype=np.bool_)
+    A, b, f, lb, ub = backoff_data(g, Ju, zc, D, lbs, ubs, H, margin * tol, TINY_STEP, scale,
+                                   live)  # fmt: skip
+    flag, zeta, _ = daqp_solve(qp, settings, H, f, A, b, lb, ub)
+    if not solved(flag):
+        return SOLVED, 1
+    worst = 0.0
+    for r in range(nrows):
+        if not scale[r] > 0:
+            scale[r] = 1.0
+        worst = min(worst, g[r] / scale[r])
+    z, zw, ew = np.empty(nz), np.empty(nz), np.empty(excess.shape[0])
+    for i in range(nz):
+        z[i] = zeta[i] * D[i]
+    gw, nw, tw = np.empty(nrows), np.empty(nrows), np.empty(nrows)
+    ok_w, xw = np.empty(nrows, dtype=np.bool_), np.empty(xs.shape)
+    bounds_ok = clip_to_box(z, lower, upper, tol, D, ew, zw)
+    verdict = _tangent_check(rows, x, k, aux, P, zw, D, grad_step, tol, gw, nw, tw, ok_w, xw,
+                             np.empty(Ju.shape))  # fmt: skip
+    if verdict == REDO:
+        return REDO, 1
+    lowest = np.inf
+    for r in range(nrows):
+        lowest = min(lowest, gw[r] / scale[r])
+    if bounds_ok and verdict == SOLVED and lowest > worst:
+        zc[:], g[:], norms[:], tols[:], rows_ok[:], excess[:], xs[:] = zw, gw, nw, tw, ok_w, ew, xw
+    return SOLVED, 1
 
 
 @numba.njit(**HELPER_JIT)
@@ -379,16 +430,24 @@ def _curved(  # type: ignore[no-untyped-def]
         return PROBED
     bounds_ok = clip_to_box(z, lower, upper, tol, D, excess, zc)
     rows_ok = np.empty(nrows, dtype=np.bool_)
+    Ju = np.empty((nrows, nz))
     verdict = _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, rows_ok,
-                             xs)  # fmt: skip
+                             xs, Ju)  # fmt: skip
     if verdict == REDO:
         return REDO
     if not (bounds_ok and verdict == SOLVED):
         return PROBED
+    for r in range(nrows):
+        if g[r] < 0:  # within the tolerance only: backed off as the Python path does
+            verdict, qps = _backed_off(rows, x, k, aux, P, D, H, lower, upper, lbs, ubs,
+                                       grad_step, tol, margin, zc, g, norms, tols, rows_ok,
+                                       excess, Ju, xs, qp, settings)  # fmt: skip
+            iterations += qps
+            if verdict == REDO:
+                return REDO
+            break
     violation, input_violation = 0.0, 0.0
     for r in range(nrows):
-        if g[r] < 0:  # within the tolerance only: the Python path backs it off (search.py)
-            return PROBED
         rows_ok_f[r] = 1.0
         violation = max(violation, -g[r])
     for i in range(nu):
