@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import dtcbf
@@ -57,6 +57,10 @@ def test_a_kink_at_the_returned_input_does_not_widen_the_tolerance(short):
     a=st.floats(0.05, 2.0), kink=st.floats(-1.5, 1.5), gamma=st.floats(0.1, 0.9),
     short=st.floats(1e-10, 1e-3),
 )  # fmt: skip
+# found by this test: SQP ended 1e-7 before the kink, psi -1e-10 within the tolerance; the
+# back-off's QP point did not rise (its tangent straddles the kink), so it goes on along the
+# same direction, twice as long each time (fails on the previous code, both engines)
+@example(a=1.0, kink=1.1114582487322618e-07, gamma=0.5, short=1e-10)
 def test_kinked_steps_feasible_means_psi_at_least_zero(a, kink, gamma, short):
     """Random kinks with the optimum just past them: the verdict is feasible (a point exists
     past the kink, in the box) and the true row at the returned input is >= -(rounding)."""

@@ -414,7 +414,9 @@ class StepSolver:
         ``v`` in the cost's metric, within ``TINY_STEP`` scaled units of it (a local
         correction no longer than needed, so that the tangent holds -- the cheapest such
         point can sit at the trust region's edge, across a kink; never a jump to another part
-        of the feasible set). Its point, checked, replaces ``v`` when it
+        of the feasible set); where its point is not better (a kink within the step: the rows
+        did not rise as their tangent said), the same direction twice as long each time, to
+        the trust region's edge. The first such point, checked, replaces ``v`` when it
         is feasible and its worst row (normalised) is higher -- ``>= 0`` up to rounding
         whenever the tightened rows admit a point that near. Returns the point kept and the
         QPs solved (0 or 1)."""
@@ -434,11 +436,21 @@ class StepSolver:
         sol = solve_qp(self.H, f, A, b, lbs, ubs)
         if sol.status != "optimal":
             return v, 1
-        w = verify(ctx, self.ev, sol.z * D, opts)
-        evaluated.append(w)
         scale = np.where(norms > 0, norms, 1.0)
         worst = min(0.0, float(np.min(v.g / scale)))
-        return (w if w.feasible and float(np.min(w.g / scale)) > worst else v), 1
+        near = c[2] / c[3]
+        d, factor = sol.z - near, 1.0
+        span = float(np.max(np.abs(d)))
+        while True:  # the QP's point, then -- where the rows did not rise as their tangent
+            # said (a kink within the step) -- the same direction twice as long each time, to
+            # the trust region's edge (the compiled first pass's _backed_off alike)
+            w = verify(ctx, self.ev, sol.z * D if factor == 1.0 else (near + factor * d) * D, opts)
+            evaluated.append(w)
+            if w.feasible and float(np.min(w.g / scale)) > worst:
+                return w, 1
+            factor *= 2.0
+            if not 0.0 < span * factor <= TINY_STEP:
+                return v, 1
 
     def _restored(
         self, ctx: StepContext, evaluated: list[Verdict], row_scale: np.ndarray

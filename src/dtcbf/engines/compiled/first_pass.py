@@ -347,8 +347,9 @@ def _backed_off(  # type: ignore[no-untyped-def]
     with a row below zero (its check's ``g``, ``norms``, ``Ju``): the QP of
     :func:`~dtcbf.numerics.backoff_data`, its point checked, and kept -- written into ``zc``,
     ``g``, ``norms``, ``tols``, ``rows_ok``, ``excess`` and ``xs`` -- when it is feasible and
-    its worst row (normalised) is higher; else ``zc`` stays, as on the Python path (a
-    feasible set thinner than the back-off). ``(outcome, QPs)``: :data:`SOLVED`, or
+    its worst row (normalised) is higher -- else the same direction twice as long each time,
+    to the trust region's edge (a kink within the step); else ``zc`` stays, as on the Python
+    path (a feasible set thinner than the back-off). ``(outcome, QPs)``: :data:`SOLVED`, or
     :data:`REDO` when the rows kernel raised."""
     nz, nrows = D.shape[0], g.shape[0]
     for r in range(nrows):
@@ -370,21 +371,38 @@ def _backed_off(  # type: ignore[no-untyped-def]
             scale[r] = 1.0
         worst = min(worst, g[r] / scale[r])
     z, zw, ew = np.empty(nz), np.empty(nz), np.empty(excess.shape[0])
+    near, d, span, factor = np.empty(nz), np.empty(nz), 0.0, 1.0
     for i in range(nz):
-        z[i] = zeta[i] * D[i]
+        near[i] = zc[i] / D[i]
+        d[i] = zeta[i] - near[i]
+        span = max(span, abs(d[i]))
     gw, nw, tw = np.empty(nrows), np.empty(nrows), np.empty(nrows)
     ok_w, xw = np.empty(nrows, dtype=np.bool_), np.empty(xs.shape)
-    bounds_ok = clip_to_box(z, lower, upper, tol, D, ew, zw)
-    verdict = _tangent_check(rows, x, k, aux, P, zw, D, grad_step, tol, gw, nw, tw, ok_w, xw,
-                             np.empty(Ju.shape))  # fmt: skip
-    if verdict == REDO:
-        return REDO, 1
-    lowest = np.inf
-    for r in range(nrows):
-        lowest = min(lowest, gw[r] / scale[r])
-    if bounds_ok and verdict == SOLVED and lowest > worst:
-        zc[:], g[:], norms[:], tols[:], rows_ok[:], excess[:], xs[:] = zw, gw, nw, tw, ok_w, ew, xw
-    return SOLVED, 1
+    while True:  # the QP's point, then the same direction longer (a kink: search.py alike)
+        for i in range(nz):
+            z[i] = zeta[i] * D[i] if factor == 1.0 else (near[i] + factor * d[i]) * D[i]
+        bounds_ok = clip_to_box(z, lower, upper, tol, D, ew, zw)
+        verdict = _tangent_check(rows, x, k, aux, P, zw, D, grad_step, tol, gw, nw, tw, ok_w,
+                                 xw, np.empty(Ju.shape))  # fmt: skip
+        if verdict == REDO:
+            return REDO, 1
+        lowest = np.inf
+        for r in range(nrows):
+            lowest = min(lowest, gw[r] / scale[r])
+        if bounds_ok and verdict == SOLVED and lowest > worst:
+            zc[:], g[:], norms[:], tols[:], rows_ok[:], excess[:], xs[:] = (
+                zw,
+                gw,
+                nw,
+                tw,
+                ok_w,
+                ew,
+                xw,
+            )
+            return SOLVED, 1
+        factor *= 2.0
+        if not 0.0 < span * factor <= TINY_STEP:
+            return SOLVED, 1
 
 
 @numba.njit(**HELPER_JIT)
