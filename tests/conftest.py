@@ -13,8 +13,11 @@ deadline: a closed-loop simulation is tens of milliseconds and its timing varies
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,3 +111,18 @@ def unicycle_system(T: float = 0.05):
         )  # fmt: skip
 
     return dtcbf.DiscreteSystem(step, nx=4, nu=2, name="unicycle")
+
+
+FUZZ_TOOL = Path(__file__).resolve().parents[1] / "benchmarks" / "fuzz_verdicts.py"
+
+
+@pytest.fixture(scope="module")
+def fuzz():
+    """The adversarial fuzzer ``benchmarks/fuzz_verdicts.py`` as a module (its problems are
+    rebuilt from their seed and index)."""
+    spec = importlib.util.spec_from_file_location("fuzz_verdicts", FUZZ_TOOL)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["fuzz_verdicts"] = module  # its dataclass resolves annotations there
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("fuzz_verdicts", None)

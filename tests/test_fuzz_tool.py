@@ -4,25 +4,12 @@ problem is rebuilt identically from its seed and index (the reproductions depend
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-TOOL = Path(__file__).resolve().parents[1] / "benchmarks" / "fuzz_verdicts.py"
-
-
-@pytest.fixture(scope="module")
-def fuzz():
-    spec = importlib.util.spec_from_file_location("fuzz_verdicts", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["fuzz_verdicts"] = module  # its dataclass resolves annotations there
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop("fuzz_verdicts", None)
+# the fixture ``fuzz`` (conftest.py): the tool as a module
 
 
 def test_a_short_run_writes_every_key(fuzz, tmp_path):

@@ -12,6 +12,9 @@ Every row here is written out by hand and evaluated independently of the library
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import example, given, settings
@@ -119,3 +122,29 @@ def test_the_back_off_is_an_option_with_a_checked_range():
         dtcbf.FilterOptions(margin=101)
     with pytest.raises(dtcbf.ValidationError, match=r"margin = 0; it must be a finite number"):
         dtcbf.FilterOptions(margin=0)
+
+
+CASES = Path(__file__).parent / "data" / "fuzz_backoff_cases.json"
+
+
+@pytest.mark.parametrize("case", json.loads(CASES.read_text())["cases"],
+                         ids=lambda c: f"{c['problem']}-{c['row']}")  # fmt: skip
+def test_fuzz_steps_whose_row_sat_at_minus_tol_are_backed_off(fuzz, case, engine):
+    """Two steps of the fuzz (seed 505) whose feasible verdict kept a row at -0.95 tol, both
+    engines alike: problem 281, a CLF row the probes find affine (its curvature below
+    ``affine_tol``) whose exact QP missed its margin -- a feasible point with a row below
+    zero is now moved inwards as an infeasible one was (``StepSolver._move_inwards``);
+    problem 192, an adaptive CBF's gain CLF rows and two slack rows whose back-off QP DAQP
+    declared infeasible (the slack's coefficient 5e-6 of its row's gradient; the input at
+    its bound) -- the slacks are now raised until their rows are ``margin * tol`` inside
+    (``numerics.slacks_raised``). Every row of both verdicts is now >= 0."""
+    p = fuzz.build_problem(case["seed"], case["problem"])
+    flt = p.make_filter(engine)
+    x = np.array(case["x"])
+    flt.prepare(x, case["k"])
+    r = flt.solve(x, np.array(case["u_nom"]), case["k"], aux=fuzz.as_aux(case["aux"]),
+                  commit=False)  # fmt: skip
+    assert r.feasible
+    g = np.array(list(r.constraints.values()))
+    assert case["psi"] < 0 and r.constraints[case["row"]] > 0
+    assert np.all(g >= 0), dict(zip(r.constraints, g))

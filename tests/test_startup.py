@@ -67,6 +67,65 @@ def test_a_new_process_loads_the_rows_kernel_of_a_structure_seen_before(tmp_path
     assert len(files) == 2  # one per distinct kernel
 
 
+CLOSURES = textwrap.dedent(
+    """
+    import json, sys, warnings
+    import numpy as np
+    import dtcbf
+
+    def barrier(c):  # a closure per value: one qualified name, bodies that differ in c
+        def h(x):
+            s = 0.0
+            for i in range(40):  # long enough not to be inlined into the rows kernel
+                s += np.tanh(x[0] * (i + 1)) * np.cos(x[0] + i) / (i + 1.0)
+                s += np.exp(-x[0] * i) * np.sin(x[0] + i)
+            return c - x[0] ** 2 + 1e-3 * s
+        return h
+
+    def step(x, u, k):
+        return np.array([x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]])
+
+    out = []
+    for c in map(float, sys.argv[1:]):
+        u, ran = {}, {}
+        for engine in ("compiled", "host"):
+            flt = dtcbf.SafetyFilter(
+                dtcbf.DiscreteSystem(step, nx=2, nu=1),
+                [dtcbf.HighOrderCBF(dtcbf.Barrier(barrier(c)), [0.5, 0.5])],
+                u_min=[-100], u_max=[100], engine=engine)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", dtcbf.EngineWarning)
+                u[engine] = flt.solve(np.array([0.1, 0.0]), np.array([20.0])).u.tolist()
+            ran[engine] = flt.engine
+        out.append({"c": c, "engine": ran["compiled"], **u})
+    print(json.dumps(out))
+    """
+)
+
+
+def test_kernels_loaded_from_another_process_keep_their_own_functions(tmp_path):
+    """Two processes doing the same work in the same order gave Numba's functions the same
+    ids, so a rows kernel compiled by one (the barrier for c = 1) and loaded by the other
+    after it compiled the same closure for c = 2 called the c = 2 barrier: its rows differed
+    from the host's and the filter moved to the host (numba/numba #10486). With the ids drawn
+    at random (engines.compiled.symbols) each kernel computes its own barrier."""
+    script = tmp_path / "closures.py"
+    script.write_text(CLOSURES)
+    env = dict(os.environ, DTCBF_CACHE_DIR=str(tmp_path / "cache"), DTCBF_QUIET="1")
+    env.pop("DTCBF_ENGINE", None)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+    runs = []
+    for cs in (["1"], ["2", "1"]):  # the second process loads the first's kernel for c = 1
+        out = subprocess.run([sys.executable, str(script), *cs], capture_output=True, text=True,
+                             env=env)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        runs += json.loads(out.stdout.strip().splitlines()[-1])
+    assert [r["c"] for r in runs] == [1.0, 2.0, 1.0]
+    for r in runs:
+        assert r["compiled"] == pytest.approx(r["host"], rel=1e-9, abs=1e-12), r
+    assert all(r["engine"] == "compiled" for r in runs)  # no EngineWarning: rows agreed
+
+
 def test_the_fingerprint_describes_code_and_the_values_it_reads():
     scale = 2.0
 

@@ -323,13 +323,14 @@ def normalise_rows(g, J, z, D, norms, live):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
-def backoff_data(g, J, z, D, lbs, ubs, H, tight, tiny, norms, live):  # type: ignore[no-untyped-def]
+def backoff_data(g, J, z, D, lbs, ubs, H, tight, trust, norms, live):  # type: ignore[no-untyped-def]
     """The back-off's QP at a feasible point ``z`` with a row below zero (the rows' tangent
     ``g``, ``J`` there, unscaled; :meth:`dtcbf.filter.search.StepSolver._backed_off`, and the
     compiled first pass): the live rows normalised (:func:`normalise_rows`, writing ``norms``
     and ``live``) and tightened by ``tight``, the scaled bounds ``lbs``/``ubs`` within
-    ``tiny`` scaled units of ``z``, and the linear term of the point nearest ``z`` in the
-    cost's metric ``H``: ``(A, b, f, lb, ub)`` for ``min 0.5 zeta'H zeta + f'zeta``."""
+    ``trust[i]`` scaled units of ``z`` (:meth:`dtcbf.filter.layout.ProblemLayout.trust`), and
+    the linear term of the point nearest ``z`` in the cost's metric ``H``: ``(A, b, f, lb,
+    ub)`` for ``min 0.5 zeta'H zeta + f'zeta``."""
     A, b = normalise_rows(g, J, z, D, norms, live)
     for i in range(b.shape[0]):
         b[i] += tight
@@ -340,14 +341,35 @@ def backoff_data(g, J, z, D, lbs, ubs, H, tight, tiny, norms, live):  # type: ig
     f = np.empty(nz)
     for i in range(nz):
         near[i] = z[i] / D[i]
-        lb[i] = max(lbs[i], near[i] - tiny)
-        ub[i] = min(ubs[i], near[i] + tiny)
+        lb[i] = max(lbs[i], near[i] - trust[i])
+        ub[i] = min(ubs[i], near[i] + trust[i])
     for i in range(nz):
         s = 0.0
         for j in range(nz):
             s += H[i, j] * near[j]
         f[i] = -s
     return A, b, f, lb, ub
+
+
+@numba.njit(error_model="numpy", cache=True)
+def slacks_raised(z, g, norms, pairs, tight, upper, out):  # type: ignore[no-untyped-def]
+    """The back-off of the slack rows (``pairs``: ``(row, entry of z)``, a unit slack
+    satisfying the row, ``ProblemLayout.slack_pairs``) at ``z`` with rows ``g``: each slack
+    raised until its row is ``tight`` inside (in units of the row's scaled gradient norm
+    ``norms``), within its bound ``upper``, into ``out`` -- exact, a row being linear in its
+    slack, where the back-off's QP cannot move them (DAQP declines a slack whose row barely
+    depends on it). Whether any slack was raised."""
+    for i in range(z.shape[0]):
+        out[i] = z[i]
+    for p in range(pairs.shape[0]):
+        r, e = pairs[p, 0], pairs[p, 1]
+        need = tight * norms[r] - g[r]
+        if 0.0 < need < np.inf:
+            out[e] = max(out[e], min(z[e] + need, upper[e]))
+    for i in range(z.shape[0]):
+        if out[i] != z[i]:
+            return True
+    return False
 
 
 _WARM = [False]
@@ -370,7 +392,8 @@ def warm_up() -> None:
     rounding_step(one, one, np.empty(1))
     rounding_noise(one, one, one, two, one, np.empty(1))
     normalise_rows(one, two, one, one, np.empty(1), flag)
-    backoff_data(one, two, one, one, -one, one, two, 1e-9, 1e-6, np.empty(1), flag)
+    backoff_data(one, two, one, one, -one, one, two, 1e-9, one, np.empty(1), flag)
+    slacks_raised(one, one, one, np.zeros((1, 2), dtype=np.int64), 1e-9, one, np.empty(1))
     _WARM[0] = True
 
 

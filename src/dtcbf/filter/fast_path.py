@@ -80,6 +80,7 @@ class FirstPassData(NamedTuple):
     max_iter: int
     sqp_margin: float
     sqp: int  # the SQP's C entry
+    slack_pairs: np.ndarray  # ProblemLayout.slack_pairs, int64
 
     def shared(self) -> tuple[Any, ...]:
         """The numbers scenarios of a batch share (the options', the sizes, the QP, the
@@ -87,7 +88,7 @@ class FirstPassData(NamedTuple):
         return (
             self.margin, self.tol, self.affine_tol, self.n_rows, self.horizon, self.qp,
             self.settings, self.grad_step, self.hess_step, self.offsets, self.pairs,
-            self.max_iter, self.sqp_margin, self.sqp,
+            self.max_iter, self.sqp_margin, self.sqp, self.slack_pairs,
         )  # fmt: skip
 
 
@@ -151,6 +152,7 @@ class FastPath:
             settings=nat.settings, Hs=c.Hs, grad_step=options.grad_step,
             hess_step=options.hess_step, offsets=offsets, pairs=pairs,
             max_iter=options.max_iter, sqp_margin=options.margin, sqp=sqp_entry(),
+            slack_pairs=np.ascontiguousarray(self.layout.slack_pairs, dtype=np.int64),
         )  # fmt: skip
         self._data = (options, d)
         return d

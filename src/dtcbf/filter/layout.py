@@ -99,6 +99,14 @@ class ProblemLayout:
             extra_weight=cat("weight"), extra_target=cat("target"), extra_scale=cat("scale"),
         )  # fmt: skip
 
+    def trust(self, radius: float) -> np.ndarray:
+        """The back-off's trust region about a point, per entry of ``z`` in scaled units:
+        ``radius`` (its tangent holds that near), unbounded for a slack (its row is
+        linear in it: a unit slack satisfies the row, at any distance)."""
+        t = np.full(self.nz, float(radius))
+        t[self.slack_pairs[:, 1]] = np.inf
+        return t
+
     @property
     def extra_names(self) -> tuple[str, ...]:
         """The names of the extras (``z`` after ``u``)."""

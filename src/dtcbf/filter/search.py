@@ -25,7 +25,7 @@ import numpy as np
 
 from ..engines.host import affinity, box_vertices, probe_points
 from ..engines.protocol import Evaluator
-from ..numerics import backoff_data
+from ..numerics import backoff_data, slacks_raised
 from ..options import FilterOptions
 from ..solvers.qp import solve_qp
 from ..solvers.sqp import min_max_violation, sqp
@@ -59,6 +59,7 @@ class StepSolver:
         self.ev, self.options, self.layout, self.H, self.policy = (
             evaluator, options, layout, H, policy
         )  # fmt: skip
+        self.trust = layout.trust(TINY_STEP)  # the back-off's trust region
 
     def solve(self, ctx: StepContext, t0: float, probe: Probe) -> Outcome:
         """The step's :class:`~dtcbf.filter.result.Outcome`. ``t0`` (when the step started)
@@ -141,14 +142,19 @@ class StepSolver:
         self, ctx: StepContext, lin: LinearModel, rhs: np.ndarray, v: Verdict,
         evaluated: list[Verdict],
     ) -> tuple[Verdict, int]:  # fmt: skip
-        """Far from ``z0`` (an unbounded input moved by 1e3 scaled units) a row affine to the
-        probes' resolution can differ from its model by more than the margin: move each such
-        row inwards by twice the difference seen at the solution, and solve the same model
-        again (up to three times)."""
+        """A row affine to the probes' resolution can differ from its model by more than the
+        margin (far from ``z0``: an unbounded input moved by 1e3 scaled units; a row curved
+        below ``affine_tol``): where the solution fails the check, or passes it with a row
+        below zero (within the tolerance only), move each such row inwards by twice the
+        difference seen at the solution and solve the same model again (up to three times).
+        A point that failed is replaced by the next; a feasible one only by a feasible point
+        whose worst row (normalised) is higher (the back-off's rule: ``>= 0`` whenever the
+        model's error is the rows' own)."""
         opts, D, iterations = self.options, ctx.D, 0
         live, norms = lin.live, lin.norms
+        scale = np.where(norms > 0, norms, 1.0)
         for _ in range(3):
-            if v.feasible:
+            if v.feasible and np.all(v.g >= 0):
                 break
             pred = lin.g0 + lin.J @ (v.z - ctx.z0)
             with np.errstate(invalid="ignore", over="ignore"):
@@ -161,8 +167,11 @@ class StepSolver:
             iterations += 1
             if sol.status != "optimal":
                 break
-            v = verify(ctx, self.ev, sol.z * D, opts, affine_grad=lin.J, grad_norms=norms)
-            evaluated.append(v)
+            w = verify(ctx, self.ev, sol.z * D, opts, affine_grad=lin.J, grad_norms=norms)
+            evaluated.append(w)
+            if v.feasible and not (w.feasible and np.min(w.g / scale) > np.min(v.g / scale)):
+                break
+            v = w
         return v, iterations
 
     def _affine_rows_infeasible(self, ctx: StepContext, lin: LinearModel) -> tuple[int, bool]:
@@ -411,15 +420,18 @@ class StepSolver:
         """A feasible SQP end point with a row below zero (within the check's tolerance: SQP
         stopped at its resolution, or converged on the boundary): one QP on the rows' tangent
         model there, every row kept ``margin * tol`` inside (the back-off): the point nearest
-        ``v`` in the cost's metric, within ``TINY_STEP`` scaled units of it (a local
-        correction no longer than needed, so that the tangent holds -- the cheapest such
-        point can sit at the trust region's edge, across a kink; never a jump to another part
-        of the feasible set); where its point is not better (a kink within the step: the rows
-        did not rise as their tangent said), the same direction twice as long each time, to
-        the trust region's edge. The first such point, checked, replaces ``v`` when it
-        is feasible and its worst row (normalised) is higher -- ``>= 0`` up to rounding
-        whenever the tightened rows admit a point that near. Returns the point kept and the
-        QPs solved (0 or 1)."""
+        ``v`` in the cost's metric, within ``TINY_STEP`` scaled units of it in each input
+        (a local correction no longer than needed, so that the tangent holds -- the cheapest
+        such point can sit at the trust region's edge, across a kink; never a jump to another
+        part of the feasible set) and at any distance in a slack (its row is linear in it);
+        where its point is not better (a kink within the step: the rows did not rise as
+        their tangent said), the same direction twice as long each time, to the trust
+        region's edge. The first such point, checked, replaces ``v`` when it is feasible and
+        its worst row (normalised) is higher -- ``>= 0`` up to rounding whenever the
+        tightened rows admit a point that near; else, by the same rule, ``v`` with each slack
+        row's slack raised until the row is ``margin * tol`` inside
+        (:func:`~dtcbf.numerics.slacks_raised`). Returns the point kept and the QPs solved
+        (0 or 1)."""
         if np.all(v.g >= 0):
             return v, 0
         opts, D = self.options, ctx.D
@@ -432,25 +444,31 @@ class StepSolver:
         # QP's data by the compiled first pass's own code (the same point bit for bit)
         c = [np.ascontiguousarray(a, dtype=float) for a in (g, J, v.z, D, ctx.lbs, ctx.ubs, self.H)]
         A, b, f, lbs, ubs = backoff_data(c[0], c[1], c[2], c[3], c[4], c[5], c[6],
-                                         opts.margin * opts.tol, TINY_STEP, norms, live)  # fmt: skip
+                                         opts.margin * opts.tol, self.trust, norms, live)  # fmt: skip
         sol = solve_qp(self.H, f, A, b, lbs, ubs)
-        if sol.status != "optimal":
-            return v, 1
         scale = np.where(norms > 0, norms, 1.0)
         worst = min(0.0, float(np.min(v.g / scale)))
         near = c[2] / c[3]
         d, factor = sol.z - near, 1.0
-        span = float(np.max(np.abs(d)))
-        while True:  # the QP's point, then -- where the rows did not rise as their tangent
-            # said (a kink within the step) -- the same direction twice as long each time, to
-            # the trust region's edge (the compiled first pass's _backed_off alike)
+        reach = float(np.max(np.abs(d) / self.trust))  # 1: the trust region's edge
+        while sol.status == "optimal":  # the QP's point, then -- where the rows did not rise
+            # as their tangent said (a kink within the step) -- the same direction twice as
+            # long each time, to the trust region's edge (the compiled _backed_off alike)
             w = verify(ctx, self.ev, sol.z * D if factor == 1.0 else (near + factor * d) * D, opts)
             evaluated.append(w)
             if w.feasible and float(np.min(w.g / scale)) > worst:
                 return w, 1
             factor *= 2.0
-            if not 0.0 < span * factor <= TINY_STEP:
-                return v, 1
+            if not 0.0 < reach * factor <= 1.0:
+                break
+        raised = np.empty_like(c[2])  # else the slack rows backed off by their slacks
+        pairs = np.ascontiguousarray(self.layout.slack_pairs, dtype=np.int64)
+        if slacks_raised(c[2], v.g, scale, pairs, opts.margin * opts.tol, ctx.upper, raised):
+            w = verify(ctx, self.ev, raised, opts)
+            evaluated.append(w)
+            if w.feasible and float(np.min(w.g / scale)) > worst:
+                return w, 1
+        return v, 1
 
     def _restored(
         self, ctx: StepContext, evaluated: list[Verdict], row_scale: np.ndarray

@@ -311,7 +311,7 @@ class _Group:
         n_rows, n_extra = f0.n_rows, f0.nz - nu
         st = self.stack
         (margin, tol, affine_tol, nrows, horizon, qp, settings, grad_step, hess_step, offsets,
-         pairs, max_iter, sqp_margin, sqp) = self.shared  # fmt: skip
+         pairs, max_iter, sqp_margin, sqp, slack_pairs) = self.shared  # fmt: skip
         X = self.X
         U = np.full((N, S, nu), np.nan)
         UN = np.full((N, S, nu), np.nan)
@@ -335,7 +335,7 @@ class _Group:
                     self.rows, Xk, k, st["AUX"], st["P"], un, st["XT"], st["LO"], st["UP"],
                     st["FLO"], st["FUP"], st["D"], st["CR"], st["H"], st["R"], margin, tol,
                     affine_tol, nrows, horizon, qp, settings, st["Hs"], grad_step, hess_step,
-                    offsets, pairs, max_iter, sqp_margin, sqp, OUT, outcome, X[k + 1],
+                    offsets, pairs, max_iter, sqp_margin, sqp, slack_pairs, OUT, outcome, X[k + 1],
                 )  # fmt: skip
                 T[k] = (time.perf_counter() - t0) / S
                 z = OUT[:, zc]

@@ -42,6 +42,7 @@ from ...numerics import (
     row_norms_kernel,
     row_scale,
     rows_hold,
+    slacks_raised,
     stencil_jacobian,
 )
 from ...solvers.sqp_compiled import RAISED, TINY_STEP, daqp_solve, solved, tangent_jacobian
@@ -222,7 +223,8 @@ def _decide(out, Z, G, nx, lower, upper, D, H, margin, tol, affine_tol, horizon,
 @numba.njit(**HELPER_JIT)
 def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
     """The check's second half (verify with the affine rows' gradients) on the rows ``G1`` at
-    the candidate, its prediction in ``out``'s ``xs``: the outcome."""
+    the candidate, its prediction in ``out``'s ``xs``: the outcome, :data:`PROBED` for a
+    row below zero within the tolerance too (``StepSolver._move_inwards`` moves it in)."""
     nrows = G1.shape[1]
     (_, _, _, _, excess, _, _, _, g, tols, norms, _, rows_ok_f, _, xs,
      summary) = _views(out, nz, nrows, horizon, nx)  # fmt: skip
@@ -247,7 +249,12 @@ def _check(out, G1, nz, nu, horizon, nx, tol):  # type: ignore[no-untyped-def]
     summary[1] = input_violation
     summary[2] = 1.0  # one QP
     summary[3] = 0.0  # no SQP start
-    return SOLVED if every else PROBED
+    if not every:
+        return PROBED
+    for r in range(nrows):
+        if g[r] < 0:  # within the tolerance only: the Python path moves the row inwards
+            return PROBED
+    return SOLVED
 
 
 @numba.njit(**HELPER_JIT)
@@ -341,16 +348,17 @@ def _tangent_check(rows, x, k, aux, P, zc, D, grad_step, tol, g, norms, tols, ro
 @numba.njit(**HELPER_JIT)
 def _backed_off(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, D, H, lower, upper, lbs, ubs, grad_step, tol, margin, zc, g, norms,
-    tols, rows_ok, excess, Ju, xs, qp, settings,
+    tols, rows_ok, excess, Ju, xs, qp, settings, slack_pairs,
 ):  # fmt: skip
     """:meth:`dtcbf.filter.search.StepSolver._backed_off` at the feasible SQP end point ``zc``
     with a row below zero (its check's ``g``, ``norms``, ``Ju``): the QP of
     :func:`~dtcbf.numerics.backoff_data`, its point checked, and kept -- written into ``zc``,
     ``g``, ``norms``, ``tols``, ``rows_ok``, ``excess`` and ``xs`` -- when it is feasible and
     its worst row (normalised) is higher -- else the same direction twice as long each time,
-    to the trust region's edge (a kink within the step); else ``zc`` stays, as on the Python
-    path (a feasible set thinner than the back-off). ``(outcome, QPs)``: :data:`SOLVED`, or
-    :data:`REDO` when the rows kernel raised."""
+    to the trust region's edge (a kink within the step); else ``zc`` with its slack rows
+    backed off by their slacks (:func:`~dtcbf.numerics.slacks_raised`), by the same rule;
+    else ``zc`` stays, as on the Python path (a feasible set thinner than the back-off).
+    ``(outcome, QPs)``: :data:`SOLVED`, or :data:`REDO` when the rows kernel raised."""
     nz, nrows = D.shape[0], g.shape[0]
     for r in range(nrows):
         if not abs(g[r]) < np.inf:
@@ -358,32 +366,36 @@ def _backed_off(  # type: ignore[no-untyped-def]
         for i in range(nz):
             if not abs(Ju[r, i]) < np.inf:
                 return SOLVED, 0
+    trust = np.full(nz, TINY_STEP)  # ProblemLayout.trust: a slack's row is linear in it
+    for p in range(slack_pairs.shape[0]):
+        trust[slack_pairs[p, 1]] = np.inf
     scale = np.empty(nrows)
     live = np.empty(nrows, dtype=np.bool_)
-    A, b, f, lb, ub = backoff_data(g, Ju, zc, D, lbs, ubs, H, margin * tol, TINY_STEP, scale,
-                                   live)  # fmt: skip
+    A, b, f, lb, ub = backoff_data(g, Ju, zc, D, lbs, ubs, H, margin * tol, trust, scale, live)
     flag, zeta, _ = daqp_solve(qp, settings, H, f, A, b, lb, ub)
-    if not solved(flag):
-        return SOLVED, 1
     worst = 0.0
     for r in range(nrows):
         if not scale[r] > 0:
             scale[r] = 1.0
         worst = min(worst, g[r] / scale[r])
     z, zw, ew = np.empty(nz), np.empty(nz), np.empty(excess.shape[0])
-    near, d, span, factor = np.empty(nz), np.empty(nz), 0.0, 1.0
+    near, d, reach, factor = np.empty(nz), np.empty(nz), 0.0, 1.0
     for i in range(nz):
         near[i] = zc[i] / D[i]
         d[i] = zeta[i] - near[i]
-        span = max(span, abs(d[i]))
+        reach = max(reach, abs(d[i]) / trust[i])  # 1: the trust region's edge
     gw, nw, tw = np.empty(nrows), np.empty(nrows), np.empty(nrows)
-    ok_w, xw = np.empty(nrows, dtype=np.bool_), np.empty(xs.shape)
-    while True:  # the QP's point, then the same direction longer (a kink: search.py alike)
-        for i in range(nz):
-            z[i] = zeta[i] * D[i] if factor == 1.0 else (near[i] + factor * d[i]) * D[i]
+    ok_w, xw, Jw = np.empty(nrows, dtype=np.bool_), np.empty(xs.shape), np.empty(Ju.shape)
+    slack = not solved(flag)  # the QP's point, then the same direction longer (a kink:
+    while True:  # search.py alike), then the slacks raised
+        if not slack:
+            for i in range(nz):
+                z[i] = zeta[i] * D[i] if factor == 1.0 else (near[i] + factor * d[i]) * D[i]
+        elif not slacks_raised(zc, g, scale, slack_pairs, margin * tol, upper, z):
+            return SOLVED, 1
         bounds_ok = clip_to_box(z, lower, upper, tol, D, ew, zw)
         verdict = _tangent_check(rows, x, k, aux, P, zw, D, grad_step, tol, gw, nw, tw, ok_w,
-                                 xw, np.empty(Ju.shape))  # fmt: skip
+                                 xw, Jw)  # fmt: skip
         if verdict == REDO:
             return REDO, 1
         lowest = np.inf
@@ -400,15 +412,16 @@ def _backed_off(  # type: ignore[no-untyped-def]
                 xw,
             )
             return SOLVED, 1
-        factor *= 2.0
-        if not 0.0 < span * factor <= TINY_STEP:
+        if slack:
             return SOLVED, 1
+        factor *= 2.0
+        slack = not 0.0 < reach * factor <= 1.0
 
 
 @numba.njit(**HELPER_JIT)
 def _curved(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, out, nu, nrows, lower, upper, D, H, Hs, tol, margin, grad_step,
-    hess_step, offsets, pairs, max_iter, horizon, qp, settings, sqp,
+    hess_step, offsets, pairs, max_iter, horizon, qp, settings, sqp, slack_pairs,
 ):  # fmt: skip
     """A step with a curved row, as the Python path takes it (``SafetyFilter._solve_inner``
     and ``_search``): the QP of the affine rows alone (relaxed by ``tol``), then SQP from the
@@ -459,7 +472,7 @@ def _curved(  # type: ignore[no-untyped-def]
         if g[r] < 0:  # within the tolerance only: backed off as the Python path does
             verdict, qps = _backed_off(rows, x, k, aux, P, D, H, lower, upper, lbs, ubs,
                                        grad_step, tol, margin, zc, g, norms, tols, rows_ok,
-                                       excess, Ju, xs, qp, settings)  # fmt: skip
+                                       excess, Ju, xs, qp, settings, slack_pairs)  # fmt: skip
             iterations += qps
             if verdict == REDO:
                 return REDO
@@ -481,7 +494,7 @@ def _curved(  # type: ignore[no-untyped-def]
 def first_pass(  # type: ignore[no-untyped-def]
     rows, x, k, aux, P, u_nom, x_target, lower, upper, far_lower, far_upper, D, cost_r, H, R,
     margin, tol, affine_tol, nrows, horizon, qp, settings, Hs, grad_step, hess_step, offsets,
-    pairs, max_iter, sqp_margin, sqp,
+    pairs, max_iter, sqp_margin, sqp, slack_pairs,
 ):  # fmt: skip
     """The first pass (module docstring) with the rows kernel at address ``rows`` and the SQP's
     C entry at ``sqp`` (:func:`dtcbf.solvers.sqp_compiled.entry`): returns
@@ -501,7 +514,7 @@ def first_pass(  # type: ignore[no-untyped-def]
         return _curved(
             rows, x, k, aux, P, out, u_nom.shape[0], nrows, lower, upper, D, H, Hs, tol,
             sqp_margin, grad_step, hess_step, offsets, pairs, max_iter, horizon, qp, settings,
-            sqp,
+            sqp, slack_pairs,
         ), out  # fmt: skip
     if outcome != _CHECK:
         return outcome, out
@@ -515,7 +528,7 @@ def first_pass(  # type: ignore[no-untyped-def]
 def batch_step(  # type: ignore[no-untyped-def]
     rows, X, k, AUX, P, UN, XT, LO, UP, FLO, FUP, D, CR, H, R, margin, tol, affine_tol, nrows,
     horizon, qp, settings, Hs, grad_step, hess_step, offsets, pairs, max_iter, sqp_margin, sqp,
-    OUT, outcome, XN,
+    slack_pairs, OUT, outcome, XN,
 ):  # fmt: skip
     """:func:`first_pass` for each scenario ``s`` of a batch (:mod:`dtcbf.sim.batch`): its state
     ``X[s]``, its data in row ``s`` of every stacked argument, the numbers the scenarios share
@@ -529,7 +542,7 @@ def batch_step(  # type: ignore[no-untyped-def]
         o, out = first_pass(
             rows, X[s], k, AUX[s], P[s], UN[s], XT[s], LO[s], UP[s], FLO[s], FUP[s], D[s], CR[s],
             H[s], R[s], margin, tol, affine_tol, nrows, horizon, qp, settings, Hs[s], grad_step,
-            hess_step, offsets, pairs, max_iter, sqp_margin, sqp,
+            hess_step, offsets, pairs, max_iter, sqp_margin, sqp, slack_pairs,
         )  # fmt: skip
         outcome[s] = o
         for i in range(out.shape[0]):
@@ -547,7 +560,7 @@ def load() -> None:
     f, i = t.float64, t.int64
     first_pass.compile(
         (i, v, i, v, v, v, v, v, v, v, v, v, v, m, m, f, f, f, i, i, i, v, v, f, f, m,
-         t.int64[:, ::1], i, f, i)
+         t.int64[:, ::1], i, f, i, t.int64[:, ::1])
     )  # fmt: skip
 
 
@@ -559,7 +572,7 @@ def load_batch() -> None:
     m3 = t.float64[:, :, ::1]
     batch_step.compile(
         (i, m, i, m, m, m, m, m, m, m, m, m, m, m3, m3, f, f, f, i, i, i, v, m, f, f, m,
-         t.int64[:, ::1], i, f, i, m, t.int64[::1], m)
+         t.int64[:, ::1], i, f, i, t.int64[:, ::1], m, t.int64[::1], m)
     )  # fmt: skip
 
 

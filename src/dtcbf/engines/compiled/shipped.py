@@ -32,6 +32,7 @@ import json
 import os
 import shutil
 import sys
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,8 @@ import numba
 from numba.core.caching import FunctionCache, IndexDataCacheFile
 from numba.core.ccallback import CFunc
 from numba.core.dispatcher import Dispatcher
+
+from .symbols import unique_ids
 
 __all__ = ["FOLDER", "ShippedCache", "cfunc", "export", "manifest", "ship", "ship_module"]
 
@@ -49,7 +52,10 @@ PORTABLE_CPU = ("generic", "")
 #: Modules whose kernels are keyed by their own fingerprint (generated rows kernels).
 FINGERPRINTED = "dtcbf_rows_"
 
-_ATTACHED: list[ShippedCache] = []
+unique_ids()  # before this process compiles anything the cache could hand to another
+
+# every live one (weakly: the kernels of evicted rows kernels go with them)
+_ATTACHED: weakref.WeakSet[ShippedCache] = weakref.WeakSet()
 
 
 class ShippedCache(FunctionCache):
@@ -58,9 +64,9 @@ class ShippedCache(FunctionCache):
 
     def __init__(self, py_func: Any) -> None:
         super().__init__(py_func)
-        self._module = py_func.__module__
+        self.module = py_func.__module__
         self._cache_file = _Index(self._cache_path, self._impl.filename_base, self._stamp())
-        _ATTACHED.append(self)
+        _ATTACHED.add(self)
 
     def _stamp(self) -> Any:
         return self._impl.locator.get_source_stamp()
@@ -87,9 +93,9 @@ class ShippedCache(FunctionCache):
         return shipped is not None and bool(shipped.entries())
 
     def _shipped_file(self) -> _Index | None:
-        if _disabled() or (not self._module.startswith(FINGERPRINTED) and manifest() is None):
+        if _disabled() or (not self.module.startswith(FINGERPRINTED) and manifest() is None):
             return None
-        folder = FOLDER / "numba" / self._module
+        folder = FOLDER / "numba" / self.module
         if not folder.is_dir():
             return None
         return _Index(str(folder), self._impl.filename_base, self._stamp())
@@ -101,7 +107,7 @@ class ShippedCache(FunctionCache):
         overloads = self._cache_file.entries()
         if not overloads:
             return 0
-        folder = root / "numba" / self._module
+        folder = root / "numba" / self.module
         folder.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(index, folder / index.name)
         for name in set(overloads.values()):
@@ -170,7 +176,7 @@ def _closure_files() -> list[Path]:
     defines one, and the package modules those import, transitively (parsed, not imported)."""
     package = Path(__file__).resolve().parents[2]  # src/dtcbf
     todo = sorted(
-        {c._module for c in _ATTACHED if c._module.startswith("dtcbf.")}
+        {c.module for c in _ATTACHED if c.module.startswith("dtcbf.")}
         | {"dtcbf.numerics", "dtcbf.solvers.sqp_compiled", "dtcbf.solvers.daqp_native",
            "dtcbf.engines.compiled.first_pass", "dtcbf.engines.compiled.kernels"}
     )  # fmt: skip
@@ -260,7 +266,7 @@ def export(root: Path) -> dict[str, Any]:
         raise RuntimeError("export needs NUMBA_CPU_NAME=generic (tools/ship_kernels.py)")
     package = Path(__file__).resolve().parents[2]
     files = [str(p.relative_to(package)) for p in _closure_files()]
-    copied = sum(c.export(root) for c in _ATTACHED)
+    copied = sum(c.export(root) for c in list(_ATTACHED))
     data = {
         "target": _target(),
         "sources": files,
