@@ -130,14 +130,17 @@ CASES = Path(__file__).parent / "data" / "fuzz_backoff_cases.json"
 @pytest.mark.parametrize("case", json.loads(CASES.read_text())["cases"],
                          ids=lambda c: f"{c['problem']}-{c['row']}")  # fmt: skip
 def test_fuzz_steps_whose_row_sat_at_minus_tol_are_backed_off(fuzz, case, engine):
-    """Two steps of the fuzz (seed 505) whose feasible verdict kept a row at -0.95 tol, both
+    """Steps of the fuzz whose feasible verdict kept a row at -0.95 tol (seed 505), both
     engines alike: problem 281, a CLF row the probes find affine (its curvature below
     ``affine_tol``) whose exact QP missed its margin -- a feasible point with a row below
     zero is now moved inwards as an infeasible one was (``StepSolver._move_inwards``);
     problem 192, an adaptive CBF's gain CLF rows and two slack rows whose back-off QP DAQP
     declared infeasible (the slack's coefficient 5e-6 of its row's gradient; the input at
     its bound) -- the slacks are now raised until their rows are ``margin * tol`` inside
-    (``numerics.slacks_raised``). Every row of both verdicts is now >= 0."""
+    (``numerics.slacks_raised``); seed 808, problem 494, a half-plane row at -0.5 of the
+    library's tolerance whose back-off QP DAQP declared infeasible in the cost's metric (a
+    CLF's delta weighted 1e-12 against 1) -- solved again in the scaled inputs' metric. Every
+    row of these verdicts is now >= 0."""
     p = fuzz.build_problem(case["seed"], case["problem"])
     flt = p.make_filter(engine)
     x = np.array(case["x"])

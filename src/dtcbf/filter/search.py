@@ -430,8 +430,10 @@ class StepSolver:
         its worst row (normalised) is higher -- ``>= 0`` up to rounding whenever the
         tightened rows admit a point that near; else, by the same rule, ``v`` with each slack
         row's slack raised until the row is ``margin * tol`` inside
-        (:func:`~dtcbf.numerics.slacks_raised`). Returns the point kept and the QPs solved
-        (0 or 1)."""
+        (:func:`~dtcbf.numerics.slacks_raised`). Where DAQP finds the QP infeasible, it is
+        solved once more in the scaled inputs' own metric (a cost of weights far apart, such
+        as a CLF's ``1e-12`` delta weight, defeats it). Returns the point kept and the QPs
+        solved (0 to 2)."""
         if np.all(v.g >= 0):
             return v, 0
         opts, D = self.options, ctx.D
@@ -445,10 +447,13 @@ class StepSolver:
         c = [np.ascontiguousarray(a, dtype=float) for a in (g, J, v.z, D, ctx.lbs, ctx.ubs, self.H)]
         A, b, f, lbs, ubs = backoff_data(c[0], c[1], c[2], c[3], c[4], c[5], c[6],
                                          opts.margin * opts.tol, self.trust, norms, live)  # fmt: skip
+        near, qps = c[2] / c[3], 1
         sol = solve_qp(self.H, f, A, b, lbs, ubs)
+        if sol.status != "optimal":  # DAQP declines a cost of weights 1e-12 apart (a CLF's
+            # tiny delta weight): the nearest point in scaled units instead
+            sol, qps = solve_qp(np.eye(near.shape[0]), -near, A, b, lbs, ubs), 2
         scale = np.where(norms > 0, norms, 1.0)
         worst = min(0.0, float(np.min(v.g / scale)))
-        near = c[2] / c[3]
         d, factor = sol.z - near, 1.0
         reach = float(np.max(np.abs(d) / self.trust))  # 1: the trust region's edge
         while sol.status == "optimal":  # the QP's point, then -- where the rows did not rise
@@ -457,7 +462,7 @@ class StepSolver:
             w = verify(ctx, self.ev, sol.z * D if factor == 1.0 else (near + factor * d) * D, opts)
             evaluated.append(w)
             if w.feasible and float(np.min(w.g / scale)) > worst:
-                return w, 1
+                return w, qps
             factor *= 2.0
             if not 0.0 < reach * factor <= 1.0:
                 break
@@ -467,8 +472,8 @@ class StepSolver:
             w = verify(ctx, self.ev, raised, opts)
             evaluated.append(w)
             if w.feasible and float(np.min(w.g / scale)) > worst:
-                return w, 1
-        return v, 1
+                return w, qps
+        return v, qps
 
     def _restored(
         self, ctx: StepContext, evaluated: list[Verdict], row_scale: np.ndarray

@@ -352,7 +352,8 @@ def _backed_off(  # type: ignore[no-untyped-def]
 ):  # fmt: skip
     """:meth:`dtcbf.filter.search.StepSolver._backed_off` at the feasible SQP end point ``zc``
     with a row below zero (its check's ``g``, ``norms``, ``Ju``): the QP of
-    :func:`~dtcbf.numerics.backoff_data`, its point checked, and kept -- written into ``zc``,
+    :func:`~dtcbf.numerics.backoff_data` (in the scaled inputs' metric where DAQP finds it
+    infeasible in the cost's), its point checked, and kept -- written into ``zc``,
     ``g``, ``norms``, ``tols``, ``rows_ok``, ``excess`` and ``xs`` -- when it is feasible and
     its worst row (normalised) is higher -- else the same direction twice as long each time,
     to the trust region's edge (a kink within the step); else ``zc`` with its slack rows
@@ -373,15 +374,20 @@ def _backed_off(  # type: ignore[no-untyped-def]
     live = np.empty(nrows, dtype=np.bool_)
     A, b, f, lb, ub = backoff_data(g, Ju, zc, D, lbs, ubs, H, margin * tol, trust, scale, live)
     flag, zeta, _ = daqp_solve(qp, settings, H, f, A, b, lb, ub)
+    near, qps = np.empty(nz), 1
+    for i in range(nz):
+        near[i] = zc[i] / D[i]
+    if not solved(flag):  # the nearest point in scaled units (search.py alike)
+        flag, zeta, _ = daqp_solve(qp, settings, np.eye(nz), -near, A, b, lb, ub)
+        qps = 2
     worst = 0.0
     for r in range(nrows):
         if not scale[r] > 0:
             scale[r] = 1.0
         worst = min(worst, g[r] / scale[r])
     z, zw, ew = np.empty(nz), np.empty(nz), np.empty(excess.shape[0])
-    near, d, reach, factor = np.empty(nz), np.empty(nz), 0.0, 1.0
+    d, reach, factor = np.empty(nz), 0.0, 1.0
     for i in range(nz):
-        near[i] = zc[i] / D[i]
         d[i] = zeta[i] - near[i]
         reach = max(reach, abs(d[i]) / trust[i])  # 1: the trust region's edge
     gw, nw, tw = np.empty(nrows), np.empty(nrows), np.empty(nrows)
@@ -392,12 +398,12 @@ def _backed_off(  # type: ignore[no-untyped-def]
             for i in range(nz):
                 z[i] = zeta[i] * D[i] if factor == 1.0 else (near[i] + factor * d[i]) * D[i]
         elif not slacks_raised(zc, g, scale, slack_pairs, margin * tol, upper, z):
-            return SOLVED, 1
+            return SOLVED, qps
         bounds_ok = clip_to_box(z, lower, upper, tol, D, ew, zw)
         verdict = _tangent_check(rows, x, k, aux, P, zw, D, grad_step, tol, gw, nw, tw, ok_w,
                                  xw, Jw)  # fmt: skip
         if verdict == REDO:
-            return REDO, 1
+            return REDO, qps
         lowest = np.inf
         for r in range(nrows):
             lowest = min(lowest, gw[r] / scale[r])
@@ -411,9 +417,9 @@ def _backed_off(  # type: ignore[no-untyped-def]
                 ew,
                 xw,
             )
-            return SOLVED, 1
+            return SOLVED, qps
         if slack:
-            return SOLVED, 1
+            return SOLVED, qps
         factor *= 2.0
         slack = not 0.0 < reach * factor <= 1.0
 
