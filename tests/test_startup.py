@@ -166,24 +166,41 @@ def test_without_a_cache_directory_the_kernel_is_compiled_in_memory(monkeypatch)
     assert flt.engine == "compiled" and not flt._ev.kernel.cached
 
 
+def _compile_something() -> None:
+    """Numba compiles a new function (a fresh one each call: never cached)."""
+    import numba
+
+    offset = time.perf_counter()
+    numba.njit(lambda v: v * 2.0 + offset)(1.0)
+
+
 def test_compiling_for_longer_than_a_second_is_said_once_on_stderr(monkeypatch, capsys):
+    """Said once per subject when the block runs past AFTER_S and Numba compiles in it; not
+    for a slow block that compiles nothing (kernels loaded from a cache on a loaded machine:
+    the line was a lie there), nor for a quick one."""
     monkeypatch.setattr(notice, "AFTER_S", 0.01)
     monkeypatch.setattr(notice, "_SAID", set())
     monkeypatch.delenv("DTCBF_QUIET", raising=False)
     with notice.compiling("the test's kernel"):
         time.sleep(0.2)
+        _compile_something()
     with notice.compiling("the test's kernel"):
+        time.sleep(0.2)
+        _compile_something()
+    with notice.compiling("a slow load"):
         time.sleep(0.2)
     with notice.compiling("a quick one"):
         pass
     err = capsys.readouterr().err
     assert err.count("dtcbf: compiling the test's kernel with Numba (once") == 1
-    assert "quick" not in err
+    assert "quick" not in err and "slow load" not in err
     monkeypatch.setenv("DTCBF_QUIET", "1")
     with notice.compiling("a quiet one"):
         time.sleep(0.2)
+        _compile_something()
     with notice.silent(), notice.compiling("a silenced one"):
         time.sleep(0.2)
+        _compile_something()
     assert capsys.readouterr().err == ""
 
 

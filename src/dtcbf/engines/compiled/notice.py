@@ -4,7 +4,9 @@ Numba compiles the library's kernels the first time they run on a machine (tens 
 on a small machine) and a filter's rows kernel the first time its structure is seen; both are
 then kept in a cache (:mod:`dtcbf.engines.compiled.kernel_cache`). So that a first run does
 not look hung, :func:`compiling` prints ``dtcbf: compiling <what> ...`` once per process and
-subject if the work is still running after :data:`AFTER_S`. ``DTCBF_QUIET=1`` silences it.
+subject if the work is still running after :data:`AFTER_S` and Numba compiles meanwhile (its
+``numba:compile`` events: loading from a cache, however slow on a loaded machine, is not
+compiling). ``DTCBF_QUIET=1`` silences it.
 ``dtcbf warmup`` compiles the library's kernels ahead of time.
 """
 
@@ -15,6 +17,7 @@ import os
 import sys
 import threading
 from collections.abc import Iterator
+from typing import Any
 
 __all__ = ["AFTER_S", "compiling", "silent"]
 
@@ -42,20 +45,52 @@ def _say(what: str) -> None:
         pass
 
 
+class _Watch:
+    """Whether Numba compiled during a block, and whether the block ran past
+    :data:`AFTER_S`: the line is said once both hold."""
+
+    def __init__(self, what: str) -> None:
+        self.what, self.compiled, self.late = what, False, False
+
+    def compile_started(self) -> None:
+        self.compiled = True
+        if self.late:
+            _say(self.what)
+
+    def timed_out(self) -> None:
+        self.late = True
+        if self.compiled:
+            _say(self.what)
+
+
 @contextlib.contextmanager
 def compiling(what: str) -> Iterator[None]:
     """Say ``what`` is compiling (module docstring) if the block is still running after
-    :data:`AFTER_S`."""
+    :data:`AFTER_S` and Numba compiles in it."""
     if os.environ.get("DTCBF_QUIET") or _SILENT.is_set() or what in _SAID:
         yield
         return
-    timer = threading.Timer(AFTER_S, _say, (what,))
+    from numba.core import event
+
+    watch = _Watch(what)
+
+    class Listener(event.Listener):
+        def on_start(self, ev: Any) -> None:
+            watch.compile_started()
+
+        def on_end(self, ev: Any) -> None:
+            pass
+
+    listener = Listener()
+    timer = threading.Timer(AFTER_S, watch.timed_out)
     timer.daemon = True
+    event.register("numba:compile", listener)
     timer.start()
     try:
         yield
     finally:
         timer.cancel()
+        event.unregister("numba:compile", listener)
 
 
 @contextlib.contextmanager
