@@ -128,7 +128,7 @@ CASES = Path(__file__).parent / "data" / "fuzz_backoff_cases.json"
 
 
 @pytest.mark.parametrize("case", json.loads(CASES.read_text())["cases"],
-                         ids=lambda c: f"{c['problem']}-{c['row']}")  # fmt: skip
+                         ids=lambda c: f"{c['seed']}-{c['problem']}-{c['k']}")  # fmt: skip
 def test_fuzz_steps_whose_row_sat_at_minus_tol_are_backed_off(fuzz, case, engine):
     """Steps of the fuzz whose feasible verdict kept a row at -0.95 tol (seed 505), both
     engines alike: problem 281, a CLF row the probes find affine (its curvature below
@@ -139,8 +139,10 @@ def test_fuzz_steps_whose_row_sat_at_minus_tol_are_backed_off(fuzz, case, engine
     its bound) -- the slacks are now raised until their rows are ``margin * tol`` inside
     (``numerics.slacks_raised``); seed 808, problem 494, a half-plane row at -0.5 of the
     library's tolerance whose back-off QP DAQP declared infeasible in the cost's metric (a
-    CLF's delta weighted 1e-12 against 1) -- solved again in the scaled inputs' metric. Every
-    row of these verdicts is now >= 0."""
+    CLF's delta weighted 1e-12 against 1) -- solved again in the scaled inputs' metric; and
+    its step 24, where the CLF's slack row was below zero too and both QPs failed on its
+    slack -- the slacks are raised first and the QP centred there. Every row of these
+    verdicts is now >= 0."""
     p = fuzz.build_problem(case["seed"], case["problem"])
     flt = p.make_filter(engine)
     x = np.array(case["x"])

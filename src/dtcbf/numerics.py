@@ -352,24 +352,29 @@ def backoff_data(g, J, z, D, lbs, ubs, H, tight, trust, norms, live):  # type: i
 
 
 @numba.njit(error_model="numpy", cache=True)
-def slacks_raised(z, g, norms, pairs, tight, upper, out):  # type: ignore[no-untyped-def]
+def slacks_raised(z, g, norms, pairs, tight, upper, out, g_out):  # type: ignore[no-untyped-def]
     """The back-off of the slack rows (``pairs``: ``(row, entry of z)``, a unit slack
     satisfying the row, ``ProblemLayout.slack_pairs``) at ``z`` with rows ``g``: each slack
     raised until its row is ``tight`` inside (in units of the row's scaled gradient norm
-    ``norms``), within its bound ``upper``, into ``out`` -- exact, a row being linear in its
-    slack, where the back-off's QP cannot move them (DAQP declines a slack whose row barely
-    depends on it). Whether any slack was raised."""
+    ``norms``), within its bound ``upper``, into ``out``, and the rows there into ``g_out``
+    -- exact, a row being linear in its slack (the back-off's QP then needs no slack moved:
+    DAQP declines a slack whose row barely depends on it). Whether any slack was raised."""
     for i in range(z.shape[0]):
         out[i] = z[i]
+    for r in range(g.shape[0]):
+        g_out[r] = g[r]
     for p in range(pairs.shape[0]):
         r, e = pairs[p, 0], pairs[p, 1]
         need = tight * norms[r] - g[r]
         if 0.0 < need < np.inf:
             out[e] = max(out[e], min(z[e] + need, upper[e]))
-    for i in range(z.shape[0]):
-        if out[i] != z[i]:
-            return True
-    return False
+    moved = False
+    for p in range(pairs.shape[0]):
+        r, e = pairs[p, 0], pairs[p, 1]
+        if out[e] != z[e]:
+            g_out[r] += out[e] - z[e]
+            moved = True
+    return moved
 
 
 _WARM = [False]
@@ -393,7 +398,8 @@ def warm_up() -> None:
     rounding_noise(one, one, one, two, one, np.empty(1))
     normalise_rows(one, two, one, one, np.empty(1), flag)
     backoff_data(one, two, one, one, -one, one, two, 1e-9, one, np.empty(1), flag)
-    slacks_raised(one, one, one, np.zeros((1, 2), dtype=np.int64), 1e-9, one, np.empty(1))
+    pairs = np.zeros((1, 2), dtype=np.int64)
+    slacks_raised(one, one, one, pairs, 1e-9, one, np.empty(1), np.empty(1))
     _WARM[0] = True
 
 

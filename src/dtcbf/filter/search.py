@@ -60,6 +60,7 @@ class StepSolver:
             evaluator, options, layout, H, policy
         )  # fmt: skip
         self.trust = layout.trust(TINY_STEP)  # the back-off's trust region
+        self.pairs = np.ascontiguousarray(layout.slack_pairs, dtype=np.int64)
 
     def solve(self, ctx: StepContext, t0: float, probe: Probe) -> Outcome:
         """The step's :class:`~dtcbf.filter.result.Outcome`. ``t0`` (when the step started)
@@ -418,22 +419,21 @@ class StepSolver:
         self, ctx: StepContext, v: Verdict, evaluated: list[Verdict]
     ) -> tuple[Verdict, int]:
         """A feasible SQP end point with a row below zero (within the check's tolerance: SQP
-        stopped at its resolution, or converged on the boundary): one QP on the rows' tangent
-        model there, every row kept ``margin * tol`` inside (the back-off): the point nearest
-        ``v`` in the cost's metric, within ``TINY_STEP`` scaled units of it in each input
-        (a local correction no longer than needed, so that the tangent holds -- the cheapest
-        such point can sit at the trust region's edge, across a kink; never a jump to another
-        part of the feasible set) and at any distance in a slack (its row is linear in it);
-        where its point is not better (a kink within the step: the rows did not rise as
-        their tangent said), the same direction twice as long each time, to the trust
-        region's edge. The first such point, checked, replaces ``v`` when it is feasible and
-        its worst row (normalised) is higher -- ``>= 0`` up to rounding whenever the
-        tightened rows admit a point that near; else, by the same rule, ``v`` with each slack
-        row's slack raised until the row is ``margin * tol`` inside
-        (:func:`~dtcbf.numerics.slacks_raised`). Where DAQP finds the QP infeasible, it is
-        solved once more in the scaled inputs' own metric (a cost of weights far apart, such
-        as a CLF's ``1e-12`` delta weight, defeats it). Returns the point kept and the QPs
-        solved (0 to 2)."""
+        stopped at its resolution, or converged on the boundary), backed off: first each
+        slack row's slack raised until its row is ``margin * tol`` inside
+        (:func:`~dtcbf.numerics.slacks_raised`: exact, a row being linear in its slack), then
+        one QP on the rows' tangent model there, every row kept ``margin * tol`` inside: the
+        point nearest it in the cost's metric (in the scaled inputs' own where DAQP finds
+        that QP infeasible: weights far apart, such as a CLF's ``1e-12`` delta weight, defeat
+        it), within ``TINY_STEP`` scaled units in each input (a local correction no longer
+        than needed, so that the tangent holds -- the cheapest such point can sit at the
+        trust region's edge, across a kink; never a jump to another part of the feasible
+        set) and at any distance in a slack; where its point is not better (a kink within
+        the step: the rows did not rise as their tangent said), the same direction twice as
+        long each time, to the trust region's edge; else the slacks raised alone. The first
+        such point, checked, replaces ``v`` when it is feasible and its worst row
+        (normalised) is higher -- ``>= 0`` up to rounding whenever the tightened rows admit a
+        point that near. Returns the point kept and the QPs solved (0 to 2)."""
         if np.all(v.g >= 0):
             return v, 0
         opts, D = self.options, ctx.D
@@ -445,15 +445,23 @@ class StepSolver:
         # the tangent exact; the cost pulled it to the region's edge, across a kink); the
         # QP's data by the compiled first pass's own code (the same point bit for bit)
         c = [np.ascontiguousarray(a, dtype=float) for a in (g, J, v.z, D, ctx.lbs, ctx.ubs, self.H)]
-        A, b, f, lbs, ubs = backoff_data(c[0], c[1], c[2], c[3], c[4], c[5], c[6],
-                                         opts.margin * opts.tol, self.trust, norms, live)  # fmt: skip
-        near, qps = c[2] / c[3], 1
+        tight = opts.margin * opts.tol
+        A, b, f, lbs, ubs = backoff_data(c[0], c[1], c[2], c[3], c[4], c[5], c[6], tight,
+                                         self.trust, norms, live)  # fmt: skip
+        scale = np.where(norms > 0, norms, 1.0)
+        worst = min(0.0, float(np.min(v.g / scale)))
+        # the slack rows first, each slack raised until its row is tight inside (exact: the
+        # row is linear in it), the QP centred there
+        raised, g_raised = np.empty_like(c[2]), np.empty_like(c[0])
+        lifted = slacks_raised(c[2], c[0], scale, self.pairs, tight, ctx.upper, raised, g_raised)
+        if lifted:
+            A, b, f, lbs, ubs = backoff_data(g_raised, c[1], raised, c[3], c[4], c[5], c[6],
+                                             tight, self.trust, norms, live)  # fmt: skip
+        near, qps = (raised if lifted else c[2]) / c[3], 1
         sol = solve_qp(self.H, f, A, b, lbs, ubs)
         if sol.status != "optimal":  # DAQP declines a cost of weights 1e-12 apart (a CLF's
             # tiny delta weight): the nearest point in scaled units instead
             sol, qps = solve_qp(np.eye(near.shape[0]), -near, A, b, lbs, ubs), 2
-        scale = np.where(norms > 0, norms, 1.0)
-        worst = min(0.0, float(np.min(v.g / scale)))
         d, factor = sol.z - near, 1.0
         reach = float(np.max(np.abs(d) / self.trust))  # 1: the trust region's edge
         while sol.status == "optimal":  # the QP's point, then -- where the rows did not rise
@@ -466,9 +474,7 @@ class StepSolver:
             factor *= 2.0
             if not 0.0 < reach * factor <= 1.0:
                 break
-        raised = np.empty_like(c[2])  # else the slack rows backed off by their slacks
-        pairs = np.ascontiguousarray(self.layout.slack_pairs, dtype=np.int64)
-        if slacks_raised(c[2], v.g, scale, pairs, opts.margin * opts.tol, ctx.upper, raised):
+        if lifted:  # else the slacks raised alone
             w = verify(ctx, self.ev, raised, opts)
             evaluated.append(w)
             if w.feasible and float(np.min(w.g / scale)) > worst:

@@ -351,15 +351,16 @@ def _backed_off(  # type: ignore[no-untyped-def]
     tols, rows_ok, excess, Ju, xs, qp, settings, slack_pairs,
 ):  # fmt: skip
     """:meth:`dtcbf.filter.search.StepSolver._backed_off` at the feasible SQP end point ``zc``
-    with a row below zero (its check's ``g``, ``norms``, ``Ju``): the QP of
-    :func:`~dtcbf.numerics.backoff_data` (in the scaled inputs' metric where DAQP finds it
-    infeasible in the cost's), its point checked, and kept -- written into ``zc``,
-    ``g``, ``norms``, ``tols``, ``rows_ok``, ``excess`` and ``xs`` -- when it is feasible and
-    its worst row (normalised) is higher -- else the same direction twice as long each time,
-    to the trust region's edge (a kink within the step); else ``zc`` with its slack rows
-    backed off by their slacks (:func:`~dtcbf.numerics.slacks_raised`), by the same rule;
-    else ``zc`` stays, as on the Python path (a feasible set thinner than the back-off).
-    ``(outcome, QPs)``: :data:`SOLVED`, or :data:`REDO` when the rows kernel raised."""
+    with a row below zero (its check's ``g``, ``norms``, ``Ju``): the slack rows' slacks
+    raised (:func:`~dtcbf.numerics.slacks_raised`), then the QP of
+    :func:`~dtcbf.numerics.backoff_data` there (in the scaled inputs' metric where DAQP finds
+    it infeasible in the cost's), its point checked, and kept -- written into ``zc``, ``g``,
+    ``norms``, ``tols``, ``rows_ok``, ``excess`` and ``xs`` -- when it is feasible and its
+    worst row (normalised) is higher; else the same direction twice as long each time, to the
+    trust region's edge (a kink within the step); else the slacks raised alone, by the same
+    rule; else ``zc`` stays, as on the Python path (a feasible set thinner than the
+    back-off). ``(outcome, QPs)``: :data:`SOLVED`, or :data:`REDO` when the rows kernel
+    raised."""
     nz, nrows = D.shape[0], g.shape[0]
     for r in range(nrows):
         if not abs(g[r]) < np.inf:
@@ -370,21 +371,27 @@ def _backed_off(  # type: ignore[no-untyped-def]
     trust = np.full(nz, TINY_STEP)  # ProblemLayout.trust: a slack's row is linear in it
     for p in range(slack_pairs.shape[0]):
         trust[slack_pairs[p, 1]] = np.inf
+    tight = margin * tol
     scale = np.empty(nrows)
     live = np.empty(nrows, dtype=np.bool_)
-    A, b, f, lb, ub = backoff_data(g, Ju, zc, D, lbs, ubs, H, margin * tol, trust, scale, live)
-    flag, zeta, _ = daqp_solve(qp, settings, H, f, A, b, lb, ub)
-    near, qps = np.empty(nz), 1
-    for i in range(nz):
-        near[i] = zc[i] / D[i]
-    if not solved(flag):  # the nearest point in scaled units (search.py alike)
-        flag, zeta, _ = daqp_solve(qp, settings, np.eye(nz), -near, A, b, lb, ub)
-        qps = 2
+    A, b, f, lb, ub = backoff_data(g, Ju, zc, D, lbs, ubs, H, tight, trust, scale, live)
     worst = 0.0
     for r in range(nrows):
         if not scale[r] > 0:
             scale[r] = 1.0
         worst = min(worst, g[r] / scale[r])
+    raised, g_raised = np.empty(nz), np.empty(nrows)
+    lifted = slacks_raised(zc, g, scale, slack_pairs, tight, upper, raised, g_raised)
+    if lifted:  # the QP centred at the slacks raised
+        A, b, f, lb, ub = backoff_data(g_raised, Ju, raised, D, lbs, ubs, H, tight, trust,
+                                       np.empty(nrows), live)  # fmt: skip
+    near, qps = np.empty(nz), 1
+    for i in range(nz):
+        near[i] = (raised[i] if lifted else zc[i]) / D[i]
+    flag, zeta, _ = daqp_solve(qp, settings, H, f, A, b, lb, ub)
+    if not solved(flag):  # the nearest point in scaled units (search.py alike)
+        flag, zeta, _ = daqp_solve(qp, settings, np.eye(nz), -near, A, b, lb, ub)
+        qps = 2
     z, zw, ew = np.empty(nz), np.empty(nz), np.empty(excess.shape[0])
     d, reach, factor = np.empty(nz), 0.0, 1.0
     for i in range(nz):
@@ -392,12 +399,15 @@ def _backed_off(  # type: ignore[no-untyped-def]
         reach = max(reach, abs(d[i]) / trust[i])  # 1: the trust region's edge
     gw, nw, tw = np.empty(nrows), np.empty(nrows), np.empty(nrows)
     ok_w, xw, Jw = np.empty(nrows, dtype=np.bool_), np.empty(xs.shape), np.empty(Ju.shape)
-    slack = not solved(flag)  # the QP's point, then the same direction longer (a kink:
-    while True:  # search.py alike), then the slacks raised
-        if not slack:
+    alone = not solved(flag)  # the QP's point, then the same direction longer (a kink:
+    while True:  # search.py alike), then the slacks raised alone
+        if not alone:
             for i in range(nz):
                 z[i] = zeta[i] * D[i] if factor == 1.0 else (near[i] + factor * d[i]) * D[i]
-        elif not slacks_raised(zc, g, scale, slack_pairs, margin * tol, upper, z):
+        elif lifted:
+            for i in range(nz):
+                z[i] = raised[i]
+        else:
             return SOLVED, qps
         bounds_ok = clip_to_box(z, lower, upper, tol, D, ew, zw)
         verdict = _tangent_check(rows, x, k, aux, P, zw, D, grad_step, tol, gw, nw, tw, ok_w,
@@ -418,10 +428,10 @@ def _backed_off(  # type: ignore[no-untyped-def]
                 xw,
             )
             return SOLVED, qps
-        if slack:
+        if alone:
             return SOLVED, qps
         factor *= 2.0
-        slack = not 0.0 < reach * factor <= 1.0
+        alone = not 0.0 < reach * factor <= 1.0
 
 
 @numba.njit(**HELPER_JIT)
