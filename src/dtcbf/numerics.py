@@ -323,12 +323,23 @@ def normalise_rows(g, J, z, D, norms, live):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(error_model="numpy", cache=True)
+def backoff_trust(pairs, nz, radius):  # type: ignore[no-untyped-def]
+    """The back-off's trust region about a point, per entry of ``z`` in scaled units:
+    ``radius`` (its tangent holds that near), unbounded for a slack (``pairs``: the
+    ``(row, entry)`` of ``ProblemLayout.slack_pairs``; its row is linear in it)."""
+    t = np.full(nz, radius)
+    for p in range(pairs.shape[0]):
+        t[pairs[p, 1]] = np.inf
+    return t
+
+
+@numba.njit(error_model="numpy", cache=True)
 def backoff_data(g, J, z, D, lbs, ubs, H, tight, trust, norms, live):  # type: ignore[no-untyped-def]
     """The back-off's QP at a feasible point ``z`` with a row below zero (the rows' tangent
     ``g``, ``J`` there, unscaled; :meth:`dtcbf.filter.search.StepSolver._backed_off`, and the
     compiled first pass): the live rows normalised (:func:`normalise_rows`, writing ``norms``
     and ``live``) and tightened by ``tight``, the scaled bounds ``lbs``/``ubs`` within
-    ``trust[i]`` scaled units of ``z`` (:meth:`dtcbf.filter.layout.ProblemLayout.trust`), and
+    ``trust[i]`` scaled units of ``z`` (:func:`backoff_trust`), and
     the linear term of the point nearest ``z`` in the cost's metric ``H``: ``(A, b, f, lb,
     ub)`` for ``min 0.5 zeta'H zeta + f'zeta``."""
     A, b = normalise_rows(g, J, z, D, norms, live)
@@ -399,6 +410,7 @@ def warm_up() -> None:
     normalise_rows(one, two, one, one, np.empty(1), flag)
     backoff_data(one, two, one, one, -one, one, two, 1e-9, one, np.empty(1), flag)
     pairs = np.zeros((1, 2), dtype=np.int64)
+    backoff_trust(pairs, 1, 1e-6)
     slacks_raised(one, one, one, pairs, 1e-9, one, np.empty(1), np.empty(1))
     _WARM[0] = True
 

@@ -80,7 +80,7 @@ class FirstPassData(NamedTuple):
     max_iter: int
     sqp_margin: float
     sqp: int  # the SQP's C entry
-    slack_pairs: np.ndarray  # ProblemLayout.slack_pairs, int64
+    slack_pairs: np.ndarray  # ProblemLayout.slack_pairs
 
     def shared(self) -> tuple[Any, ...]:
         """The numbers scenarios of a batch share (the options', the sizes, the QP, the
@@ -152,7 +152,7 @@ class FastPath:
             settings=nat.settings, Hs=c.Hs, grad_step=options.grad_step,
             hess_step=options.hess_step, offsets=offsets, pairs=pairs,
             max_iter=options.max_iter, sqp_margin=options.margin, sqp=sqp_entry(),
-            slack_pairs=np.ascontiguousarray(self.layout.slack_pairs, dtype=np.int64),
+            slack_pairs=self.layout.slack_pairs,
         )  # fmt: skip
         self._data = (options, d)
         return d

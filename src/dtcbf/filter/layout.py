@@ -26,7 +26,8 @@ class ProblemLayout:
         extra_slices, row_slices: per block, its extras in ``z`` and its rows in ``g``.
         var_names, row_names: ``u1..unu`` then every block's extras; every block's rows.
         soft: per row, whether the least-violation policy may violate it.
-        slack_pairs: ``(row, entry of z)`` of the rows that a unit slack satisfies, ``(n, 2)``.
+        slack_pairs: ``(row, entry of z)`` of the rows that a unit slack satisfies, ``(n, 2)``
+            int64 (as the compiled first pass reads them).
         priority: per row, its priority; levels: the priorities of the soft rows, highest
             first.
         delta_idx: the entries of ``z`` that are CLF slacks (``delta...``).
@@ -89,7 +90,7 @@ class ProblemLayout:
             horizon=max([b.horizon for b in blocks], default=0),
             extra_slices=tuple(extra_slices), row_slices=tuple(row_slices), var_names=var_names,
             row_names=tuple(n for b in blocks for n in b.row_names), soft=soft,
-            slack_pairs=np.array(pairs, dtype=np.intp).reshape(-1, 2), priority=priority,
+            slack_pairs=np.array(pairs, dtype=np.int64).reshape(-1, 2), priority=priority,
             # the priorities of the rows that may give way, highest first (one level: no order)
             levels=tuple(sorted({int(p) for p in priority[soft]}, reverse=True)),
             delta_idx=np.array(
@@ -98,14 +99,6 @@ class ProblemLayout:
             stateful=stateful, extra_lower=cat("lower"), extra_upper=cat("upper"),
             extra_weight=cat("weight"), extra_target=cat("target"), extra_scale=cat("scale"),
         )  # fmt: skip
-
-    def trust(self, radius: float) -> np.ndarray:
-        """The back-off's trust region about a point, per entry of ``z`` in scaled units:
-        ``radius`` (its tangent holds that near), unbounded for a slack (its row is
-        linear in it: a unit slack satisfies the row, at any distance)."""
-        t = np.full(self.nz, float(radius))
-        t[self.slack_pairs[:, 1]] = np.inf
-        return t
 
     @property
     def extra_names(self) -> tuple[str, ...]:

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..engines.host import affinity, box_vertices, probe_points
 from ..engines.protocol import Evaluator
-from ..numerics import backoff_data, slacks_raised
+from ..numerics import backoff_data, backoff_trust, slacks_raised
 from ..options import FilterOptions
 from ..solvers.qp import solve_qp
 from ..solvers.sqp import min_max_violation, sqp
@@ -59,8 +59,7 @@ class StepSolver:
         self.ev, self.options, self.layout, self.H, self.policy = (
             evaluator, options, layout, H, policy
         )  # fmt: skip
-        self.trust = layout.trust(TINY_STEP)  # the back-off's trust region
-        self.pairs = np.ascontiguousarray(layout.slack_pairs, dtype=np.int64)
+        self.trust = backoff_trust(layout.slack_pairs, layout.nz, TINY_STEP)
 
     def solve(self, ctx: StepContext, t0: float, probe: Probe) -> Outcome:
         """The step's :class:`~dtcbf.filter.result.Outcome`. ``t0`` (when the step started)
@@ -453,7 +452,8 @@ class StepSolver:
         # the slack rows first, each slack raised until its row is tight inside (exact: the
         # row is linear in it), the QP centred there
         raised, g_raised = np.empty_like(c[2]), np.empty_like(c[0])
-        lifted = slacks_raised(c[2], c[0], scale, self.pairs, tight, ctx.upper, raised, g_raised)
+        pairs = self.layout.slack_pairs
+        lifted = slacks_raised(c[2], c[0], scale, pairs, tight, ctx.upper, raised, g_raised)
         if lifted:
             A, b, f, lbs, ubs = backoff_data(g_raised, c[1], raised, c[3], c[4], c[5], c[6],
                                              tight, self.trust, norms, live)  # fmt: skip

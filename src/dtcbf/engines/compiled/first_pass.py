@@ -34,6 +34,7 @@ from ...numerics import (
     HELPER_JIT,
     affinity_kernel,
     backoff_data,
+    backoff_trust,
     clip_to_box,
     normalise_rows,
     probe_design,
@@ -368,9 +369,7 @@ def _backed_off(  # type: ignore[no-untyped-def]
         for i in range(nz):
             if not abs(Ju[r, i]) < np.inf:
                 return SOLVED, 0
-    trust = np.full(nz, TINY_STEP)  # ProblemLayout.trust: a slack's row is linear in it
-    for p in range(slack_pairs.shape[0]):
-        trust[slack_pairs[p, 1]] = np.inf
+    trust = backoff_trust(slack_pairs, nz, TINY_STEP)
     tight = margin * tol
     scale = np.empty(nrows)
     live = np.empty(nrows, dtype=np.bool_)

@@ -19,6 +19,8 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
+from numba.core import event
+
 __all__ = ["AFTER_S", "compiling", "silent"]
 
 #: Seconds of compiling after which the line is printed.
@@ -45,17 +47,20 @@ def _say(what: str) -> None:
         pass
 
 
-class _Watch:
-    """Whether Numba compiled during a block, and whether the block ran past
+class _Watch(event.Listener):
+    """Numba's ``numba:compile`` events during a block, and whether the block ran past
     :data:`AFTER_S`: the line is said once both hold."""
 
     def __init__(self, what: str) -> None:
         self.what, self.compiled, self.late = what, False, False
 
-    def compile_started(self) -> None:
+    def on_start(self, ev: Any) -> None:
         self.compiled = True
         if self.late:
             _say(self.what)
+
+    def on_end(self, ev: Any) -> None:
+        pass
 
     def timed_out(self) -> None:
         self.late = True
@@ -70,27 +75,16 @@ def compiling(what: str) -> Iterator[None]:
     if os.environ.get("DTCBF_QUIET") or _SILENT.is_set() or what in _SAID:
         yield
         return
-    from numba.core import event
-
     watch = _Watch(what)
-
-    class Listener(event.Listener):
-        def on_start(self, ev: Any) -> None:
-            watch.compile_started()
-
-        def on_end(self, ev: Any) -> None:
-            pass
-
-    listener = Listener()
     timer = threading.Timer(AFTER_S, watch.timed_out)
     timer.daemon = True
-    event.register("numba:compile", listener)
+    event.register("numba:compile", watch)
     timer.start()
     try:
         yield
     finally:
         timer.cancel()
-        event.unregister("numba:compile", listener)
+        event.unregister("numba:compile", watch)
 
 
 @contextlib.contextmanager
