@@ -112,13 +112,16 @@ class StepSolver:
     def _exact(
         self, ctx: StepContext, lin: LinearModel, evaluated: list[Verdict]
     ) -> tuple[Verdict | None, bool, str | None, int]:
-        """Every row affine: the exact QP (rows kept ``margin`` inside, then relaxed by
-        ``tol``). Returns the verified feasible point (or ``None``), whether infeasibility is
-        proven, a solver failure's text, and the QPs solved."""
+        """Every row affine: the exact QP (rows kept ``margin`` inside; where they admit no
+        point verified feasible, relaxed by half the check's ``tol`` -- a point on the rows
+        relaxed by all of it sits on the check's boundary, where an evaluation rounded
+        otherwise falls outside -- then by ``tol``, whose infeasibility is the proof). Returns
+        the verified feasible point (or ``None``), whether infeasibility is proven, a solver
+        failure's text, and the QPs solved."""
         opts, ev, D = self.options, self.ev, ctx.D
         margin, tol = opts.margin * opts.tol, opts.tol
         iterations = 0
-        for shift in (margin, -tol):
+        for shift in (margin, -0.5 * tol, -tol):
             sol = solve_qp(self.H, ctx.fs, lin.A, lin.b + shift, ctx.lbs, ctx.ubs)
             iterations += 1
             if sol.status == "optimal":
@@ -129,7 +132,7 @@ class StepSolver:
                 if v.feasible:
                     return v, False, None, iterations
             elif sol.status == "infeasible":
-                if shift < 0:  # even the rows relaxed by tol admit no point: proven
+                if shift == -tol:  # even the rows relaxed by tol admit no point: proven
                     proven = self._qp_proof_holds(ctx, lin, lin.b) and self.certified(
                         ctx, lin.g0, lin.J, np.ones(self.layout.n_rows, dtype=bool)
                     )
