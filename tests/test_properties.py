@@ -378,6 +378,26 @@ def test_feasible_flag_is_honest(m, data):
     event("constraint active" if n_active else "constraint never active")
 
 
+def test_a_thin_feasible_set_keeps_half_the_tolerance_from_the_check():
+    """A case Hypothesis found for the property above: bounds so tight that the rows kept
+    ``margin * tol`` inside admit no point at step 32. The exact QP of the rows relaxed by all
+    of ``tol`` put psi_2 on the check's boundary (-1.33861e-10 against 1.33862e-10) and the
+    independent evaluation, rounded otherwise, 9e-18 outside it; relaxed by ``tol / 2`` first,
+    every feasible step keeps about half the tolerance from the boundary."""
+    case = make_case(seed=3850664, nx=2, nu=2, m=2, gammas=[1.0, 4.5549027297198264e-45],
+                     nonlinear=True, rho=0.3125, h0=1.0, push=1.0, wiggle=0.5,
+                     bounds=(0.875, 0.125))  # fmt: skip
+    assert case is not None
+    flt = case.make_filter()
+    x = case.x0.copy()
+    for k in range(STEPS):
+        res = flt.solve(x, case.u_nom[k], k)
+        psi_m = my_chain(predicted_h(case, x, res.u, case.m), case.alphas)[case.m][0]
+        if res.feasible:
+            assert psi_m >= -0.75 * res.tol[0], (k, psi_m, res.tol)  # tol/2 and rounding
+        x = case.system.A @ x + case.system.B @ res.u
+
+
 # -- non-vacuity of the generator --------------------------------------------------------------
 def test_generated_runs_are_not_vacuous(rng):
     """Most generated runs need the filter, and Theorem 1 holds on all of them."""
