@@ -70,16 +70,27 @@ def test_the_batch_throughput_entry(engine):
     assert "batched hocbf" in table
 
 
-def test_the_panda_entry(monkeypatch):
-    """The Panda's step along its closed loop (shortened here), or why it is missing."""
+def test_the_robots_entries(monkeypatch):
+    """The Panda's and the UR5's steps along their closed loops (shortened here), exact and by
+    stencils, and the share of the step in Pinocchio; or why they are missing."""
     pytest.importorskip("pinocchio")
-    from dtcbf import bench
-    from dtcbf.experiments import panda
+    from dtcbf import bench_robots
+    from dtcbf.experiments import panda, ur5
 
-    real = panda.Config
-    monkeypatch.setattr(panda, "Config", lambda: real(steps=60))
-    r = bench._panda()
-    assert r["engine"] == "host" and r["steps"] == 60 and r["infeasible_steps"] == 0
-    assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"] and r["target_median_us"] == 1000
-    line = format_bench({"cases": {}, "targets_median_us": {}, "robots": {"panda": r}})
-    assert "panda (host engine)" in line
+    for exp in (panda, ur5):
+        real = exp.Config
+        monkeypatch.setattr(exp, "Config", lambda real=real: real(steps=40))
+    doc = bench_robots.measure_robots()
+    assert set(doc) == {"panda", "ur5"}
+    for r in doc.values():
+        for mode in ("exact", "stencil"):
+            m = r[mode]
+            assert m["engine"] == "host" and m["steps"] == 40 and m["infeasible_steps"] == 0
+            assert 0 < m["median_us"] <= m["p99_us"] <= m["max_us"]
+        assert 0 < r["pinocchio_share"] < 1 and r["exact"]["over_stencil"] > 0
+        assert r["target_median_us"] == 1000 and r["target_p99_us"] == 3000
+    table = format_bench({"cases": {}, "targets_median_us": {}, "robots": doc})
+    assert "panda (exact tangents, host engine)" in table and "ur5 (stencil tangents" in table
+    assert "% of the step in Pinocchio" in table
+    missing = format_bench({"cases": {}, "targets_median_us": {}, "robots": {"missing": "x"}})
+    assert "robots: missing (x)" in missing

@@ -46,7 +46,7 @@ from .solvers.qp import solve_qp
 from .solvers.sqp import normalised_rows
 from .systems.discrete import DiscreteSystem
 
-__all__ = ["BenchCase", "CASES", "TARGETS_US", "run_bench", "format_bench"]
+__all__ = ["BenchCase", "CASES", "TARGETS_US", "closed_loop", "run_bench", "format_bench"]
 
 # the targets of the engine issue, medians in microseconds on the 2-core machine
 TARGETS_US = {"hocbf": 20.0, "adaptive": 60.0, "unicycle": 60.0, "example1": 15.0}
@@ -179,7 +179,7 @@ def _best_us(fn: Callable[[], Any], reps: int) -> tuple[float, Any]:
     return best * 1e6, out
 
 
-def _closed_loop(
+def closed_loop(
     case: BenchCase,
 ) -> tuple[dict[str, Any], list[tuple[int, np.ndarray, np.ndarray, tuple, np.ndarray]]]:
     """Run the case once, timing every step; returns the statistics and the visited steps."""
@@ -345,20 +345,6 @@ def _cvxpy(case: BenchCase, visited, idx, f_med: float, reps: int) -> dict[str, 
     }
 
 
-def _panda() -> dict[str, Any]:
-    """The Panda experiment's filter step (host engine, Pinocchio) along its closed loop;
-    ``{"missing": why}`` without the [robots] extra."""
-    try:
-        import pinocchio  # noqa: F401
-    except ImportError:
-        return {"missing": "pinocchio is not installed (pip install 'dtcbf[robots]')"}
-    from .experiments import panda
-
-    spec = panda.run_specs(panda.Config())[0]
-    case = BenchCase("panda", spec.system, spec.filter, spec.x0, spec.steps, spec.nominal)
-    return _closed_loop(case)[0] | {"target_median_us": 1000.0}
-
-
 def _machine() -> dict[str, Any]:
     return {
         "platform": platform.platform(),
@@ -401,7 +387,7 @@ def run_bench(
         compiled = None
         for engine in ("compiled", "host"):
             case, setup_s = build_case(name, engine)
-            loop, visited = _closed_loop(case)
+            loop, visited = closed_loop(case)
             entry[engine] = loop
             if engine == "compiled":
                 doc["compile_s"][name] = setup_s
@@ -411,8 +397,10 @@ def run_bench(
         doc["cases"][name] = entry | _baselines(compiled[0], compiled[1], states, reps)
     if robots:
         if progress is not None:
-            progress("panda")
-        doc["robots"] = {"panda": _panda()}
+            progress("robots (Panda, UR5)")
+        from .bench_robots import measure_robots
+
+        doc["robots"] = measure_robots()
     if batch:
         if progress is not None:
             progress("batch")
@@ -461,15 +449,21 @@ def format_bench(doc: dict[str, Any]) -> str:
             "compilation (once per structure): "
             + ", ".join(f"{n} {t:.2f} s" for n, t in doc["compile_s"].items())
         )
-    for name, r in doc.get("robots", {}).items():
-        if "missing" in r:
-            lines.append(f"{name}: missing ({r['missing']})")
-        else:
+    robots = doc.get("robots", {})
+    if "missing" in robots:
+        lines.append(f"robots: missing ({robots['missing']})")
+    for name, r in robots.items():
+        if name == "missing":
+            continue
+        for mode in ("exact", "stencil"):
+            m = r[mode]
             lines.append(
-                f"{name} ({r['engine']} engine): median {r['median_us']:.0f} us, p99 "
-                f"{r['p99_us']:.0f} us, max {r['max_us']:.0f} us per step (target median "
-                f"{r['target_median_us']:.0f} us); {r['infeasible_steps']} infeasible steps"
+                f"{name} ({mode} tangents, {m['engine']} engine): median {m['median_us']:.0f} "
+                f"us, p99 {m['p99_us']:.0f} us, max {m['max_us']:.0f} us per step (targets "
+                f"{r['target_median_us']:.0f} / {r['target_p99_us']:.0f} us); "
+                f"{m['infeasible_steps']} infeasible steps"
             )
+        lines.append(f"{name}: {100 * r['pinocchio_share']:.0f} % of the step in Pinocchio")
     for name, b in doc.get("batch", {}).items():
         lines.append(
             f"batched {name}: {b['steps_per_s']:,.0f} filter steps/s with {b['scenarios']} "

@@ -68,6 +68,11 @@ class FilterOptions:
             (:mod:`dtcbf.filter.fast_path`; the same arithmetic as the Python path, so the same
             ``u`` bit for bit). ``False`` runs every step on the Python path (to compare the
             two; slower). :attr:`dtcbf.SafetyFilter.paths` counts the steps each path decided.
+        derivatives: how the host engine takes the rows' tangents: ``"auto"`` (exact, by
+            forward-mode differentiation along the rollout, where the system gives its
+            Jacobians and every barrier its gradient: :mod:`dtcbf.engines.derivatives`; else
+            the stencil) or ``"stencil"`` (central differences, ``grad_step`` wide, always).
+            The compiled engine takes stencils.
     """
 
     tol: float = 1e-9
@@ -82,6 +87,7 @@ class FilterOptions:
     probes: int = 2
     seed: int = 0
     first_pass: bool = True
+    derivatives: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("tol", "margin", "grad_step", "hess_step", "affine_tol", "search_time"):
@@ -114,3 +120,8 @@ class FilterOptions:
         if not isinstance(self.first_pass, (bool, np.bool_)):
             raise ValidationError(f"first_pass = {self.first_pass!r}; it must be True or False")
         object.__setattr__(self, "first_pass", bool(self.first_pass))
+        if not isinstance(self.derivatives, str) or self.derivatives not in ("auto", "stencil"):
+            raise ValidationError(
+                f"derivatives = {self.derivatives!r}; choose 'auto' (exact where the system and "
+                "barriers give them) or 'stencil' (central differences)"
+            )

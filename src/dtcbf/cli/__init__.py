@@ -128,7 +128,9 @@ def _parser() -> argparse.ArgumentParser:
         help="skip the throughput of batched closed loops (one process per CPU)",
     )  # fmt: skip
     bench.add_argument(
-        "--no-robots", action="store_true", help="skip the Panda's step (the [robots] extra)"
+        "--no-robots",
+        action="store_true",
+        help="skip the robots' steps (Panda, UR5: the [robots] extra)",
     )
     sw = sub.add_parser(
         "sweep",

@@ -292,6 +292,11 @@ class AdaptiveCBF(ConstraintBlock):
         return self.m
 
     @property
+    def horizon_reads(self) -> tuple[int, ...] | None:
+        """The barrier's ``reads``: the rows read ``x_{k+m}`` only through ``h``."""
+        return self.barrier.reads
+
+    @property
     def _n_clf(self) -> int:
         return (self.m - 1) if self.clf is not None else 0
 

@@ -51,6 +51,21 @@ def _term_size(X: np.ndarray, h: np.ndarray) -> float:
 _NO_TIMES = np.zeros(0, dtype=np.int64)
 
 
+def _reads(reads: Any, name: str) -> tuple[int, ...] | None:
+    """The ``reads`` of a barrier, checked: ``None`` or distinct state indices >= 0."""
+    if reads is None:
+        return None
+    items = as_items(reads)
+    if items is None or not all(
+        isinstance(i, (int, np.integer)) and not isinstance(i, bool) and i >= 0 for i in items
+    ):
+        raise ValidationError(
+            f"barrier {name!r}: reads = {short_repr(reads)}; give the state indices h depends "
+            "on (integers >= 0), or None for all"
+        )
+    return tuple(sorted({int(i) for i in items}))
+
+
 def takes_time(fn: Any) -> bool:
     """Whether ``fn`` has two required positional parameters, ``(x, k)``."""
     try:
@@ -81,6 +96,16 @@ class Barrier:
             identity ``h((xa + xb) / 2) == (h(xa) + h(xb)) / 2`` to rounding level on one or two
             pairs of its states. (A passing check does not prove affinity; the filter still
             verifies every constraint at the returned input.)
+        gradient: optional ``x (nx,) -> dh/dx (nx,)`` (``(x, k)`` for a time-varying barrier):
+            the exact gradient. With the step's Jacobians (``DiscreteSystem(jacobian=...)``)
+            the host engine builds the rows' tangents from it instead of finite-difference
+            stencils (:mod:`dtcbf.engines.derivatives`); it is checked against central
+            differences of ``fn`` when the filter is prepared, and a mismatch is an error.
+        reads: optional state indices ``h`` depends on (``None``: all). Where every row reads
+            only such entries of the last predicted state, a system that can (a manipulator:
+            positions need no dynamics) computes only those at the rollout's last step. The
+            claim is checked once per filter (the rows of a batch against the plant's
+            ``step``): a wrong one is an error.
 
     Raises:
         ValidationError: from :meth:`batch`, if ``fn_batch`` disagrees with ``fn`` or a barrier
@@ -98,14 +123,23 @@ class Barrier:
         fn_batch: Callable[..., Any] | None = None,
         affine: bool = False,
         time_varying: bool | None = None,
+        gradient: Callable[..., Any] | None = None,
+        reads: Sequence[int] | None = None,
     ) -> None:
         name = as_name(name)
         if not callable(fn):
             raise ValidationError(f"barrier {name!r}: fn must be callable x -> h(x), got {fn!r}")
         if fn_batch is not None and not callable(fn_batch):
             raise ValidationError(f"barrier {name!r}: fn_batch must be callable or None")
+        if gradient is not None and not callable(gradient):
+            raise ValidationError(
+                f"barrier {name!r}: gradient = {short_repr(gradient)} must be callable "
+                "x -> dh/dx of shape (nx,), or None"
+            )
         self.fn = fn
         self.fn_batch = fn_batch
+        self.gradient_fn = gradient
+        self.reads = _reads(reads, name)
         self.name = name
         self.affine = as_flag(affine, "affine")
         self.time_varying = (
@@ -177,6 +211,39 @@ class Barrier:
                 "number h(x) per state (use one Barrier per constraint)"
             )
         return float(value.reshape(()))
+
+    @property
+    def has_gradient(self) -> bool:
+        """Whether the barrier gives its exact gradient (:meth:`gradient`)."""
+        return self.gradient_fn is not None
+
+    def gradient(self, x: np.ndarray, k: int = 0) -> np.ndarray:
+        """``dh/dx`` at ``x`` (``(nx,)``, float) from the ``gradient`` function given.
+
+        Raises:
+            ValidationError: if the barrier has no gradient, or it fails or returns anything
+                but ``nx`` real numbers.
+        """
+        if self.gradient_fn is None:
+            raise ValidationError(
+                f"barrier {self.name!r} has no gradient; build it with gradient=x -> dh/dx"
+            )
+        args = (x, int(k)) if self.time_varying else (x,)
+        raw = call_user(self.gradient_fn, args, self._failed, x, "a state (gradient)")
+        nx = np.shape(x)[-1]
+        out = (
+            raw
+            if is_float_array(raw)
+            else returned_array(
+                raw, f"barrier {self.name!r} (gradient)", f"dh/dx: nx = {nx} real numbers"
+            )
+        )
+        if out.shape != (nx,):
+            raise ShapeError(
+                f"barrier {self.name!r}: gradient returned shape {out.shape}, expected ({nx},): "
+                "dh/dx, one entry per state"
+            )
+        return out
 
     def batch(self, X: np.ndarray, k: Any = 0) -> np.ndarray:
         """Evaluate on the rows of ``X`` (any leading shape, last axis ``nx``); ``k``: the time
@@ -325,6 +392,9 @@ class _HalfSpace:
     def batch(self, X: np.ndarray) -> np.ndarray:
         return self.offset - X @ self.normal
 
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        return -self.normal
+
 
 class _Limit:
     """``x -> sign (x[index] - value)``: ``sign = 1`` a lower limit, ``-1`` an upper one."""
@@ -342,6 +412,11 @@ class _Limit:
             return X[:, self.index] - self.value
         return self.value - X[:, self.index]
 
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros(np.shape(x)[-1])
+        out[self.index] = self.sign
+        return out
+
 
 class HelperBarrier(Barrier):
     """A barrier made by one of the library's helpers (:func:`half_space`, :func:`upper_limit`,
@@ -351,12 +426,23 @@ class HelperBarrier(Barrier):
 
     def __init__(
         self, fn: Any, *, name: str, fn_batch: Any, kernel: tuple[str, np.ndarray],
-        needs_nx: int | None = None, exact_nx: int | None = None,
+        needs_nx: int | None = None, exact_nx: int | None = None, reads: Any = None,
     ) -> None:  # fmt: skip
-        super().__init__(fn, name=name, fn_batch=fn_batch, affine=True)
+        super().__init__(
+            fn, name=name, fn_batch=fn_batch, affine=True, gradient=fn.gradient, reads=reads
+        )
         self._kernel = kernel
         self._needs_nx = needs_nx
         self._exact_nx = exact_nx
+
+    @property
+    def coordinate(self) -> tuple[int, float, float] | None:
+        """``(index, sign, value)`` of a limit on one coordinate (``sign`` 1: ``x[index] -
+        value``, -1: ``value - x[index]``), else ``None``."""
+        fn = self.fn
+        if isinstance(fn, _Limit):
+            return fn.index, fn.sign, fn.value
+        return None
 
 
 def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
@@ -370,7 +456,10 @@ def half_space(normal: Any, offset: float, *, name: str = "h") -> Barrier:
     name = as_name(name)
     fn = _HalfSpace(a, b)
     kernel = ("half_space", np.concatenate([[b], a]))
-    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, exact_nx=a.shape[0])
+    return HelperBarrier(
+        fn, name=name, fn_batch=fn.batch, kernel=kernel, exact_nx=a.shape[0],
+        reads=np.flatnonzero(a).tolist(),
+    )  # fmt: skip
 
 
 def _index(index: int, name: str) -> int:
@@ -398,7 +487,7 @@ def upper_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     name = as_name(name, default=f"x{i}_max")
     fn = _Limit(i, v, -1.0)
     kernel = ("upper_limit", np.array([i, v], dtype=float))
-    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, needs_nx=i + 1)
+    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, needs_nx=i + 1, reads=[i])
 
 
 def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier:
@@ -408,7 +497,7 @@ def lower_limit(index: int, value: float, *, name: str | None = None) -> Barrier
     name = as_name(name, default=f"x{i}_min")
     fn = _Limit(i, v, 1.0)
     kernel = ("lower_limit", np.array([i, v], dtype=float))
-    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, needs_nx=i + 1)
+    return HelperBarrier(fn, name=name, fn_batch=fn.batch, kernel=kernel, needs_nx=i + 1, reads=[i])
 
 
 def box(

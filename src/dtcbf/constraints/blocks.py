@@ -17,7 +17,9 @@ the values the emitter hands out, and a few primitives that carry the loops alon
 * ``em.aux(j)``: entry ``j`` of the block's auxiliary state flattened (:func:`flatten_aux`);
 * ``em.const(value)``: a number of the block (runtime data of a compiled kernel, so that
   filters differing only in numbers share one kernel);
-* ``em.barrier(barrier, n)``: the sequence ``h(x_{k+t}, k + t)``, ``t = 0..n-1``;
+* ``em.barrier(barrier, n)``: the sequence ``h(x_{k+t}, k + t)``, ``t = 0..n-1``; of a
+  :class:`~dtcbf.constraints.barrier_vector.BarrierVector`, one such sequence per component,
+  combined and chained component by component, and ``em.row`` of it writes one row each;
 * ``em.state(fn, t)``: a function of the state (a :class:`~dtcbf.constraints.barriers.Barrier`,
   a CLF's ``V``) at ``x_{k+t}``; at ``t = 0`` the value is shared by every candidate;
 * ``em.chain(seq, alphas, gains)``: the ψ chain (16) of a sequence (with the gains of (23));
@@ -68,6 +70,8 @@ __all__ = [
     "evaluate_rows",
     "flatten_aux",
     "psi_table",
+    "linear_gains",
+    "linear_psi",
 ]
 
 
@@ -164,7 +168,7 @@ class RowEmitter(abc.ABC):
         """The block's next row ``value >= 0``."""
 
 
-def _linear_gains(alphas: Sequence[Any]) -> np.ndarray | None:
+def linear_gains(alphas: Sequence[Any]) -> np.ndarray | None:
     """The gains of ``alphas`` when every one is linear (a :class:`ClassK` with a
     ``linear_gain``), else ``None``."""
     gains = [getattr(a, "linear_gain", None) for a in alphas]
@@ -179,7 +183,7 @@ _CHAIN: list[Any] = []  # dtcbf.numerics.linear_chain, imported on first use (Nu
 _UNTIMED = np.zeros((0, 0, 0))
 
 
-def _linear_chain(
+def linear_psi(
     seq: np.ndarray, gains: np.ndarray, timed: Sequence[np.ndarray] | None
 ) -> np.ndarray:
     """:func:`psi_table`'s last level for linear class-K functions, compiled
@@ -269,7 +273,10 @@ class HostRows(RowEmitter):
 
     def barrier(self, barrier: Any, n: int) -> np.ndarray:
         timed = getattr(barrier, "time_varying", True)  # k + t along the rollout's rows
-        return barrier.batch(self.xs[:n], k=_times(self.k, n) if timed else self.k)
+        hs = barrier.batch(self.xs[:n], k=_times(self.k, n) if timed else self.k)
+        if hs.ndim == 3:  # a BarrierVector's (n, B, m): its components along axis 1
+            return np.ascontiguousarray(hs.transpose(0, 2, 1))
+        return hs
 
     def state(self, fn: Any, t: int) -> Any:
         if t == 0:  # x_k: the same state for every candidate (and every batch of the step)
@@ -281,20 +288,24 @@ class HostRows(RowEmitter):
     ) -> np.ndarray:
         if gains is not None:  # one value per candidate: the same at every t
             gains = [g if np.ndim(g) == 2 else np.reshape(g, (1, -1)) for g in gains]
-        if type(seq) is np.ndarray and seq.ndim == 2 and seq.dtype == np.float64 and alphas:
+        if type(seq) is np.ndarray and seq.ndim >= 2 and seq.dtype == np.float64 and alphas:
             linear = self._gains(alphas)
-            if linear is not None:
-                return _linear_chain(seq, linear, gains)
+            if linear is not None and seq.ndim == 2:
+                return linear_psi(seq, linear, gains)
+            if linear is not None and gains is None:  # components (n, m, B): one chain
+                n = seq.shape[0]
+                flat = linear_psi(seq.reshape(n, -1), linear, None)
+                return flat.reshape((flat.shape[0],) + seq.shape[1:])
         return psi_table(seq, alphas, gains)[-1]
 
     def _gains(self, alphas: Sequence[Any]) -> np.ndarray | None:
-        """:func:`_linear_gains` of ``alphas``, once per step in :attr:`shared`."""
+        """:func:`linear_gains` of ``alphas``, once per step in :attr:`shared`."""
         if self.shared is None:
-            return _linear_gains(alphas)
+            return linear_gains(alphas)
         key = tuple(alphas)
         hit = self.shared.get(key)
         if hit is None:
-            hit = self.shared[key] = (key, _linear_gains(alphas))
+            hit = self.shared[key] = (key, linear_gains(alphas))
         return hit[1]
 
     def integrator(self, offset: int, n: int, v: Any) -> np.ndarray:
@@ -312,6 +323,18 @@ class HostRows(RowEmitter):
         return value
 
     def row(self, value: Any) -> None:
+        if type(value) is np.ndarray and value.ndim == 2:  # components (m, B): m rows
+            r, m = self.row0 + self.n, value.shape[0]
+            if r + m > self.end:
+                from ..errors import ValidationError
+
+                raise ValidationError(
+                    f"emit_rows wrote more rows than the block's {self.end - self.row0} row "
+                    "names; write one row per name"
+                )
+            self.out[:, r : r + m] = value.T
+            self.n += m
+            return
         r = self.row0 + self.n
         if r >= self.end:
             from ..errors import ValidationError
@@ -336,6 +359,14 @@ class ConstraintBlock(abc.ABC):
     @abc.abstractmethod
     def horizon(self) -> int:
         """How many steps of prediction the rows read (``xs`` has ``horizon + 1`` states)."""
+
+    @property
+    def horizon_reads(self) -> tuple[int, ...] | None:
+        """The entries of the last predicted state ``x_{k+horizon}`` the rows read (``None``:
+        all, the default): where every block with the filter's horizon names them, the
+        host engine's rollouts compute only those at the last step
+        (:meth:`~dtcbf.systems.DiscreteSystem.predict`)."""
+        return None
 
     @property
     @abc.abstractmethod

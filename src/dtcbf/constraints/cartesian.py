@@ -15,6 +15,10 @@ in the model's world frame, by forward kinematics (``pinocchio.forwardKinematics
 * :func:`frame_sphere_keepout`: ``h = ||p(q) - centre|| - radius`` [m], the distance to the
   sphere's surface (not its square).
 
+Gradients: each barrier gives ``dh/dx`` exactly from the frame's Jacobian
+(``pinocchio.computeFrameJacobian``), which the host engine's exact tangents read
+(:mod:`dtcbf.engines.derivatives`).
+
 Relative degree: ``h`` depends on ``q`` only. Under the manipulator step of eqs. (27)/(28),
 ``q_{k+1} = q_k + a_k T qd_k`` does not involve ``u_k`` and ``q_{k+2}`` does (through
 ``qd_{k+1}``), so these barriers have relative degree 2: use
@@ -80,6 +84,15 @@ class _FramePosition(PinFunction):
     def __call__(self, q: np.ndarray) -> np.ndarray:
         return np.array(self.translation(q), dtype=float)
 
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``dp/dq`` (3, n): the translational rows of the frame's Jacobian in the world's
+        axes (``pinocchio.computeFrameJacobian``, ``LOCAL_WORLD_ALIGNED``)."""
+        p, d = self._pin, self.data()
+        J = p.computeFrameJacobian(
+            self.model, d, q, self.frame_id, p.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )
+        return np.asarray(J[:3], dtype=float)
+
 
 class _FrameFunction:
     """``x = (q, qd) -> h(p(q))``; subclasses define :meth:`value` of the position."""
@@ -90,8 +103,20 @@ class _FrameFunction:
         self.position = position
         self.nq = position.nq
 
-    def value(self, p: np.ndarray) -> float:
+    def value(self, p: np.ndarray, k: int = 0) -> float:
         raise NotImplementedError
+
+    def slope(self, p: np.ndarray, k: int = 0) -> np.ndarray:
+        """``d value / d p`` (3,)."""
+        raise NotImplementedError
+
+    def gradient(self, x: Any, k: int = 0) -> np.ndarray:
+        """``dh/dx`` (2n,): ``slope(p(q)) . dp/dq`` in the ``q`` entries, 0 in the ``qd`` ones
+        (the frame Jacobian: exact)."""
+        q = self._q(x)
+        out = np.zeros(2 * self.nq)
+        out[: self.nq] = self.slope(self.position(q), k) @ self.position.jacobian(q)
+        return out
 
     def _q(self, x: Any) -> np.ndarray:
         x = np.asarray(x, dtype=float)
@@ -103,12 +128,37 @@ class _FrameFunction:
         q = x[: self.nq]
         return q if q.flags.c_contiguous else np.ascontiguousarray(q)
 
-    def __call__(self, x: Any) -> float:
-        return self.value(self.position.translation(self._q(x)))
+    #: whether :meth:`value` reads the time step (a moving obstacle)
+    time_varying = False
 
-    def batch(self, X: np.ndarray) -> np.ndarray:
-        t, q = self.position.translation, self._q
-        return np.array([self.value(t(q(x))) for x in X], dtype=float)
+    def __call__(self, x: Any, k: int = 0) -> float:
+        return self.value(self.position.translation(self._q(x)), k)
+
+    def batch(self, X: np.ndarray, K: Any = None) -> np.ndarray:
+        """``h`` of each row of ``X (B, 2n)`` (at the time steps ``K (B,)`` when
+        :attr:`time_varying`); rows whose ``q`` (and time) repeat the previous row's take its
+        value (a rollout's candidates share ``q_k`` and ``q_{k+1}``): one forward kinematics
+        per distinct configuration in a run."""
+        X = np.asarray(X, dtype=float)
+        n, B = self.nq, X.shape[0]
+        times = np.zeros(B, dtype=np.int64) if K is None else np.broadcast_to(K, (B,))
+        if X.ndim != 2 or X.shape[1] != 2 * n:
+            return np.array([self(x, int(k)) for x, k in zip(X, times)], dtype=float)
+        Q = X[:, :n]
+        if B == 0:
+            return np.empty(0)
+        new = np.ones(B, dtype=bool)
+        new[1:] = (Q[1:] != Q[:-1]).any(axis=1)
+        firsts = np.flatnonzero(new)
+        t = self.position.translation
+        P = np.empty((firsts.shape[0], 3))
+        for i, b in enumerate(firsts.tolist()):
+            P[i] = t(np.ascontiguousarray(Q[b]))
+        return self.values(P[np.cumsum(new) - 1], times)
+
+    def values(self, P: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """:meth:`value` of the positions ``P (B, 3)`` at the time steps ``times (B,)``."""
+        return np.array([self.value(p, int(k)) for p, k in zip(P, times)], dtype=float)
 
 
 class _Plane(_FrameFunction):
@@ -118,19 +168,64 @@ class _Plane(_FrameFunction):
         super().__init__(position)
         self.normal, self.offset = normal, offset
 
-    def value(self, p: np.ndarray) -> float:
+    def value(self, p: np.ndarray, k: int = 0) -> float:
         return float(self.offset - self.normal.dot(p))
+
+    def values(self, P: np.ndarray, times: np.ndarray) -> np.ndarray:
+        out: np.ndarray = self.offset - P @ self.normal
+        return out
+
+    def slope(self, p: np.ndarray, k: int = 0) -> np.ndarray:
+        return -self.normal
 
 
 class _Keepout(_FrameFunction):
-    """``||p - centre|| - radius``."""
+    """``||p - centre|| - radius``; ``centre`` a point, or a function of the time step
+    ``k -> (3,)`` (a moving obstacle: then time-varying)."""
 
-    def __init__(self, position: _FramePosition, centre: np.ndarray, radius: float) -> None:
+    def __init__(self, position: _FramePosition, centre: Any, radius: float) -> None:
         super().__init__(position)
         self.centre, self.radius = centre, radius
+        self.time_varying = callable(centre)
+        self._recent: dict[int, np.ndarray] = {}  # a moving centre at the last time steps read
 
-    def value(self, p: np.ndarray) -> float:
-        return float(np.linalg.norm(p - self.centre) - self.radius)
+    def _centre(self, k: int) -> np.ndarray:
+        if not self.time_varying:
+            return self.centre  # type: ignore[no-any-return]
+        k = int(k)
+        c = self._recent.get(k)
+        if c is not None:
+            return c
+        c = np.asarray(self.centre(k), dtype=float)
+        if c.shape != (3,) or not np.isfinite(c).all():
+            raise ValidationError(
+                f"centre({k}) returned {short_repr(c)}; the moving centre must return a "
+                "finite (3,) position [m] for each time step k"
+            )
+        if len(self._recent) >= 8:  # a step reads k .. k + m: keep a few
+            self._recent.clear()
+        self._recent[k] = c
+        return c
+
+    def value(self, p: np.ndarray, k: int = 0) -> float:
+        return float(np.linalg.norm(p - self._centre(k)) - self.radius)
+
+    def values(self, P: np.ndarray, times: np.ndarray) -> np.ndarray:
+        if self.time_varying:  # the centre once per run of equal time steps of the batch
+            new = np.ones(times.shape[0], dtype=bool)
+            new[1:] = times[1:] != times[:-1]
+            firsts = np.flatnonzero(new)
+            runs = np.array([self._centre(times[b]) for b in firsts.tolist()])
+            C = runs[np.cumsum(new) - 1]
+        else:
+            C = self.centre
+        out: np.ndarray = np.sqrt(((P - C) ** 2).sum(axis=1)) - self.radius
+        return out
+
+    def slope(self, p: np.ndarray, k: int = 0) -> np.ndarray:
+        r = p - self._centre(k)
+        n = float(np.linalg.norm(r))
+        return r / n if n > 0 else np.zeros(3)
 
 
 class FrameBarrier(Barrier):
@@ -145,7 +240,10 @@ class FrameBarrier(Barrier):
     """
 
     def __init__(self, fn: _FrameFunction, *, name: str) -> None:
-        super().__init__(fn, name=name, fn_batch=fn.batch)
+        super().__init__(
+            fn, name=name, fn_batch=fn.batch, gradient=fn.gradient, reads=range(fn.nq),
+            time_varying=fn.time_varying,
+        )  # fmt: skip
         pos = fn.position
         self.pin_model = pos.model
         self.frame_id = pos.frame_id
@@ -342,7 +440,10 @@ def frame_sphere_keepout(
     Args:
         model: a :class:`~dtcbf.models.PinocchioModel` or a ``pinocchio.Model``.
         frame: the frame's name or index in the Pinocchio model.
-        centre: ``(3,)`` [m] in the world frame.
+        centre: ``(3,)`` [m] in the world frame, or a function of the time step
+            ``k -> (3,)`` for a moving obstacle (the barrier is then time-varying: the ψ chain
+            reads ``h(x_{k+i}, k + i)``, the obstacle where it will be); a function of ``k``
+            alone (its values at the last few time steps read are kept).
         radius: [m], positive.
         name: label (default ``"<frame>_keepout"``).
 
@@ -351,7 +452,7 @@ def frame_sphere_keepout(
         ShapeError: ``centre`` not of shape ``(3,)``.
     """
     pm, fid, fname = _frame(model, frame)
-    c = _point(centre, "centre")
+    c = centre if callable(centre) else _point(centre, "centre")
     r = _finite(radius, "radius")
     if r <= 0:
         raise ValidationError(f"radius = {radius!r}; it must be > 0 [m]")

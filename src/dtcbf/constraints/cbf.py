@@ -36,6 +36,7 @@ from ..errors import (
     short_repr,
 )
 from ..systems.discrete import DiscreteSystem
+from .barrier_vector import BarrierVector
 from .barriers import Barrier
 from .blocks import ConstraintBlock, RowEmitter, psi_table
 from .classk import ClassK, as_class_k
@@ -186,7 +187,11 @@ class HighOrderCBF(ConstraintBlock):
     """A high-order DT-CBF of relative degree ``m`` (Definition 7).
 
     Args:
-        barrier: the barrier ``h`` (a :class:`Barrier` or a callable ``x -> float``).
+        barrier: the barrier ``h`` (a :class:`Barrier` or a callable ``x -> float``), or a
+            sequence of barriers of the same relative degree (e.g. ``joint_limits(...)``): one
+            block with one row per barrier, named and valued as one block per barrier would
+            be, evaluated in one call per rollout (:mod:`dtcbf.constraints.barrier_vector`;
+            hard only: ``soft`` needs one barrier).
         gammas: linear class-K gains ``(gamma_1, ..., gamma_m)``, each in ``(0, 1]``; the
             relative degree is ``m = len(gammas)``.
         alphas: general class-K functions instead of ``gammas`` (each a :class:`ClassK`, a
@@ -237,7 +242,15 @@ class HighOrderCBF(ConstraintBlock):
                     "satisfies its row, so it never gives way by priority; give soft=rho (a "
                     "larger rho gives way less readily) or priority=p for a hard CBF, not both"
                 )
-        if not isinstance(barrier, Barrier):
+        if isinstance(barrier, (list, tuple)):
+            vector = BarrierVector(barrier)
+            if soft is not None:
+                raise ValidationError(
+                    f"soft = {soft!r} with {vector.m} barriers: a soft CBF has one slack, so it "
+                    "takes one barrier; build one soft HighOrderCBF per barrier"
+                )
+            barrier = vector if vector.m > 1 else vector.components[0]
+        elif not isinstance(barrier, Barrier):
             if not callable(barrier):
                 raise ValidationError(f"barrier must be a Barrier or a callable, got {barrier!r}")
             barrier = Barrier(barrier, name=name or "h")
@@ -276,20 +289,34 @@ class HighOrderCBF(ConstraintBlock):
         return self.relative_degree
 
     @property
+    def horizon_reads(self) -> tuple[int, ...] | None:
+        """The barrier's ``reads``: the row reads ``x_{k+m}`` only through ``h``."""
+        return self.barrier.reads
+
+    @property
     def is_linear(self) -> bool:
         """Whether every class-K function is linear (then the row is affine in h values)."""
         return all(a.is_linear for a in self.alphas)
 
     @property
+    def components(self) -> tuple[Barrier, ...]:
+        """The barriers of the block's rows, one per row."""
+        b = self.barrier
+        return b.components if isinstance(b, BarrierVector) else (b,)
+
+    @property
     def row_names(self) -> list[str]:
-        return [f"psi{self.relative_degree}[{self.name}]"]
+        m = self.relative_degree
+        if isinstance(self.barrier, BarrierVector):
+            return [f"psi{m}[{n}]" for n in self.barrier.names]
+        return [f"psi{m}[{self.name}]"]
 
     # -- evaluation -------------------------------------------------------------------------
     def chain(self, xs: np.ndarray, k: int = 0) -> list[np.ndarray]:
         """The ψ table (see :func:`psi_table`) from a rollout ``xs`` of shape ``(>= m+1, B, nx)``
         starting at time step ``k`` (a time-varying barrier is read at ``(x_{k+i}, k + i)``)."""
         m = self.relative_degree
-        hs = self.barrier.batch(xs[: m + 1], k=_times(k, m))
+        hs = self.barrier.batch(xs[: m + 1], k=_times(k, m))  # a BarrierVector's (n, B, m)
         return psi_table(hs, self.alphas)
 
     def emit_rows(self, em: RowEmitter) -> None:
@@ -317,7 +344,7 @@ class HighOrderCBF(ConstraintBlock):
 
     @property
     def soft_rows(self) -> list[bool]:
-        return [self.soft is None]  # a soft CBF's slack always satisfies its row
+        return [self.soft is None] * len(self.components)  # a soft CBF's slack satisfies it
 
     @property
     def slack_rows(self) -> list[tuple[int, int]]:
@@ -326,6 +353,13 @@ class HighOrderCBF(ConstraintBlock):
     def report(self, xs: np.ndarray, aux: Any, k: int = 0) -> dict[str, float]:
         """Barrier and ψ values at ``x_k`` (``xs`` is a rollout under the applied input)."""
         table = self.chain(xs, k)
+        if isinstance(self.barrier, BarrierVector):  # (n, B, m): each as its own block's
+            out: dict[str, float] = {}
+            for c, name in enumerate(self.barrier.names):
+                out[name] = float(table[0][0, 0, c])
+                for j in range(1, self.relative_degree + 1):
+                    out[f"psi{j}[{name}]"] = float(table[j][0, 0, c])
+            return out
         out = {self.name: float(table[0][0, 0])}
         for j in range(1, self.relative_degree + 1):
             out[f"psi{j}[{self.name}]"] = float(table[j][0, 0])
@@ -343,11 +377,12 @@ class HighOrderCBF(ConstraintBlock):
     ) -> None:
         """Raise :class:`RelativeDegreeError` unless ``h`` has relative degree ``m`` at ``x``."""
         m = self.relative_degree
-        require_relative_degree(
-            system, self.barrier, m, x, k, input_scale=input_scale,
-            fix=lambda d: f"use {d} class-K gains, e.g. HighOrderCBF(barrier, gammas={tuple([0.5] * d)})",
-            built=f"the CBF was built with relative degree {m} (len(gammas) = {m})",
-        )  # fmt: skip
+        for barrier in self.components:
+            require_relative_degree(
+                system, barrier, m, x, k, input_scale=input_scale,
+                fix=lambda d: f"use {d} class-K gains, e.g. HighOrderCBF(barrier, gammas={tuple([0.5] * d)})",
+                built=f"the CBF was built with relative degree {m} (len(gammas) = {m})",
+            )  # fmt: skip
 
     def __repr__(self) -> str:
         return f"HighOrderCBF({self.name!r}, m={self.relative_degree}, alphas={list(self.alphas)})"

@@ -43,6 +43,7 @@ from ..constraints.blocks import ConstraintBlock, evaluate_rows
 from ..errors import ValidationError
 from ..filter.problem import StepContext
 from ..systems.discrete import DiscreteSystem
+from .derivatives import ExactTangent, NoDerivative
 
 __all__ = ["HostEvaluator"]
 
@@ -104,10 +105,61 @@ class HostEvaluator:
             (b, sl, rs, b.horizon + 1, d)
             for b, sl, rs, d in zip(self.blocks, self.slices, self.row_slices, self.described)
         ]
+        # the entries of x_{k+horizon} the rows read, when every block reading it names
+        # them (the rollouts' last step computes only those: DiscreteSystem.partial_step)
+        self.last_reads = _last_reads(self.blocks, self.horizon)
+        self._partial = self.last_reads is not None and (
+            type(system).partial_step is not DiscreteSystem.partial_step
+        )
         self._held: StepContext | None = None
         self._held_affine: tuple[np.ndarray, np.ndarray] | None = None
         self._shared: dict[Any, tuple[Any, Any]] = {}
         self._stencils: dict[float, tuple[np.ndarray, list[tuple[int, int]]]] = {}
+        # the exact tangents (dtcbf.engines.derivatives), where every part gives its
+        # derivatives; use_exact: the filter's options.derivatives is "auto"
+        self.exact: ExactTangent | None = ExactTangent(
+            system, self.blocks, self.slices, self.row_slices, self.nz, self.n_rows, self.horizon
+        )
+        self.use_exact = True
+        # the last exact tangent (its step's context, the point's bytes, (g, J)): the check of
+        # a step's result reads the SQP's last one again
+        self._last_tangent: tuple[Any, bytes, tuple[np.ndarray, np.ndarray]] | None = None
+
+    @property
+    def exact_derivatives(self) -> bool:
+        """Whether :meth:`tangent` is exact (forward-mode differentiation, not a stencil)."""
+        ex = self.exact
+        return self.use_exact and ex is not None and ex.reason is None
+
+    def exact_tangent(
+        self, ctx: StepContext, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The rows at ``z`` and their exact Jacobian (:mod:`dtcbf.engines.derivatives`), or
+        ``None`` where a part has no exact derivative (then :meth:`tangent` takes stencils).
+        The supplied derivatives are checked against differences at the first points
+        (:meth:`~dtcbf.engines.derivatives.ExactTangent.check`)."""
+        ex = self.exact
+        if not self.exact_derivatives or ex is None:
+            return None
+        self._hold(ctx)
+        affine = None
+        if self.system.uses_affine(2, self.horizon):  # x_{k+1} as the batches compute it
+            if self._held_affine is None:
+                self._held_affine = self.system.affine_at(ctx.x, ctx.k)
+            affine = self._held_affine
+        z = np.ascontiguousarray(z, dtype=float)
+        key = z.tobytes()
+        last = self._last_tangent
+        if last is not None and last[0] is ctx and last[1] == key:  # the SQP's last, verified
+            return last[2]
+        try:
+            out = ex.tangent(ctx, z, affine, self.last_reads)
+        except NoDerivative:
+            return None
+        if ex.checked < 2:
+            ex.check(ctx, z)
+        self._last_tangent = (ctx, key, out)
+        return out
 
     def _hold(self, ctx: StepContext) -> None:
         """Keep what the candidates of ``ctx``'s step share (forgetting the previous step's)."""
@@ -132,7 +184,8 @@ class HostEvaluator:
             U, inverse = unique_rows(U)
         xs = self._predict(ctx, U)
         g = self._block_rows(xs if inverse is None else xs[:, inverse], Z, ctx)
-        if not self._batch_checked and np.isfinite(g[0]).all():
+        if not self._batch_checked and (self._partial or np.isfinite(g[0]).all()):
+            # (with a partial last step, rows left non-finite by it are a wrong reads claim)
             self._check_batch_agrees(ctx, Z[0], g[0])
         return g
 
@@ -146,7 +199,7 @@ class HostEvaluator:
             if self._held_affine is None:
                 self._held_affine = system.affine_at(ctx.x, ctx.k)
             affine = self._held_affine
-        return system.predict(ctx.x, U, ctx.k, horizon, affine=affine)
+        return system.predict(ctx.x, U, ctx.k, horizon, affine=affine, last_reads=self.last_reads)
 
     def rows_exact(self, ctx: StepContext, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows at one point predicted with the system's own ``step`` (the plant's reference
@@ -158,8 +211,12 @@ class HostEvaluator:
     def tangent(
         self, ctx: StepContext, z: np.ndarray, step: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Value and local Jacobian at ``z`` (stencil ``step`` scaled units wide); where a
+        """Value and local Jacobian at ``z``: exact where every part gives its derivatives
+        (:meth:`exact_tangent`), else by a stencil ``step`` scaled units wide; where a
         central difference leaves the rows' domain, a one-sided one is used."""
+        exact = self.exact_tangent(ctx, z)
+        if exact is not None:
+            return exact
         nz = self.nz
         h = step * ctx.D
         E = np.diag(h)
@@ -206,15 +263,23 @@ class HostEvaluator:
         with np.errstate(invalid="ignore"):
             bad = np.abs(g_exact - g_batch) > 1e-8 * np.maximum(scale, 1e-300)
         bad &= np.isfinite(g_exact) | np.isfinite(g_batch)
+        bad |= np.isfinite(g_exact) != np.isfinite(g_batch)  # one of them finite
         if bad.any():
             j = int(np.flatnonzero(bad)[0])
+            reads = (
+                f"; or a barrier's reads= claim leaves out a state entry it reads (the rollouts "
+                f"predict only the entries {list(self.last_reads)} of x_(k+{self.horizon}))"
+                if self.last_reads is not None
+                else ""
+            )
             raise ValidationError(
                 f"{self.system.name}: the batched prediction (step_batch / control_affine) gives "
                 f"{self.row_names[j]} = {g_batch[j]:.12g} but step gives {g_exact[j]:.12g} at "
                 f"x = {ctx.x}, u = {z[: self.system.nu]}; step_batch and control_affine must "
-                "compute the same map as step"
+                f"compute the same map as step{reads}"
             )
-        self._batch_checked = True
+        if np.isfinite(g_exact).all():
+            self._batch_checked = True
 
     def hessian_stencil_arrays(self, step: float) -> tuple[np.ndarray, np.ndarray]:
         """The Hessian stencil of :meth:`hessians` as the SQP kernel takes it
@@ -222,6 +287,21 @@ class HostEvaluator:
         variable pairs as an ``(n, 2)`` int64 array."""
         offsets, pairs = self._hessian_stencil(step)
         return offsets, np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def _last_reads(blocks: Sequence[ConstraintBlock], horizon: int) -> tuple[int, ...] | None:
+    """The union of the ``horizon_reads`` of the blocks reading ``x_{k+horizon}``; ``None``
+    when one of them reads it all (or nothing predicts)."""
+    if horizon < 1:
+        return None
+    entries: set[int] = set()
+    for b in blocks:
+        if b.horizon == horizon:
+            reads = b.horizon_reads
+            if reads is None:
+                return None
+            entries.update(reads)
+    return tuple(sorted(entries))
 
 
 def unique_rows(U: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

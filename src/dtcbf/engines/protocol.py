@@ -32,6 +32,18 @@ class Evaluator(Protocol):
     #: the rows kernel's C entry (made by :meth:`make_entry` after the filter's first step), once made (``None`` on the host)
     entry: Any
 
+    #: the filter's ``options.derivatives == "auto"``: exact tangents where available
+    use_exact: bool
+
+    @property
+    def exact_derivatives(self) -> bool:
+        """Whether :meth:`tangent` is exact (:mod:`dtcbf.engines.derivatives`)."""
+
+    def exact_tangent(
+        self, ctx: StepContext, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The rows at ``z`` and their exact Jacobian, or ``None`` where not available."""
+
     def rows(self, ctx: StepContext, Z: np.ndarray) -> np.ndarray:
         """The rows of the candidates ``Z (B, nz)``, ``(B, n_rows)``."""
 
@@ -41,7 +53,8 @@ class Evaluator(Protocol):
     def tangent(
         self, ctx: StepContext, z: np.ndarray, step: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The rows at ``z`` and their Jacobian by a central stencil ``step`` scaled units wide."""
+        """The rows at ``z`` and their Jacobian: exact where available, else by a central
+        stencil ``step`` scaled units wide."""
 
     def hessians(self, ctx: StepContext, z: np.ndarray, step: float) -> np.ndarray:
         """The rows' Hessians in scaled variables at ``z``, ``(n_rows, nz, nz)``."""

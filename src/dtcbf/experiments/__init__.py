@@ -20,6 +20,7 @@ EXTRA: dict[str, str] = {
     "maps": "dtcbf.experiments.maps",
     "robustness": "dtcbf.experiments.robustness",
     "panda": "dtcbf.experiments.panda",
+    "ur5": "dtcbf.experiments.ur5",
 }
 
 

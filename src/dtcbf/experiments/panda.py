@@ -15,100 +15,44 @@ angles against their limits, the tool point's height against the table, the torq
 
 from __future__ import annotations
 
-import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-import numpy as np
-
-from ..errors import ConfigError, DTCBFError
 from ..sim.simulation import Trajectory
 from .common import Claim, ExperimentOutput, RunSpec, execute, save_figure
+from .robots import (
+    ComputedTorque,
+    Evidence,
+    Reference,
+    RobotConfig,
+    joint_vector,
+    robot_urdf,
+    step_time_claim,
+)  # fmt: skip
 
 NAME = "panda"
 DESCRIPTION = "Franka Panda from its URDF: 14 joint-limit HOCBFs, torque limits, a table plane"
 
 FINGERS = ("panda_finger_joint1", "panda_finger_joint2")
 TOOL = "panda_hand_tcp"
-_URDF = "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
-
-
-def _vec(*values: float) -> Any:
-    return field(default=tuple(values))
+_URDF = "panda_description/urdf/panda.urdf"
 
 
 @dataclass(frozen=True)
-class Config:
-    steps: int = 600
-    T: float = 0.01  # [s]
+class Config(RobotConfig):
+    JOINTS: ClassVar[int] = 7
     table_height: float = 0.3  # [m], the plane under the tool point
     joint_gammas: tuple[float, float] = (0.2, 0.2)
     table_gammas: tuple[float, float] = (0.3, 0.3)
-    kp: float = 25.0  # [1/s^2] of the computed-torque law
-    kd: float = 10.0  # [1/s]
-    centre: tuple[float, ...] = _vec(0.0, 0.2, 0.0, -1.6, 0.0, 1.9, 0.8)  # [rad]
-    amplitude: tuple[float, ...] = _vec(1.2, 0.6, 0.8, 1.5, 1.0, 2.0, 1.0)  # [rad]
-    frequency: tuple[float, ...] = _vec(0.7, 1.1, 0.9, 1.3, 1.7, 1.5, 1.9)  # [rad/s]
-
-    def __post_init__(self) -> None:
-        if self.steps < 1:
-            raise ConfigError(f"steps = {self.steps}; give at least 1")
-        if not 0.0 < self.T <= 0.1:
-            raise ConfigError(f"T = {self.T}; a sampling time in (0, 0.1] s (e.g. 0.01)")
-        for name in ("centre", "amplitude", "frequency"):
-            if len(getattr(self, name)) != 7:
-                raise ConfigError(f"{name} needs 7 entries (one per joint)")
-        if self.kp <= 0 or self.kd <= 0:
-            raise ConfigError(f"kp = {self.kp}, kd = {self.kd}; both must be > 0")
+    centre: tuple[float, ...] = joint_vector(0.0, 0.2, 0.0, -1.6, 0.0, 1.9, 0.8)  # [rad]
+    amplitude: tuple[float, ...] = joint_vector(1.2, 0.6, 0.8, 1.5, 1.0, 2.0, 1.0)  # [rad]
+    frequency: tuple[float, ...] = joint_vector(0.7, 1.1, 0.9, 1.3, 1.7, 1.5, 1.9)  # [rad/s]
 
 
 def panda_urdf() -> Path:
-    """The Panda's URDF in the installed ``example-robot-data`` wheel (under its cmeel
-    prefix); a :class:`DTCBFError` saying how to install it when it is absent."""
-    for entry in sys.path:
-        path = Path(entry) / _URDF
-        if path.is_file():
-            return path
-    raise DTCBFError(
-        "the Panda's URDF was not found (example-robot-data is not installed); install the "
-        "robots extra: pip install 'dtcbf[robots]'"
-    )
-
-
-class Reference:
-    """``r(t) = centre + amplitude * sin(frequency t)`` and its derivatives (picklable)."""
-
-    def __init__(self, cfg: Config) -> None:
-        self.c = np.asarray(cfg.centre, dtype=float)
-        self.a = np.asarray(cfg.amplitude, dtype=float)
-        self.w = np.asarray(cfg.frequency, dtype=float)
-
-    def __call__(self, t: Any) -> np.ndarray:
-        t = np.asarray(t, dtype=float)[..., None]
-        return self.c + self.a * np.sin(self.w * t)
-
-    def velocity(self, t: float) -> np.ndarray:
-        return self.a * self.w * np.cos(self.w * t)
-
-    def acceleration(self, t: float) -> np.ndarray:
-        return -self.a * self.w * self.w * np.sin(self.w * t)
-
-
-class ComputedTorque:
-    """``u_nom = B(q) (rdd + kp (r - q) + kd (rd - qd)) - f(q, qd)``: exact tracking on the
-    continuous model (``f`` is dL/dq, so ``-f`` cancels Coriolis and gravity)."""
-
-    def __init__(self, model: Any, ref: Reference, cfg: Config) -> None:
-        self.model, self.ref = model, ref
-        self.kp, self.kd, self.T, self.n = cfg.kp, cfg.kd, cfg.T, 7
-
-    def __call__(self, k: int, x: np.ndarray) -> np.ndarray:
-        q, qd = x[: self.n], x[self.n :]
-        t = k * self.T
-        r = self.ref
-        acc = r.acceleration(t) + self.kp * (r(t) - q) + self.kd * (r.velocity(t) - qd)
-        return np.asarray(self.model.inertia(q) @ acc - self.model.generalized_force(q, qd))
+    """The Panda's URDF in the installed ``example-robot-data`` wheel."""
+    return robot_urdf(_URDF, "Panda")
 
 
 def build(cfg: Config) -> tuple[Any, Any, list[Any], Any, Reference]:
@@ -129,7 +73,8 @@ def make_filter(cfg: Config, panda: Any, system: Any, joints: list[Any], table: 
     from ..constraints.cbf import HighOrderCBF
     from ..filter.safety_filter import SafetyFilter
 
-    cbfs = [HighOrderCBF(b, gammas=cfg.joint_gammas) for b in joints]
+    # the 14 joint-limit barriers as one block (one row each, one evaluation per rollout)
+    cbfs = [HighOrderCBF(joints, gammas=cfg.joint_gammas, name="joint limits")]
     cbfs.append(HighOrderCBF(table, gammas=cfg.table_gammas))
     return SafetyFilter(
         system, cbfs, u_min=panda.limits.u_min, u_max=panda.limits.u_max, engine="host"
@@ -139,7 +84,7 @@ def make_filter(cfg: Config, panda: Any, system: Any, joints: list[Any], table: 
 def run_specs(cfg: Config) -> list[RunSpec]:
     panda, system, joints, table, ref = build(cfg)
     flt = make_filter(cfg, panda, system, joints, table)
-    x0 = np.concatenate([ref(0.0), ref.velocity(0.0)])
+    x0 = ref.start()
     nominal = ComputedTorque(panda, ref, cfg)
     lo, hi = list(panda.limits.u_min), list(panda.limits.u_max)
     return [
@@ -163,11 +108,8 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
         from ..plotting import plot_inputs, plot_states
 
         h, free = trajs["panda"], trajs["unfiltered"]
-        mins = {k: float(v.min()) for k, v in h.barriers.items()}
-        worst = min(mins, key=lambda k: mins[k])
-        u_viol = float(max(np.max(L.u_min - h.u), np.max(h.u - L.u_max), 0.0))
-        crossed = sorted(k for k, v in free.barriers.items() if v.min() < 0)
-        ms = h.solve_time * 1e3
+        ev = Evidence.of(h, free, L)
+        mins, worst, u_viol, crossed = ev.mins, ev.worst, ev.u_violation, ev.crossed
         claims = [
             Claim(
                 1,
@@ -184,13 +126,7 @@ def run(out: Path, *, config: Config | None = None, fmt: str = "png") -> Experim
                 f"max torque-limit violation {u_viol:.3g} N m; the unfiltered law crosses "
                 f"{len(crossed)} of them ({', '.join(crossed)})",
             ),
-            Claim(
-                3,
-                "Panda: a filter step takes at most 1 ms at the median (a 1 kHz loop).",
-                bool(np.median(ms) <= 1.0),
-                f"median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, max "
-                f"{ms.max():.2f} ms on the host engine (Pinocchio)",
-            ),
+            step_time_claim(3, "Panda", h.solve_time),
         ]
         names = [f"q{i + 1} [rad]" for i in range(7)]
         fig = plot_states(h, list(range(7)), labels=names, reference=ref, lower=L.q_min,

@@ -336,10 +336,10 @@ class SafetyFilter:
     def jacobian_at(
         self, x: Any, z: Any, k: int = 0, *, aux: tuple[Any, ...] | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The rows ``g(z)`` and their Jacobian ``dg/dz`` ``(n_rows, nz)`` at ``z``, by the
-        tangent stencil the solver uses (central differences, ``grad_step`` scaled units)."""
-        ctx = self._context(x, z, k, aux, "z")
-        return self._evaluator.tangent(ctx, as_vector(z, "z", self.nz), self.options.grad_step)
+        """The rows ``g(z)`` and their Jacobian ``dg/dz`` ``(n_rows, nz)`` at ``z`` as the solver
+        takes it (exact or by the stencil: ``FilterOptions.derivatives``)."""
+        ev, ctx = self._step_solver().ev, self._context(x, z, k, aux, "z")  # derivatives set
+        return ev.tangent(ctx, as_vector(z, "z", self.nz), self.options.grad_step)
 
     def prepare(self, x: Any, k: int = 0) -> None:
         """Do now what the first solve would do once: compile (or load from the cache) the

@@ -60,6 +60,7 @@ class StepSolver:
             evaluator, options, layout, H, policy
         )  # fmt: skip
         self.trust = backoff_trust(layout.slack_pairs, layout.nz, TINY_STEP)
+        evaluator.use_exact = options.derivatives == "auto"  # exact tangents where available
 
     def solve(self, ctx: StepContext, t0: float, probe: Probe) -> Outcome:
         """The step's :class:`~dtcbf.filter.result.Outcome`. ``t0`` (when the step started)

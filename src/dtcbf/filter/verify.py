@@ -8,7 +8,8 @@ A candidate is *feasible* when every row and every bound holds at it:
   box, and everything below is evaluated at the clipped point, which is what is returned: the
   returned input always satisfies its bounds exactly, and the rows are checked at it;
 * rows: ``g_j(z) >= -(tol * ||grad_zeta g_j(z)|| + r_j)``, with ``g_j`` predicted by the plant's
-  own ``step``, the gradient a local tangent at ``z`` in scaled variables, and ``r_j`` the
+  own ``step``, the gradient at ``z`` in scaled variables (exact where the system and the
+  barriers give their derivatives, :mod:`dtcbf.engines.derivatives`, else a local tangent), and ``r_j`` the
   rounding level of ``g_j``: ``64 eps`` times its largest value nearby, plus its rounding
   noise measured over a few ulps (:func:`dtcbf.numerics.rounding_noise`: four times the
   change of ``g_j`` between ``z`` and ``z +- s``, ``s`` 8 ulps of each variable, beyond its
@@ -98,24 +99,30 @@ def verify(
             )  # fmt: skip
         # not passed: decide with the tangent stencil below, which also measures the rows'
         # rounding noise at this point
-    h = options.grad_step * D
-    E = np.diag(h)
     nz = zc.shape[0]
     s = np.empty(nz)
     rounding_step(zc, D, s)
-    G = evaluator.rows(ctx, np.vstack([zc + E, zc - E, zc + s, zc - s]))
-    J = difference_jacobian(g, G[:nz], G[nz : 2 * nz], h)  # (rows, nz)
+    exact = evaluator.exact_tangent(ctx, zc)
+    if exact is not None:  # the exact gradient (dtcbf.engines.derivatives): no stencil
+        J = exact[1]
+        G = evaluator.rows(ctx, np.vstack([zc + s, zc - s]))
+        Gt = G
+    else:
+        h = options.grad_step * D
+        E = np.diag(h)
+        G = evaluator.rows(ctx, np.vstack([zc + E, zc - E, zc + s, zc - s]))
+        J = difference_jacobian(g, G[:nz], G[nz : 2 * nz], h)  # (rows, nz)
+        Gt = G[: 2 * nz]
     Jz = J * D[None, :]  # scaled
     grad_norm = row_norms(np.where(np.isfinite(Jz), Jz, 0.0))
     # the rounding level: 64 eps times the largest |g_j| nearby (the stencil's finite values)
-    Gt = G[: 2 * nz]
     mag = np.max(np.abs(np.vstack([g[None, :], np.where(np.isfinite(Gt), Gt, 0.0)])), axis=0)
     # the rows' rounding noise here, measured over a few ulps (a row computed from terms far
     # larger than its value -- states of 1e5 in h, differences of h along the rollout --
     # cannot be decided below it, whatever its gradient), so that a kink or a curve of the
     # row, which the tangent stencil's second differences would show, cannot widen it
     noise = np.empty(g.shape[0])
-    rounding_noise(g, G[2 * nz], G[2 * nz + 1], J, s, noise)
+    rounding_noise(g, G[-2], G[-1], J, s, noise)
     every = rows_hold(g, grad_norm, mag, noise, options.tol, tol, rows_ok)
     feasible = bool(bounds_ok and every)
     return Verdict(

@@ -53,6 +53,13 @@ class ManipulatorModel:
             two functions with their data ``p``, for the compiled engine (without them it
             compiles ``inertia`` and ``generalized_force`` themselves when they are plain
             functions).
+        inertia_derivative: optional ``(q (n,), a (n,)) -> d(B(q) a)/dq (n, n)``, exact. With
+            it the discrete step gives its exact sensitivities (``df/dqd = (d(B(q) qd)/dq)^T``
+            for ``f = dL/dq``: the mixed partials of the kinetic energy) for rows reading up to ``x_{k+2}`` -- relative degree 2, every
+            joint-space and Cartesian barrier -- and the host engine's tangents are exact
+            (:mod:`dtcbf.engines.derivatives`).
+        force_derivative: optional ``(q, qd) -> df/dq (n, n)``, exact: the sensitivities of
+            longer rollouts (relative degree 3 and more) need it too.
 
     The functions are called once at construction (at ``q = qd = 0`` and at one other
     configuration) to check their shapes, symmetry of ``B`` and the agreement of the batch
@@ -67,6 +74,8 @@ class ManipulatorModel:
     force_batch: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
     name: str = "manipulator"
     kernels: tuple[Any, Any, Any] | None = None
+    inertia_derivative: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    force_derivative: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         n = self.n
@@ -78,7 +87,7 @@ class ManipulatorModel:
                     f"{label} must be callable, got {getattr(self, label)!r}; "
                     "see the ManipulatorModel docstring for its signature"
                 )
-        for label in ("inertia_batch", "force_batch"):
+        for label in ("inertia_batch", "force_batch", "inertia_derivative", "force_derivative"):
             fn = getattr(self, label)
             if fn is not None and not callable(fn):
                 raise ValidationError(f"{label} must be callable or None, got {fn!r}")
@@ -326,6 +335,55 @@ class DiscreteManipulator(DiscreteSystem):
         G[n:] = sol[:, 1:]
         return np.concatenate((q1, sol[:, 0])), G
 
+    # -- exact sensitivities (dtcbf.engines.derivatives) ------------------------------------
+
+    @property
+    def derivative_horizon(self) -> int:
+        """2 with the model's ``inertia_derivative`` (``q_{k+1}`` does not depend on ``u_k``,
+        so ``df/dq`` is first read at ``x_{k+2}``), unbounded with ``force_derivative`` too,
+        else 0."""
+        if self.model.inertia_derivative is None:
+            return 0
+        return 2 if self.model.force_derivative is None else 1 << 30
+
+    def sensitivity(
+        self, x: np.ndarray, u: np.ndarray, k: int, S: np.ndarray | None,
+        reads: tuple[int, ...] | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """``d x_{k+1} / d u`` from ``S = d x_k / d u`` (``None``: 0) through eqs. (27)/(28):
+        ``dq_{k+1} = dq + a T dqd`` and ``B(q_{k+1}) dqd_{k+1} = dp - d(B(q_{k+1}) qd_{k+1})/dq
+        dq_{k+1}`` with ``dp = (d(B qd)/dq + T df/dq) dq + (B + T df/dqd) dqd + T du`` and
+        ``df/dqd = (d(B qd)/dq)^T``; ``reads`` within ``q``: ``dq_{k+1}`` alone."""
+        model, n, T = self.model, self.n, self.T
+        dB = cast(Callable[[np.ndarray, np.ndarray], np.ndarray], model.inertia_derivative)
+        q, qd = x[:n], x[n:]
+        if reads is not None and S is not None and (not reads or max(reads) < n):
+            # positions only: dq_{k+1} = dq + a T dqd, no dynamics (the velocities nan)
+            a_ = 1.0 if self._unit else self.a(k)[:, None]
+            return np.vstack((S[:n] + a_ * (T * S[n:]), np.full((n, S.shape[1]), np.nan)))
+        q1 = self._q_next(q, qd, k)
+        M, M1 = self._inertia(q), self._inertia(q1)
+        dp = T * np.eye(n)
+        if S is None:
+            dq1 = np.zeros((n, n))
+        else:
+            Sq, Sv = S[:n], S[n:]
+            dp += (M + T * dB(q, qd).T) @ Sv  # df/dqd = (d(B qd)/dq)^T (f = dL/dq)
+            if np.any(Sq):
+                if model.force_derivative is None:
+                    raise ValidationError(
+                        f"{self.model.name}: the sensitivity of x_(k+3) needs df/dq; give the "
+                        "model force_derivative=(q, qd) -> df/dq"
+                    )
+                dp += (dB(q, qd) + T * model.force_derivative(q, qd)) @ Sq
+            a = 1.0 if self._unit else self.a(k)[:, None]
+            dq1 = Sq + a * (T * Sv)
+        p = M.dot(qd) + T * (self._force(q, qd) + u)
+        qd1 = self._solve(M1, p, q1)
+        if np.any(dq1):
+            dp -= dB(q1, qd1) @ dq1
+        return np.vstack((dq1, self._solve(M1, dp, q1)))
+
     # -- batch step -----------------------------------------------------------------------
 
     def _inertia_many(self, Q: np.ndarray) -> np.ndarray:
@@ -343,6 +401,19 @@ class DiscreteManipulator(DiscreteSystem):
         return np.array([self._force(q, qd) for q, qd in zip(Q, QD)], dtype=float).reshape(
             -1, self.n
         )
+
+    def partial_step(
+        self, X: np.ndarray, U: np.ndarray, k: int, entries: tuple[int, ...]
+    ) -> np.ndarray:
+        """Where only joint positions are read, ``q_{k+1} = q_k + a_k T qd_k`` alone (no
+        dynamics: the velocities are ``nan``); else the whole step."""
+        n = self.n
+        if not entries or max(entries) >= n:
+            return self._batch(X, U, k)
+        out = np.full(X.shape, np.nan)
+        np.multiply(X[:, n:], self.T if self._unit else self.T * self.a(k), out=out[:, :n])
+        out[:, :n] += X[:, :n]
+        return out
 
     def _step_batch_impl(self, X: Any, U: Any, k: int) -> np.ndarray:
         X = np.asarray(X, dtype=float)

@@ -6,6 +6,14 @@
     B(q)     = M(q)                           pinocchio.crba (upper triangle, symmetrised)
     f(q, qd) = C(q, qd)^T qd - g(q)           pinocchio.computeCoriolisMatrix,
                                               pinocchio.computeGeneralizedGravity
+    d(B(q) a)/dq                              pinocchio.computeRNEADerivatives at v = 0 on the
+                                              model without gravity (exact)
+
+The last gives the discrete step's exact sensitivities for rows reading up to ``x_{k+2}``
+(relative degree 2: joint limits, Cartesian barriers), so the host engine's tangents are exact
+(:mod:`dtcbf.engines.derivatives`). ``df/dq`` (longer rollouts) would need the second
+derivatives of ``M``, which Pinocchio's Python bindings do not expose: relative degree 3 and
+more on a Pinocchio model takes stencils.
 
 ``f`` is ``dL/dq`` for ``L = 1/2 qd^T M(q) qd - P(q)`` (SPEC Sec. 1): with Pinocchio's
 Christoffel-consistent Coriolis matrix (``dM/dt - 2C`` skew), ``C^T qd = 1/2 qd^T (dM/dq) qd``
@@ -159,6 +167,23 @@ class _Force(PinFunction):
         C = p.computeCoriolisMatrix(self.model, d, q, qd)
         Cqd = C.T.dot(qd)  # before the next call reuses the Data
         return Cqd - p.computeGeneralizedGravity(self.model, d, q)
+
+
+class _InertiaDerivative(PinFunction):
+    """``(q, a) -> d(M(q) a)/dq (n, n)``: ``pinocchio.computeRNEADerivatives``' ``dtau/dq`` at
+    ``v = 0`` on the model without gravity (``tau = M(q) a`` there), exact."""
+
+    def __init__(self, model: Any) -> None:
+        free = import_pinocchio().Model(model)
+        free.gravity.linear = np.zeros(3)
+        super().__init__(free)
+        self._zero = np.zeros(self.nq)
+
+    def __call__(self, q: Any, a: Any) -> np.ndarray:
+        q = self._vector(q, "q")
+        a = self._vector(a, "a")
+        out = self._pin.computeRNEADerivatives(self.model, self.data(), q, self._zero, a)
+        return np.array(out[0], dtype=float)
 
 
 # -- limits -----------------------------------------------------------------------------------
@@ -416,6 +441,7 @@ def pinocchio_model(
         _Inertia(model),
         _Force(model),
         name=label,
+        inertia_derivative=_InertiaDerivative(model),
         pin_model=model,
         limits=limits,
         joint_names=limits.names,

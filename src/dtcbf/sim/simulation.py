@@ -240,8 +240,11 @@ def barriers_of(flt: SafetyFilter | None) -> list[Barrier]:
     a filter); shared by :func:`simulate` and :func:`~dtcbf.simulate_batch`."""
     if flt is None:
         return []
-    bars = [getattr(b, "barrier", None) for b in flt.blocks]
-    return [b for b in bars if isinstance(b, Barrier)]
+    out: list[Barrier] = []
+    for block in flt.blocks:
+        bar = getattr(block, "barrier", None)
+        out.extend(b for b in getattr(bar, "components", (bar,)) if isinstance(b, Barrier))
+    return out
 
 
 def recorded_barriers(barriers: Any) -> list[Barrier]:

@@ -10,6 +10,9 @@ callbacks:
   entry is made, or after its kernel raised). It writes the rows ``G``; the flat ``x``,
   ``k``, ``aux`` and ``P`` arguments and the prediction ``xs`` are neither read nor written
   (the SQP kernel does not read ``xs``).
+* :meth:`PythonEntries.jacobian` -- the SQP kernel's exact-tangent entry
+  (:mod:`dtcbf.solvers.sqp_compiled`), evaluating ``evaluator.tangent(ctx, z, step)``: the
+  rows and their exact Jacobian (:mod:`dtcbf.engines.derivatives`) on the host engine;
 * :meth:`PythonEntries.daqp` -- the ABI :func:`dtcbf.solvers.daqp_native.quadprog` calls
   (``void f(void *result, void *problem, void *settings)``, the structs as it lays them
   out), solving by ``daqp.solve`` (DAQP's C entry off: an unverified DAQP version); the
@@ -43,6 +46,7 @@ RAISED_FLAG = -100
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 _ROWS = ctypes.CFUNCTYPE(_I, _P, _I, _P, _I, _P, _I, _P, _I, _P, _P)
 _QP = ctypes.CFUNCTYPE(None, _P, _P, _P)
+_JAC = ctypes.CFUNCTYPE(_I, _P, _I, _P, _P, _I, _P, _I, _P, _P)
 
 
 def _view(address: int | None, shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
@@ -78,6 +82,22 @@ class PythonEntries:
             return 0
 
         return self._address(_ROWS(entry))
+
+    def jacobian(self, evaluator: Any, ctx: Any, step: float) -> int:
+        """The address of a tangent entry evaluating ``evaluator.tangent(ctx, z, step)``."""
+        errors, nz, n_rows = self.errors, evaluator.nz, evaluator.n_rows
+
+        def entry(x, k, z, aux, naux, P, nP, g, J):  # type: ignore[no-untyped-def]
+            try:
+                g0, J0 = evaluator.tangent(ctx, _view(z, (nz,)).copy(), step)
+                _view(g, (n_rows,))[...] = g0
+                _view(J, (n_rows, nz))[...] = J0
+            except BaseException as exc:  # noqa: BLE001 - kept; reraise() raises it
+                errors.append(exc)
+                return 1
+            return 0
+
+        return self._address(_JAC(entry))
 
     def daqp(self) -> int:
         """The address of a QP entry solving by ``daqp.solve``."""

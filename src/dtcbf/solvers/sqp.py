@@ -155,12 +155,14 @@ def sqp(
     )  # fmt: skip
     entry = evaluator.sqp_entry(ctx)
     if entry is not None:
-        out = sqp_kernel(entry[0], x, ctx.k, entry[1], entry[2], *common)
+        out = sqp_kernel(entry[0], 0, x, ctx.k, entry[1], entry[2], *common)
         entries.reraise()  # the Python QP entry's
         if out[3] != RAISED:
             return _result(*out)
         # the kernel raised: the start again on evaluator.rows, which raises the error
-    out = sqp_kernel(entries.rows(evaluator, ctx), x, ctx.k, _EMPTY, _EMPTY, *common)
+    jac = entries.jacobian(evaluator, ctx, options.grad_step) if evaluator.exact_derivatives else 0
+    rows = entries.rows(evaluator, ctx)
+    out = sqp_kernel(rows, jac, x, ctx.k, _EMPTY, _EMPTY, *common)
     entries.reraise()
     return _result(*out)
 

@@ -11,6 +11,11 @@ test on the l1 merit ``cost + mu sum_j max(0, -g_j) / row_scale_j`` (:func:`line
 It works in scaled variables ``zeta = z / D`` on rows normalised by their local gradient, so
 that every number it compares is a distance in scaled inputs (free of the rows' units).
 
+Where the rows' exact Jacobian is known (:mod:`dtcbf.engines.derivatives`), the tangent comes
+from a C entry ``int64 jac(double *x, int64 k, double *z, double *aux, int64 n_aux, double *P,
+int64 n_P, double *g, double *J)`` (rows ``g``, Jacobian ``J`` row-major; 1 when it raised)
+instead of the stencil (:func:`tangent`); ``jac = 0``: the stencil.
+
 The rows come from a C entry of :mod:`dtcbf.engines.compiled.rows_abi`'s signature: on the
 compiled engine the filter's rows kernel (``c_entry``), on the host engine a ctypes callback
 into :meth:`~dtcbf.engines.host.HostEvaluator.rows`; DAQP through its C entry
@@ -28,43 +33,19 @@ import numba
 import numpy as np
 from numba import carray
 
-from ..engines.compiled.rows_abi import float_pointer, int_pointer, rows_ok
+from ..engines.compiled.rows_abi import call_address, float_pointer, int_pointer, rows_ok
 from ..engines.compiled.shipped import cfunc, ship_module
 from ..numerics import HELPER_JIT, central_stencil, normalise_rows
 from .daqp_native import solve_ge
 
 __all__ = [
-    "sqp_kernel",
-    "load",
-    "entry",
-    "ENTRY_SIGNATURE",
-    "tangent",
-    "tangent_jacobian",
-    "lagrangian_hessian",
-    "row_curvature",
-    "psd",
-    "shifted_qp",
-    "daqp_solve",
-    "solved",
-    "min_max_step",
-    "multipliers",
-    "line_search",
-    "merit",
-    "max_violation",
-    "REASONS",
-    "SOLVER_FAILED",
-    "RAISED",
-    "CONVERGED_STEP",
-    "TINY_STEP",
-    "VANISHED_STEP",
-    "ARMIJO",
-    "HALVINGS",
-    "RELAXATION",
-    "INITIAL_PENALTY",
-    "PENALTY_FACTOR",
-    "MIN_MAX_T_HESSIAN",
-    "MIN_MAX_REGULARISATION",
-]
+    "sqp_kernel", "load", "entry", "ENTRY_SIGNATURE", "tangent", "tangent_jacobian",
+    "lagrangian_hessian", "row_curvature", "psd", "shifted_qp", "daqp_solve", "solved",
+    "min_max_step", "multipliers", "line_search", "merit", "max_violation", "REASONS",
+    "SOLVER_FAILED", "RAISED", "CONVERGED_STEP", "TINY_STEP", "VANISHED_STEP", "ARMIJO",
+    "HALVINGS", "RELAXATION", "INITIAL_PENALTY", "PENALTY_FACTOR", "MIN_MAX_T_HESSIAN",
+    "MIN_MAX_REGULARISATION"
+]  # fmt: skip
 
 #: The QP step's largest scaled component at or below which SQP has converged (a KKT point
 #: of the true problem to that accuracy).
@@ -240,10 +221,17 @@ def _mul(a, b):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(**HELPER_JIT)
-def tangent(rows, x, k, aux, P, z, h, Zs, Gs, J, xs):  # type: ignore[no-untyped-def]
-    """The tangent stencil at ``z`` (half-widths ``h``) into ``Zs``, its rows into ``Gs`` and
-    the Jacobian into ``J`` (non-finite entries zeroed); ``False`` when the rows entry
-    raised."""
+def tangent(rows, jac, x, k, aux, P, z, h, Zs, Gs, J, xs):  # type: ignore[no-untyped-def]
+    """The rows at ``z`` into ``Gs[0]`` and their Jacobian into ``J``: from the exact entry
+    ``jac`` when given (nonzero), else by the tangent stencil at ``z`` (half-widths ``h``,
+    into ``Zs``, its rows into ``Gs``); ``False`` when the entry raised."""
+    if jac != 0:
+        g0 = Gs[0]
+        status = call_address(jac, (
+            x.ctypes.data, k, z.ctypes.data, aux.ctypes.data, aux.shape[0], P.ctypes.data,
+            P.shape[0], g0.ctypes.data, J.ctypes.data,
+        ))  # fmt: skip
+        return status == 0
     central_stencil(z, h, Zs)
     if not rows_ok(rows, x, k, Zs, aux, P, Gs, xs):
         return False
@@ -445,12 +433,12 @@ def _prepare_rows(J, g, zeta, D, norms, live):  # type: ignore[no-untyped-def]
 
 @numba.njit(error_model="numpy", cache=True)
 def sqp_kernel(  # type: ignore[no-untyped-def]
-    rows, x, k, aux, P, z_start, D, lbs, ubs, Hs, fs, row_scale, tol, margin, grad_step,
+    rows, jac, x, k, aux, P, z_start, D, lbs, ubs, Hs, fs, row_scale, tol, margin, grad_step,
     hess_step, offsets, pairs, max_iter, curved, horizon, qp, settings,
 ):  # fmt: skip
     """SQP (module docstring) from ``z_start`` with the rows entry at address ``rows``
-    (its ``x``, ``k``, ``aux``, ``P``) and DAQP's at ``qp`` (with ``settings``); the Hessian
-    stencil's ``offsets`` and variable ``pairs`` as
+    (its ``x``, ``k``, ``aux``, ``P``), the exact tangent's at ``jac`` (0: none) and DAQP's
+    at ``qp`` (with ``settings``); the Hessian stencil's ``offsets`` and variable ``pairs`` as
     :meth:`~dtcbf.engines.host.HostEvaluator.hessian_stencil_arrays` gives them. Returns ``(z,
     converged, iterations, reason, flag)``: ``reason`` an index into :data:`REASONS`,
     ``flag`` DAQP's last exit flag (its message when the QP solver failed)."""
@@ -473,7 +461,7 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
     norms, live = np.empty(R), np.empty(R, dtype=np.bool_)
     reason = _LIMIT  # one exit, after the loop (the kernel stays small enough to optimise)
     for it in range(max_iter + 1):  # the tangent at the start, then after each step
-        if not tangent(rows, x, k, aux, P, _mul(zeta, D), h, Zs, Gs, J, xs):
+        if not tangent(rows, jac, x, k, aux, P, _mul(zeta, D), h, Zs, Gs, J, xs):
             reason, flag = _RAISED, 0
             break
         if not _finite_rows(Gs, g):
@@ -547,7 +535,7 @@ def sqp_kernel(  # type: ignore[no-untyped-def]
 
 
 def _entry(  # type: ignore[no-untyped-def]
-    rows, x, nx, k, aux, naux, P, nP, z_start, D, lbs, ubs, Hs, fs, nz, row_scale, nrows, tol,
+    rows, jac, x, nx, k, aux, naux, P, nP, z_start, D, lbs, ubs, Hs, fs, nz, row_scale, nrows, tol,
     margin, grad_step, hess_step, offsets, n_off, pairs, n_pairs, max_iter, curved, horizon,
     qp, settings, n_settings, z_out, ints_out,
 ):  # fmt: skip
@@ -555,7 +543,7 @@ def _entry(  # type: ignore[no-untyped-def]
     point into ``z_out`` and ``(converged, iterations, reason, flag)`` into ``ints_out``."""
     fp, ip = float_pointer, int_pointer
     z, converged, iterations, reason, flag = sqp_kernel(
-        rows, carray(fp(x), (nx,)), k, carray(fp(aux), (naux,)), carray(fp(P), (nP,)),
+        rows, jac, carray(fp(x), (nx,)), k, carray(fp(aux), (naux,)), carray(fp(P), (nP,)),
         carray(fp(z_start), (nz,)), carray(fp(D), (nz,)), carray(fp(lbs), (nz,)),
         carray(fp(ubs), (nz,)), carray(fp(Hs), (nz,)), carray(fp(fs), (nz,)),
         carray(fp(row_scale), (nrows,)), tol, margin, grad_step, hess_step,
@@ -575,7 +563,7 @@ def _entry(  # type: ignore[no-untyped-def]
 
 _I, _F = numba.types.int64, numba.types.float64
 #: :func:`_entry`'s C signature: int64s (addresses, sizes, flags) but the four floats.
-ENTRY_SIGNATURE = _I(*([_I] * 17), _F, _F, _F, _F, *([_I] * 12))
+ENTRY_SIGNATURE = _I(*([_I] * 18), _F, _F, _F, _F, *([_I] * 12))
 _ENTRY: list[Any] = []
 
 
@@ -584,7 +572,7 @@ def load() -> None:
     t = numba.types
     v, m, f, i = t.float64[::1], t.float64[:, ::1], t.float64, t.int64
     sqp_kernel.compile(
-        (i, v, i, v, v, v, v, v, v, v, v, v, f, f, f, f, m, t.int64[:, ::1], i, t.boolean, i, i, v)
+        (i, i, v, i, *(v,) * 9, f, f, f, f, m, t.int64[:, ::1], i, t.boolean, i, i, v)
     )
     if not _ENTRY:
         _ENTRY.append(cfunc(ENTRY_SIGNATURE, _entry, error_model="numpy"))

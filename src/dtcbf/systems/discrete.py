@@ -6,7 +6,12 @@ control-affine. It may additionally expose
 * ``step_batch(X, U, k)``: the same map over a batch, ``X`` of shape ``(B, nx)`` and ``U`` of
   shape ``(B, nu)``, used to evaluate many candidate inputs at once (finite differences,
   relative-degree probes, parameter sweeps);
-* ``control_affine(x, k) -> (f0, G)``: the structure ``x_{k+1} = f0 + G u`` when it holds.
+* ``control_affine(x, k) -> (f0, G)``: the structure ``x_{k+1} = f0 + G u`` when it holds;
+* ``jacobian(x, u, k) -> (A, B)``: the step's exact Jacobians ``A = df/dx`` and ``B = df/du``.
+  With them (and the barriers' gradients) the host engine builds the rows' tangents by
+  forward-mode differentiation along the rollout instead of finite-difference stencils
+  (:mod:`dtcbf.engines.derivatives`); they are checked against central differences of
+  ``step`` when a filter is prepared, and a mismatch is an error naming the entry.
 
 When ``step_batch`` is missing the library calls ``step`` on the batch transposed (``x`` of
 shape ``(nx, B)``, ``u`` of shape ``(nu, B)``) where that is checked to give the same values,
@@ -45,11 +50,13 @@ _ARGS = {
     "step": "x of shape ({nx},), u of shape ({nu},) and the time step k",
     "step_batch": "X of shape (B, {nx}), U of shape (B, {nu}) and the time step k",
     "control_affine": "x of shape ({nx},) and the time step k, and return (f0, G)",
+    "jacobian": "x of shape ({nx},), u of shape ({nu},) and the time step k, and return (A, B)",
 }
 
 StepFn = Callable[[np.ndarray, np.ndarray, int], Any]
 BatchStepFn = Callable[[np.ndarray, np.ndarray, int], Any]
 AffineFn = Callable[[np.ndarray, int], tuple[Any, Any]]
+JacobianFn = Callable[[np.ndarray, np.ndarray, int], tuple[Any, Any]]
 
 
 class DiscreteSystem:
@@ -62,6 +69,8 @@ class DiscreteSystem:
         step_batch: optional vectorised map ``(X (B, nx), U (B, nu), k) -> (B, nx)``.
         control_affine: optional ``(x, k) -> (f0 (nx,), G (nx, nu))`` with
             ``step(x, u, k) == f0 + G @ u``.
+        jacobian: optional ``(x, u, k) -> (A (nx, nx), B (nx, nu))``, the exact partial
+            derivatives ``df/dx`` and ``df/du`` of the step (module docstring).
         dt: sampling time [s] (``None``: steps are unitless, simulations count ``t = k``).
         name: a label used in messages.
     """
@@ -75,6 +84,7 @@ class DiscreteSystem:
         nu: int,
         step_batch: BatchStepFn | None = None,
         control_affine: AffineFn | None = None,
+        jacobian: JacobianFn | None = None,
         dt: float | None = None,
         name: str = "system",
     ) -> None:
@@ -89,6 +99,10 @@ class DiscreteSystem:
         if control_affine is not None and not callable(control_affine):
             raise ValidationError(
                 f"control_affine must be callable or None, got {control_affine!r}"
+            )
+        if jacobian is not None and not callable(jacobian):
+            raise ValidationError(
+                f"jacobian must be callable (x, u, k) -> (A, B) or None, got {short_repr(jacobian)}"
             )
         if dt is not None:
             try:
@@ -107,6 +121,7 @@ class DiscreteSystem:
         # whether step runs on transposed batches (without step_batch; dtcbf.engines.vectorise)
         self.transposition = Transposition()
         self._control_affine = control_affine
+        self._jacobian = jacobian
         self.nx = int(nx)
         self.nu = int(nu)
         self.name = str(name)
@@ -115,6 +130,54 @@ class DiscreteSystem:
     def is_control_affine(self) -> bool:
         """Whether the system exposes ``x_{k+1} = f0(x, k) + G(x, k) u``."""
         return self._control_affine is not None
+
+    # -- exact derivatives (dtcbf.engines.derivatives) -------------------------------------
+
+    @property
+    def derivative_horizon(self) -> int:
+        """How many steps of a rollout :meth:`sensitivity` differentiates exactly: unbounded
+        (a large number) with ``jacobian``, 0 without (the filter then uses stencils)."""
+        return 1 << 30 if self._jacobian is not None else 0
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B) = (df/dx (nx, nx), df/du (nx, nu))`` at ``(x, u, k)`` from ``jacobian``,
+        checked: real numbers of those shapes (finiteness is the caller's).
+
+        Raises:
+            ValidationError: if the system has no ``jacobian``, or it fails or returns
+                anything else.
+        """
+        if self._jacobian is None:
+            raise ValidationError(
+                f"{self.name} has no jacobian; pass jacobian=(x, u, k) -> (A, B) to DiscreteSystem"
+            )
+        out = self._call(self._jacobian, "jacobian", x, u, k)
+        label = f"{self.name}.jacobian"
+        if not isinstance(out, (tuple, list)) or len(out) != 2:
+            raise ValidationError(
+                f"{label} returned {short_repr(out)}; it must return a pair (A, B) with A = df/dx "
+                f"of shape ({self.nx}, {self.nx}) and B = df/du of shape ({self.nx}, {self.nu})"
+            )
+        want = f"real numbers, A of shape ({self.nx}, {self.nx}), B of shape ({self.nx}, {self.nu})"
+        A, B = (v if is_float_array(v) else returned_array(v, label, want) for v in out)
+        if B.ndim == 1 and self.nu == 1:
+            B = B.reshape(-1, 1)
+        if A.shape != (self.nx, self.nx):
+            raise ShapeError(f"{label}: A has shape {A.shape}, expected ({self.nx}, {self.nx})")
+        if B.shape != (self.nx, self.nu):
+            raise ShapeError(f"{label}: B has shape {B.shape}, expected ({self.nx}, {self.nu})")
+        return A, B
+
+    def sensitivity(
+        self, x: np.ndarray, u: np.ndarray, k: int, S: np.ndarray | None,
+        reads: tuple[int, ...] | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """``d x_{k+1} / d u`` ``(nx, nu)`` along a rollout holding ``u``, from ``S = d x_k / d u``
+        (``None``: ``x_k`` does not depend on ``u``): ``A S + B``; ``reads``: the entries of
+        ``x_{k+1}`` read (``None``: all; a subclass may leave the others ``nan``). A subclass
+        with a cheaper product overrides it (and :attr:`derivative_horizon`)."""
+        A, B = self.jacobians(x, u, k)
+        return B.copy() if S is None else A @ S + B
 
     def _call(self, fn: Any, label: str, *args: Any) -> Any:
         """Call the user's ``fn`` (see :func:`dtcbf.errors.call_user`)."""
@@ -347,23 +410,36 @@ class DiscreteSystem:
     def predict(
         self, x: np.ndarray, U: np.ndarray, k: int, horizon: int, *,
         affine: tuple[np.ndarray, np.ndarray] | None = None,
+        last_reads: tuple[int, ...] | None = None,
     ) -> np.ndarray:  # fmt: skip
         """:meth:`rollout` of arguments already checked (``x (nx,)``, ``U (B, nu)`` float
         arrays, ``horizon >= 0``); ``affine``: :meth:`affine_at` at ``(x, k)`` when the caller
-        has it (it does not change between the candidates of one step)."""
+        has it (it does not change between the candidates of one step; given, it is used for
+        one candidate too); ``last_reads``: the entries of the last state the caller reads
+        (``None``: all), which :meth:`partial_step` may compute alone."""
         B = U.shape[0]
         out = np.empty((horizon + 1, B, self.nx))
         out[0] = x
         start = 0
         with np.errstate(over="ignore", invalid="ignore"):  # callers check finiteness
-            if self.uses_affine(B, horizon):
+            if self.uses_affine(B, horizon) or (affine is not None and horizon > 0):
                 # one evaluation of (f0, G) gives x_{k+1} for every candidate input
                 f0, G = self._affine(x, k, finite=False) if affine is None else affine
                 out[1] = f0 + U @ G.T
                 start = 1
             for i in range(start, horizon):
-                out[i + 1] = self._batch(out[i], U, k + i)
+                if last_reads is not None and i == horizon - 1:
+                    out[i + 1] = self.partial_step(out[i], U, k + i, last_reads)
+                else:
+                    out[i + 1] = self._batch(out[i], U, k + i)
         return out
+
+    def partial_step(
+        self, X: np.ndarray, U: np.ndarray, k: int, entries: tuple[int, ...]
+    ) -> np.ndarray:
+        """The batched step where only ``entries`` of the next states are read: the whole
+        step here (a subclass computing those alone sets the others to ``nan``)."""
+        return self._batch(X, U, k)
 
     def __repr__(self) -> str:
         return f"DiscreteSystem(name={self.name!r}, nx={self.nx}, nu={self.nu})"

@@ -35,6 +35,7 @@ a function that reads a global which later changes must run on the host (``engin
 from __future__ import annotations
 
 import math
+import operator
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -239,6 +240,43 @@ class Seq:
         return self._map("*", -1.0, True)
 
 
+def _componentwise(op: Any, swap: bool = False) -> Any:
+    """An operator of :class:`Many`: ``op`` on each component (``other op item`` with
+    ``swap``); a :class:`Many` operand pairs its components with this one's."""
+
+    def method(self: Many, other: Any) -> Many:
+        if isinstance(other, Many):
+            if len(other.items) != len(self.items):
+                raise ValueError(f"{len(self.items)} and {len(other.items)} components")
+            pairs = zip(self.items, other.items)
+            return Many([op(b, a) if swap else op(a, b) for a, b in pairs])
+        return Many([op(other, a) if swap else op(a, other) for a in self.items])
+
+    return method
+
+
+class Many:
+    """The components of a :class:`~dtcbf.constraints.barrier_vector.BarrierVector`'s values
+    in the kernel (sequences or values, one per component), combined component by component."""
+
+    __slots__ = ("items",)
+
+    def __init__(self, items: Sequence[Any]) -> None:
+        self.items = list(items)
+
+    __add__, __radd__ = _componentwise(operator.add), _componentwise(operator.add, True)
+    __sub__, __rsub__ = _componentwise(operator.sub), _componentwise(operator.sub, True)
+    __mul__, __rmul__ = _componentwise(operator.mul), _componentwise(operator.mul, True)
+    __truediv__ = _componentwise(operator.truediv)
+    __rtruediv__ = _componentwise(operator.truediv, True)
+
+    def __neg__(self) -> Many:
+        return Many([-a for a in self.items])
+
+    def __getitem__(self, t: int) -> Many:
+        return Many([a[t] for a in self.items])
+
+
 class KernelRows(RowEmitter):
     """The compiled engine's emitter: a block's :meth:`~ConstraintBlock.emit_rows` run once
     with symbolic values, writing the source of its rows for candidate ``b`` (inside the
@@ -286,7 +324,10 @@ class KernelRows(RowEmitter):
         if n > self.block.horizon + 1:
             raise ValueError(f"it reads x_(k+{n - 1}) beyond its horizon {self.block.horizon}")
 
-    def barrier(self, barrier: Any, n: int) -> Seq:
+    def barrier(self, barrier: Any, n: int) -> Any:
+        components = getattr(barrier, "components", None)
+        if components is not None:  # a BarrierVector: each component's code
+            return Many([self.barrier(c, n) for c in components])
         self._reads(n)
         fn, data = self.code.bind_once(
             "barrier", barrier, lambda: self.code.bind(barrier_part(barrier))
@@ -307,7 +348,9 @@ class KernelRows(RowEmitter):
         name, data, timed = self.code.bind_once("state", fn, make)
         return self._temp(f"{name}(xs[{t}]{f', k + {t}' if timed else ''}{data})")
 
-    def chain(self, seq: Any, alphas: Sequence[Any], gains: Sequence[Any] | None = None) -> Seq:
+    def chain(self, seq: Any, alphas: Sequence[Any], gains: Sequence[Any] | None = None) -> Any:
+        if isinstance(seq, Many):
+            return Many([self.chain(s, alphas, gains) for s in seq.items])
         if not isinstance(seq, Seq):
             raise TypeError(f"chain() takes a sequence, got {type(seq).__name__}")
         n, m = len(seq), len(alphas)
@@ -369,6 +412,10 @@ class KernelRows(RowEmitter):
         return self._temp(value.text) if isinstance(value, Expr) else value
 
     def row(self, value: Any) -> None:
+        if isinstance(value, Many):
+            for item in value.items:
+                self.row(item)
+            return
         if self.n >= len(self.block.row_names):
             raise ValueError(f"it writes more rows than its {len(self.block.row_names)} names")
         self.code.emit(2, f"out[b, {self.row0 + self.n}] = {_text(value)}")

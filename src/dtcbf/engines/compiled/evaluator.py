@@ -36,6 +36,7 @@ class CompiledEvaluator(HostEvaluator):
 
     def __init__(self, system: Any, blocks: Sequence[ConstraintBlock], kernel: RowsKernel) -> None:
         super().__init__(system, blocks)
+        self.exact = None  # the compiled engine takes stencils (its arithmetic is the kernel's)
         self.kernel = kernel
         self.fallback: str | None = None
         self._agreed = False

@@ -462,7 +462,7 @@ def _curved(  # type: ignore[no-untyped-def]
     zs = np.empty(nz)
     ints = np.empty(4, dtype=np.int64)  # converged, iterations, reason, flag
     call_address(sqp, (
-        rows, x.ctypes.data, nx, k, aux.ctypes.data, aux.shape[0], P.ctypes.data, P.shape[0],
+        rows, 0, x.ctypes.data, nx, k, aux.ctypes.data, aux.shape[0], P.ctypes.data, P.shape[0],
         z0.ctypes.data, D.ctypes.data, lbs.ctypes.data, ubs.ctypes.data, Hs.ctypes.data,
         fs.ctypes.data, nz, scales.ctypes.data, nrows, tol, margin, grad_step, hess_step,
         offsets.ctypes.data, offsets.shape[0], pairs.ctypes.data, pairs.shape[0], max_iter, 1,
