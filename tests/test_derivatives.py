@@ -342,3 +342,43 @@ def test_pinocchio_rows_of_relative_degree_three_take_stencils(panda_system):
     f = SafetyFilter(system, [HighOrderCBF(table, gammas=(0.5, 0.5, 0.5))], engine="host",
                      check_relative_degree=False)  # fmt: skip
     assert "reach 2 steps, the rows read 3" in f._evaluator.exact.reason
+
+
+def test_an_adaptive_cbf_takes_exact_tangents_too():
+    """The adaptive block's rows (gains through the integrator chains, eq. (23)) on dual
+    numbers: the exact Jacobian equals the stencil's, extras included."""
+    system = DiscreteSystem(unicycle_step, nx=4, nu=2, jacobian=unicycle_jacobian)
+    barrier = Barrier(disc, name="disc", gradient=disc_gradient)
+
+    def adaptive():
+        return dtcbf.AdaptiveCBF(barrier, 2, gamma_min=0.05, gamma_max=0.95)
+
+    exact = SafetyFilter(system, [adaptive()], u_min=-1.0, u_max=1.0, engine="host")
+    stencil = SafetyFilter(
+        system, [adaptive()], u_min=-1.0, u_max=1.0, engine="host",
+        options=FilterOptions(derivatives="stencil"),
+    )  # fmt: skip
+    x = np.array([0.0, 0.1, 1.0, 0.3])
+    z = np.concatenate([[0.2, -0.1], np.linspace(0.1, 0.4, exact.nz - 2)])
+    g, J = exact.jacobian_at(x, z)
+    g2, J2 = stencil.jacobian_at(x, z)
+    assert exact._evaluator.exact_derivatives, exact._evaluator.exact.reason
+    assert_allclose(g, g2, rtol=0, atol=0)
+    assert_allclose(J, J2, rtol=1e-6, atol=1e-9 * np.abs(J).max())
+    assert np.abs(J[:, 2:]).max() > 0  # the extras enter
+
+
+def test_the_check_stops_after_a_few_points():
+    """A point whose differences do not settle is not judged; the check gives up after
+    TRIED_POINTS (a kinked system does not pay for it at every step)."""
+    from dtcbf.engines.derivatives import TRIED_POINTS
+
+    f = unicycle_filter()
+    ev = f._step_solver().ev
+    ex = ev.exact
+    ex.checked = 0
+    ex.tried = TRIED_POINTS
+    assert not ex.checking
+    x = np.array([0.0, 0.1, 1.0, 0.3])
+    f.jacobian_at(x, [0.2, 0.1])
+    assert ex.tried == TRIED_POINTS and ex.checked == 0

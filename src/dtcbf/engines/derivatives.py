@@ -16,13 +16,15 @@ of by a stencil of ``2 nz`` rollouts:
 The rows' values are the host's own (the same barrier calls and the same compiled ψ chain),
 so only the Jacobian differs from the stencil's, by the stencil's truncation and rounding.
 
-Checked, not trusted: at the first exact tangent of a filter every supplied derivative is
+Checked, not trusted: at the first exact tangents of a filter every supplied derivative is
 compared with central differences of its function at the rollout's states
 (:meth:`ExactTangent.check`) -- the system's sensitivity along each input and the barriers'
-gradients along the rollout's directions and a random one -- and a mismatch beyond
-``1e-5`` of the derivative's size plus the differences' rounding (where two step sizes agree
-with each other to ``1e-6`` and not with the derivative) raises :class:`~dtcbf.errors.ValidationError` naming the part and the entry. A
-point where the two step sizes disagree (a kink) is not judged; the next tangent's is.
+gradients along the rollout's directions and a random one -- and a mismatch beyond ``1e-5``
+of the derivative's size plus the differences' rounding (where two step sizes agree with each
+other to ``1e-6`` and not with the derivative) raises :class:`~dtcbf.errors.ValidationError`
+naming the part and the entry. A point where the two step sizes disagree (a kink) is not
+judged; the next tangent's is (two points judged, at most eight tried:
+:data:`CHECKED_POINTS`, :data:`TRIED_POINTS`).
 
 What is not differentiated exactly (a barrier without ``gradient``, a nonlinear class-K
 function, a CLF, a block with its own ``rows``, a system whose sensitivity does not reach the
@@ -284,7 +286,8 @@ class ExactTangent:
         self.slices, self.row_slices = list(slices), list(row_slices)
         self.nz, self.n_rows, self.horizon = nz, n_rows, horizon
         self.reason: str | None = None
-        self.checked = 0  # the points whose derivatives were checked (and passed)
+        self.checked = 0  # the points whose derivatives were judged (and passed)
+        self.tried = 0  # the points checked (a point with a kink is not judged)
         if system.derivative_horizon < horizon:
             self.reason = (
                 f"{system.name} gives no exact derivatives"
@@ -355,8 +358,14 @@ class ExactTangent:
                 if id(barrier) not in seen and getattr(barrier, "has_gradient", False):
                     seen.add(id(barrier))
                     judged |= self._check_barrier(barrier, tan, D)
+        self.tried += 1
         if judged:
             self.checked += 1
+
+    @property
+    def checking(self) -> bool:
+        """Whether the next point is checked: until two were judged, at most 8 tried."""
+        return self.checked < CHECKED_POINTS and self.tried < TRIED_POINTS
 
     def _check_system(self, tan: _Rollout, u: np.ndarray, D: np.ndarray) -> bool:
         system, nu, judged = self.system, self.system.nu, False
@@ -423,6 +432,8 @@ class ExactTangent:
 
 
 _EPS = 1e-5  # the larger step of the differences, in scaled units along the direction
+#: the points at which the supplied derivatives are judged, and the most points tried for them
+CHECKED_POINTS, TRIED_POINTS = 2, 8
 
 
 def _difference(f: Any, eps: float) -> np.ndarray:

@@ -156,7 +156,7 @@ class HostEvaluator:
             out = ex.tangent(ctx, z, affine, self.last_reads)
         except NoDerivative:
             return None
-        if ex.checked < 2:
+        if ex.checking:
             ex.check(ctx, z)
         self._last_tangent = (ctx, key, out)
         return out
