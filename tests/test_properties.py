@@ -417,3 +417,25 @@ def test_generated_runs_are_not_vacuous(rng):
     assert active >= 0.6 * runs, f"only {active}/{runs} runs had an active constraint"
     assert feasible_active >= 0.3 * runs, f"only {feasible_active}/{runs} active+feasible runs"
     assert nominal_unsafe >= 0.6 * runs, f"only {nominal_unsafe}/{runs} nominal runs were unsafe"
+
+
+# -- Theorem 1 with exact derivatives (dtcbf.engines.derivatives) -------------------------------
+@DEGREES
+@per_m
+@given(data=st.data())
+def test_theorem1_forward_invariance_with_exact_derivatives(m, data):
+    """The same random plants given as a DiscreteSystem with its Jacobians (A, B) on the host
+    engine: the tangents and the verdict's gradients are exact (not stencils), and Theorem 1
+    holds on every run of feasible steps."""
+    case = data.draw(cases(m=m, nonlinear=False), label="case")
+    A, B = case.system.A, case.system.B
+    system = dtcbf.DiscreteSystem(
+        lambda x, u, k: A @ x + B @ u, nx=A.shape[0], nu=B.shape[1],
+        jacobian=lambda x, u, k: (A, B), name="exact plant",
+    )  # fmt: skip
+    cbf = dtcbf.HighOrderCBF(case.barrier, alphas=case.alphas)
+    flt = dtcbf.SafetyFilter(system, [cbf], u_min=case.u_min, u_max=case.u_max, engine="host")
+    traj = dtcbf.simulate(system, flt, case.x0, steps=STEPS, nominal=nominal_of(case))
+    assert flt._evaluator.exact_derivatives, flt._evaluator.exact.reason
+    event("every step feasible" if traj.feasible.all() else "some step infeasible")
+    check_invariance(case, traj)
