@@ -382,3 +382,27 @@ def test_the_check_stops_after_a_few_points():
     x = np.array([0.0, 0.1, 1.0, 0.3])
     f.jacobian_at(x, [0.2, 0.1])
     assert ex.tried == TRIED_POINTS and ex.checked == 0
+
+
+def test_a_nonlinear_class_k_with_its_derivative_takes_exact_tangents():
+    def rational(r):
+        return 0.5 * (r + r / (1.0 + np.abs(r))) * 0.6
+
+    def rational_slope(r):
+        return 0.3 * (1.0 + 1.0 / (1.0 + np.abs(r)) ** 2)
+
+    alpha = dtcbf.ClassK(rational, name="rational", derivative=rational_slope)
+    system = DiscreteSystem(unicycle_step, nx=4, nu=2, jacobian=unicycle_jacobian)
+    barrier = Barrier(disc, name="disc", gradient=disc_gradient)
+    filters = [
+        SafetyFilter(system, [HighOrderCBF(barrier, alphas=(alpha, 0.3))], u_min=-1.0,
+                     u_max=1.0, engine="host", options=FilterOptions(derivatives=mode))
+        for mode in ("auto", "stencil")
+    ]  # fmt: skip
+    x = np.array([0.0, 0.1, 1.0, 0.3])
+    (g, J), (g2, J2) = (f.jacobian_at(x, [0.2, -0.4]) for f in filters)
+    assert filters[0]._evaluator.exact_derivatives, filters[0]._evaluator.exact.reason
+    assert_allclose(g, g2, rtol=0, atol=0)
+    assert_allclose(J, J2, rtol=1e-6, atol=1e-9 * np.abs(J).max())
+    with pytest.raises(dtcbf.ClassKError, match="derivative"):
+        dtcbf.ClassK(rational, derivative=lambda r: 1.01 * rational_slope(r))

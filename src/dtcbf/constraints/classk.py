@@ -38,6 +38,9 @@ class ClassK:
         name: label for messages.
         linear_gain: set when ``fn(r) == linear_gain * r``; lets the filter know the CBF rows
             are affine in the ψ values.
+        derivative: optional ``alpha'(r)``, element-wise: with it the host engine's exact
+            tangents (:mod:`dtcbf.engines.derivatives`) differentiate the ψ chain through
+            ``alpha``; checked against central differences of ``fn`` at the probe points.
 
     Raises:
         ClassKError: if ``fn(0) != 0``, ``fn`` is not strictly increasing on the probe points,
@@ -47,13 +50,17 @@ class ClassK:
 
     @known_kwargs
     def __init__(
-        self, fn: Callable[[Any], Any], *, name: str = "alpha", linear_gain: float | None = None
-    ):
+        self, fn: Callable[[Any], Any], *, name: str = "alpha", linear_gain: float | None = None,
+        derivative: Callable[[Any], Any] | None = None,
+    ):  # fmt: skip
         name = as_name(name)
         if not callable(fn):
             raise ClassKError(f"{name} must be callable r -> alpha(r), got {fn!r}")
+        if derivative is not None and not callable(derivative):
+            raise ClassKError(f"{name}: derivative must be callable r -> alpha'(r), or None")
         self.fn = fn
         self.name = name
+        self.derivative = derivative
         if linear_gain is not None:
             g = as_real(linear_gain, f"{name}: linear_gain", error=ClassKError)
             if not np.isfinite(g) or not 0.0 < g <= 1.0:
@@ -65,6 +72,44 @@ class ClassK:
         self.linear_gain = linear_gain
         if linear_gain is None:
             self._check()
+        if derivative is not None:
+            self._check_derivative()
+
+    def _check_derivative(self) -> None:
+        """``derivative`` against central differences of ``fn`` at the probe points (and their
+        negatives), to 1e-5 of the slopes' size."""
+        r = np.concatenate([-_PROBES[::4], _PROBES[::4]])
+        h = 1e-6 * np.maximum(np.abs(r), 1e-12)
+        fd = (np.asarray(self(r + h), float) - np.asarray(self(r - h), float)) / (2.0 * h)
+        assert self.derivative is not None  # the caller's condition
+        raw = call_user(self.derivative, (r.copy(),), self._failed, r)
+        try:
+            got = returned_array(raw, f"{self.name} (derivative)", "real numbers").reshape(-1)
+        except ValidationError as exc:
+            raise ClassKError(str(exc)) from exc
+        if got.shape != r.shape:
+            raise ClassKError(f"{self.name}: derivative must return one slope per argument")
+        bad = ~(np.abs(got - fd) <= 1e-5 * np.maximum(np.abs(fd), np.abs(got)) + 1e-9)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ClassKError(
+                f"{self.name}: derivative({r[i]:.3g}) = {got[i]:.6g} but central differences of "
+                f"alpha give {fd[i]:.6g}; give alpha's derivative r -> alpha'(r)"
+            )
+
+    def slope(self, r: Any) -> np.ndarray:
+        """``alpha'(r)`` element-wise (the gain of a linear one, else ``derivative``)."""
+        if self.linear_gain is not None:
+            return np.full(np.shape(r), self.linear_gain)
+        if self.derivative is None:
+            raise ClassKError(f"{self.name} has no derivative; give ClassK(..., derivative=)")
+        arg = np.asarray(r, dtype=float)
+        raw = call_user(self.derivative, (arg,), self._failed, arg)
+        try:
+            out: np.ndarray = returned_array(raw, f"{self.name} (derivative)", "real numbers")
+        except ValidationError as exc:
+            raise ClassKError(str(exc)) from exc
+        return out
 
     def _check(self) -> None:
         name = self.name

@@ -27,7 +27,7 @@ judged; the next tangent's is (two points judged, at most eight tried:
 :data:`CHECKED_POINTS`, :data:`TRIED_POINTS`).
 
 What is not differentiated exactly (a barrier without ``gradient``, a nonlinear class-K
-function, a CLF, a block with its own ``rows``, a system whose sensitivity does not reach the
+function without ``derivative``, a CLF, a block with its own ``rows``, a system whose sensitivity does not reach the
 horizon) makes the filter use the stencil, as before: :attr:`ExactTangent.reason` says why.
 """
 
@@ -211,8 +211,7 @@ class DualRows(RowEmitter):
             seq = _stack(list(seq), nz)
         linear = linear_gains(alphas)
         if linear is None:
-            bad = next(a for a in alphas if getattr(a, "linear_gain", None) is None)
-            raise NoDerivative(f"the class-K function {getattr(bad, 'name', bad)!r} is not linear")
+            return self._curved_chain(seq, alphas, gains)
         # the value by the host's own chain (the same numbers); the gradient by the same
         # chain on the gradients where it is linear (no gains of (23)), else by the rules above
         if gains is None:
@@ -234,6 +233,25 @@ class DualRows(RowEmitter):
         v2 = seq.v.reshape(seq.v.shape[0], -1)  # (n, 1), or (n, m) for a vector's components
         value = linear_psi(np.ascontiguousarray(v2), linear, timed)
         return Dual(value.reshape(cur.v.shape), cur.d)
+
+    def _curved_chain(self, seq: Dual, alphas: Sequence[Any], gains: Sequence[Any] | None) -> Dual:
+        """The chain (16)/(23) with class-K functions given with their derivatives: the
+        value as :func:`~dtcbf.constraints.blocks.psi_table` computes it, the gradient by the
+        rules (``d alpha(r) = alpha'(r) dr``)."""
+        for a in alphas:
+            if getattr(a, "linear_gain", None) is None and getattr(a, "derivative", None) is None:
+                raise NoDerivative(
+                    f"the class-K function {getattr(a, 'name', a)!r} is not linear and has no "
+                    "derivative"
+                )
+        cur = seq
+        for j, alpha in enumerate(alphas):
+            now = cur[:-1]
+            a = Dual(alpha(now.v), now.d * np.asarray(alpha.slope(now.v), float)[..., None])
+            if gains is not None:
+                a = gains[j] * a
+            cur = cur[1:] - now + a
+        return cur
 
     def integrator(self, offset: int, n: int, v: Any) -> Dual:
         flat = self.flat if self.flat is not None else flatten_aux(self.state_aux)
