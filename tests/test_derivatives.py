@@ -406,3 +406,35 @@ def test_a_nonlinear_class_k_with_its_derivative_takes_exact_tangents():
     assert_allclose(J, J2, rtol=1e-6, atol=1e-9 * np.abs(J).max())
     with pytest.raises(dtcbf.ClassKError, match="derivative"):
         dtcbf.ClassK(rational, derivative=lambda r: 1.01 * rational_slope(r))
+
+
+def test_a_clf_with_its_gradient_takes_exact_tangents():
+    """A CLF's row reads V(x_{k+1}) (and the rate at x_k): with V's gradient, exact; a wrong
+    gradient is refused naming the CLF."""
+
+    def V(e):  # of the speed too: relative degree 1
+        return e[0] ** 2 + 2.0 * e[1] ** 2 + e[2] ** 2
+
+    def dV(e):
+        return np.array([2.0 * e[0], 4.0 * e[1], 2.0 * e[2], 0.0])
+
+    system = DiscreteSystem(unicycle_step, nx=4, nu=2, jacobian=unicycle_jacobian)
+
+    def make(gradient, mode="auto"):
+        clf = dtcbf.CLF(V, c3=0.1, goal=[3.0, 1.0, 0.0, 0.0], gradient=gradient, name="goal")
+        return SafetyFilter(system, [clf], u_min=-1.0, u_max=1.0, engine="host",
+                            options=FilterOptions(derivatives=mode))  # fmt: skip
+
+    exact, stencil = make(dV), make(dV, "stencil")
+    x = np.array([0.0, 0.1, 1.0, 0.3])
+    z = np.array([0.2, -0.4, 0.5])
+    (g, J), (g2, J2) = exact.jacobian_at(x, z), stencil.jacobian_at(x, z)
+    assert exact._evaluator.exact_derivatives, exact._evaluator.exact.reason
+    assert_allclose(g, g2, rtol=0, atol=0)
+    assert_allclose(J, J2, rtol=1e-6, atol=1e-9 * np.abs(J).max())
+    wrong = make(lambda e: dV(e) * np.array([1.0, 1.0, 1.01, 1.0]))
+    with pytest.raises(ValidationError, match="CLF 'goal': its gradient disagrees"):
+        wrong.solve(x, np.array([0.5, 0.0]))
+    without = make(None)
+    without.jacobian_at(x, z)
+    assert "has no gradient" in without._evaluator.exact.reason

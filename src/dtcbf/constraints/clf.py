@@ -70,6 +70,10 @@ class CLF(ConstraintBlock):
             ``V(x_k - x_ref(k))`` (default: the origin). Without it, ``rate="norm"`` measures
             the distance from the origin, and a CLF meant for another goal stalls.
         time_varying: whether ``V`` takes the time step (default: read from its signature).
+        gradient: optional ``dV/dx`` of ``V``'s argument, ``e (nx,) -> (nx,)`` (``(e, k)`` for a
+            time-varying ``V``): with it (and the system's Jacobians) the host engine's tangents
+            of the CLF's row are exact (:mod:`dtcbf.engines.derivatives`), checked against
+            central differences of ``V`` at the first points.
         priority: for a hard CLF (``relaxed=False``), its rank under the least-violation
             policy, as for :class:`~dtcbf.constraints.cbf.HighOrderCBF` (default 0; a relaxed CLF's
             slack always satisfies its row).
@@ -92,6 +96,7 @@ class CLF(ConstraintBlock):
         V_batch: Callable[..., Any] | None = None,
         goal: Any = None,
         time_varying: bool | None = None,
+        gradient: Callable[..., Any] | None = None,
         priority: int = 0,
         name: str = "V",
     ) -> None:
@@ -111,8 +116,13 @@ class CLF(ConstraintBlock):
             )
         if not isinstance(rate, str) or rate not in ("norm", "value"):
             raise ValidationError(f"rate = {rate!r}; use 'norm' (c3 ||x||^2) or 'value' (c3 V(x))")
+        if gradient is not None and not callable(gradient):
+            raise ValidationError(
+                f"gradient = {short_repr(gradient)}; give dV/dx, e -> (nx,), or None"
+            )
         self.V = V
         self.V_batch = V_batch
+        self.gradient = gradient
         # whether V (without V_batch) runs on transposed batches (dtcbf.engines.vectorise)
         self.transposition = Transposition()
         self.c3 = _positive(c3, "c3")
@@ -160,9 +170,9 @@ class CLF(ConstraintBlock):
 
     def _eval(self, fn: Any, arg: np.ndarray, label: str, k: Any = None) -> Any:
         args = (arg,) if k is None else (arg, k)
-        return call_user(fn, args, self._failed, arg, label)
+        return call_user(fn, args, self.call_failed, arg, label)
 
-    def _failed(self, exc: Exception, arg: np.ndarray, label: str) -> ValidationError:
+    def call_failed(self, exc: Exception, arg: np.ndarray, label: str) -> ValidationError:
         batch = label == "V_batch"
         time = " and the time step k" if self.time_varying else ""
         what = "an array of states (B, nx)" if batch else "a state vector (nx,)"
@@ -319,6 +329,38 @@ class LyapunovValue:
 
     def __call__(self, x: np.ndarray, k: int = 0) -> float:
         return float(self.batch(np.asarray(x, dtype=float)[None, :], np.array([k]))[0])
+
+    @property
+    def name(self) -> str:
+        return self.clf.name
+
+    @property
+    def label(self) -> str:
+        """How messages name it."""
+        return f"CLF {self.clf.name!r}"
+
+    @property
+    def has_gradient(self) -> bool:
+        """``||e||^2`` always; ``V`` with the CLF's ``gradient``."""
+        return self.norm or self.clf.gradient is not None
+
+    def gradient(self, x: np.ndarray, k: int = 0) -> np.ndarray:
+        """The value's gradient in ``x`` (the error's Jacobian is the identity)."""
+        e = self.clf.error(np.asarray(x, dtype=float)[None, :], np.array([k]))[0]
+        if self.norm:
+            return 2.0 * e
+        clf, grad = self.clf, self.clf.gradient
+        if grad is None:
+            raise ValidationError(f"CLF {clf.name!r} has no gradient; give CLF(..., gradient=)")
+        args = (e, int(k)) if clf.time_varying else (e,)
+        raw = call_user(grad, args, clf.call_failed, e, "gradient")
+        g = np.asarray(raw, dtype=float).reshape(-1)
+        if g.shape != e.shape:
+            raise ValidationError(
+                f"CLF {clf.name!r}: gradient returned shape {np.shape(raw)}, expected "
+                f"{e.shape}: dV/dx, one entry per state"
+            )
+        return -g if self.negate else g
 
     def batch(self, X: np.ndarray, K: Any = None) -> np.ndarray:
         """The values on the rows of ``X (N, nx)`` at the times ``K`` (``(N,)``, one time for

@@ -27,7 +27,7 @@ judged; the next tangent's is (two points judged, at most eight tried:
 :data:`CHECKED_POINTS`, :data:`TRIED_POINTS`).
 
 What is not differentiated exactly (a barrier without ``gradient``, a nonlinear class-K
-function without ``derivative``, a CLF, a block with its own ``rows``, a system whose sensitivity does not reach the
+function without ``derivative``, a CLF without ``gradient``, a block with its own ``rows``, a system whose sensitivity does not reach the
 horizon) makes the filter use the stencil, as before: :attr:`ExactTangent.reason` says why.
 """
 
@@ -440,9 +440,10 @@ class ExactTangent:
                 judged = True
                 if verdict >= 0:
                     fd = _difference(along, _EPS)[0]
+                    what = getattr(barrier, "label", f"barrier {barrier.name!r}")
                     raise ValidationError(
-                        f"barrier {barrier.name!r}: its gradient disagrees with central "
-                        f"differences of h: along the direction {d.tolist()} the gradient gives "
+                        f"{what}: its gradient disagrees with central "
+                        f"differences of its function: along the direction {d.tolist()} the gradient gives "
                         f"{float(grad @ d)!r}, differences {float(fd)!r}, at x = {x.tolist()} "
                         f"(k = {k}); fix gradient(x) -> dh/dx"
                     )
@@ -478,8 +479,10 @@ def _compare(f: Any, exact: np.ndarray) -> int | None:
 
 
 def _barriers_of(block: Any) -> list[Any]:
-    """The barriers a block reads (its ``barrier`` attribute; a vector's components)."""
+    """The functions of the state a block reads with their gradients: its ``barrier`` (a
+    vector's components), a CLF's values."""
+    out = [getattr(block, name, None) for name in ("value", "rate_value")]
     b = getattr(block, "barrier", None)
-    if b is None:
-        return []
-    return list(getattr(b, "components", (b,)))
+    if b is not None:
+        out.extend(getattr(b, "components", (b,)))
+    return [f for f in out if f is not None and getattr(f, "has_gradient", False)]
