@@ -438,3 +438,33 @@ def test_a_clf_with_its_gradient_takes_exact_tangents():
     without = make(None)
     without.jacobian_at(x, z)
     assert "has no gradient" in without._evaluator.exact.reason
+
+
+def test_a_high_order_clf_with_its_gradient_takes_exact_tangents():
+    """HighOrderCLF: the ψ chain of -V (relative degree 2 on a double integrator's positions);
+    with V's gradient the Jacobian is exact, and equals the stencil's."""
+    n = 2
+    A = np.eye(2 * n)
+    A[:n, n:] = T * np.eye(n)
+    B = np.vstack([np.zeros((n, n)), T * np.eye(n)])
+    system = DiscreteSystem(
+        lambda x, u, k: A @ x + B @ u, nx=2 * n, nu=n, jacobian=lambda x, u, k: (A, B)
+    )
+
+    def make(mode):
+        clf = dtcbf.HighOrderCLF(
+            lambda e: e[0] ** 2 + e[1] ** 2, (0.3, 0.3), goal=[1.0, -1.0, 0.0, 0.0],
+            gradient=lambda e: np.array([2.0 * e[0], 2.0 * e[1], 0.0, 0.0]), name="home",
+        )  # fmt: skip
+        return SafetyFilter(system, [clf], u_min=-2.0, u_max=2.0, engine="host",
+                            options=FilterOptions(derivatives=mode))  # fmt: skip
+
+    exact, stencil = make("auto"), make("stencil")
+    x = np.array([0.2, 0.3, -0.5, 0.4])
+    z = np.array([0.7, -0.3, 0.1])
+    (g, J), (g2, J2) = exact.jacobian_at(x, z), stencil.jacobian_at(x, z)
+    assert exact._evaluator.exact_derivatives, exact._evaluator.exact.reason
+    assert_allclose(g, g2, rtol=0, atol=0)
+    assert_allclose(J, J2, rtol=1e-6, atol=1e-9 * np.abs(J).max())
+    r = exact.solve(x, np.zeros(2))
+    assert r.feasible

@@ -395,7 +395,8 @@ class HighOrderCLF(HighOrderCBF):
             (checked at the first solve).
         weight: the slack's l1 price ``> 0`` (per unit of ``psi``, of ``V``'s units).
         goal: a state ``(nx,)`` or a reference ``k -> x_ref(k)``, as for :class:`CLF`.
-        time_varying, V_batch, name: as for :class:`CLF`.
+        time_varying, V_batch, gradient, name: as for :class:`CLF` (with ``gradient``, the
+            host engine's tangents of the row are exact).
 
     The slack is the extra ``delta[<name>]`` (``result.delta``); the row ``clf<m>[<name>]``
     stays hard under the least-violation policy (its slack satisfies it), and
@@ -412,6 +413,7 @@ class HighOrderCLF(HighOrderCBF):
         goal: Any = None,
         time_varying: bool | None = None,
         V_batch: Callable[..., Any] | None = None,
+        gradient: Callable[..., Any] | None = None,
         name: str = "V",
     ) -> None:
         from .barriers import Barrier
@@ -423,9 +425,15 @@ class HighOrderCLF(HighOrderCBF):
                 "degree, e.g. HighOrderCLF(V, gammas=(0.2, 0.3)) for a V of positions of a "
                 "second-order system"
             )
-        self.clf = CLF(V, c3=1.0, goal=goal, time_varying=time_varying, V_batch=V_batch, name=name)
+        self.clf = CLF(
+            V, c3=1.0, goal=goal, time_varying=time_varying, V_batch=V_batch, gradient=gradient,
+            name=name,
+        )  # fmt: skip
         neg = LyapunovValue(self.clf, negate=True)
-        barrier = Barrier(neg, fn_batch=neg.batch, name=self.clf.name, time_varying=neg.timed)
+        barrier = Barrier(
+            neg, fn_batch=neg.batch, name=self.clf.name, time_varying=neg.timed,
+            gradient=neg.gradient if gradient is not None else None,
+        )  # fmt: skip
         super().__init__(barrier, gammas, soft=_positive(weight, "weight"), name=self.clf.name)
         self.weight = self.soft
 
