@@ -290,11 +290,9 @@ class HostRows(RowEmitter):
             gains = [g if np.ndim(g) == 2 else np.reshape(g, (1, -1)) for g in gains]
         if type(seq) is np.ndarray and seq.ndim >= 2 and seq.dtype == np.float64 and alphas:
             linear = self._gains(alphas)
-            if linear is not None and seq.ndim == 2:
-                return linear_psi(seq, linear, gains)
-            if linear is not None and gains is None:  # components (n, m, B): one chain
-                n = seq.shape[0]
-                flat = linear_psi(seq.reshape(n, -1), linear, None)
+            if linear is not None and (seq.ndim == 2 or gains is None):
+                # (n, B), or a vector's components (n, m, B): one chain over the columns
+                flat = linear_psi(seq.reshape(seq.shape[0], -1), linear, gains)
                 return flat.reshape((flat.shape[0],) + seq.shape[1:])
         return psi_table(seq, alphas, gains)[-1]
 
@@ -323,28 +321,20 @@ class HostRows(RowEmitter):
         return value
 
     def row(self, value: Any) -> None:
-        if type(value) is np.ndarray and value.ndim == 2:  # components (m, B): m rows
-            r, m = self.row0 + self.n, value.shape[0]
-            if r + m > self.end:
-                from ..errors import ValidationError
-
-                raise ValidationError(
-                    f"emit_rows wrote more rows than the block's {self.end - self.row0} row "
-                    "names; write one row per name"
-                )
-            self.out[:, r : r + m] = value.T
-            self.n += m
-            return
-        r = self.row0 + self.n
-        if r >= self.end:
+        many = type(value) is np.ndarray and value.ndim == 2  # components (m, B): m rows
+        r, m = self.row0 + self.n, value.shape[0] if many else 1
+        if r + m > self.end:
             from ..errors import ValidationError
 
             raise ValidationError(
                 f"emit_rows wrote more rows than the block's {self.end - self.row0} row names; "
                 "write one row per name"
             )
-        self.out[:, r] = value
-        self.n += 1
+        if many:
+            self.out[:, r : r + m] = value.T
+        else:
+            self.out[:, r] = value
+        self.n += m
 
 
 class ConstraintBlock(abc.ABC):

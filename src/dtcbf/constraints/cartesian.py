@@ -84,14 +84,23 @@ class _FramePosition(PinFunction):
     def __call__(self, q: np.ndarray) -> np.ndarray:
         return np.array(self.translation(q), dtype=float)
 
-    def jacobian(self, q: np.ndarray) -> np.ndarray:
-        """``dp/dq`` (3, n): the translational rows of the frame's Jacobian in the world's
-        axes (``pinocchio.computeFrameJacobian``, ``LOCAL_WORLD_ALIGNED``)."""
+    def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(p(q), dp/dq (3, n))``: the translational rows of the frame's Jacobian in the
+        world's axes (``pinocchio.computeFrameJacobian``, ``LOCAL_WORLD_ALIGNED``), and the
+        position from the forward kinematics that call computed."""
         p, d = self._pin, self.data()
         J = p.computeFrameJacobian(
             self.model, d, q, self.frame_id, p.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
-        return np.asarray(J[:3], dtype=float)
+        at = np.array(p.updateFramePlacement(self.model, d, self.frame_id).translation)
+        return at, np.asarray(J[:3], dtype=float)
+
+
+def _runs(changes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The runs of equal rows of a batch, from ``changes`` (``(B - 1,)``: row ``b + 1``
+    differs from row ``b``): each run's first row, and each row's run."""
+    new = np.concatenate(([True], changes))
+    return np.flatnonzero(new), np.cumsum(new) - 1
 
 
 class _FrameFunction:
@@ -113,9 +122,9 @@ class _FrameFunction:
     def gradient(self, x: Any, k: int = 0) -> np.ndarray:
         """``dh/dx`` (2n,): ``slope(p(q)) . dp/dq`` in the ``q`` entries, 0 in the ``qd`` ones
         (the frame Jacobian: exact)."""
-        q = self._q(x)
+        at, J = self.position.jacobian(self._q(x))
         out = np.zeros(2 * self.nq)
-        out[: self.nq] = self.slope(self.position(q), k) @ self.position.jacobian(q)
+        out[: self.nq] = self.slope(at, k) @ J
         return out
 
     def _q(self, x: Any) -> np.ndarray:
@@ -147,14 +156,12 @@ class _FrameFunction:
         Q = X[:, :n]
         if B == 0:
             return np.empty(0)
-        new = np.ones(B, dtype=bool)
-        new[1:] = (Q[1:] != Q[:-1]).any(axis=1)
-        firsts = np.flatnonzero(new)
+        firsts, of = _runs((Q[1:] != Q[:-1]).any(axis=1))
         t = self.position.translation
         P = np.empty((firsts.shape[0], 3))
         for i, b in enumerate(firsts.tolist()):
             P[i] = t(np.ascontiguousarray(Q[b]))
-        return self.values(P[np.cumsum(new) - 1], times)
+        return self.values(P[of], times)
 
     def values(self, P: np.ndarray, times: np.ndarray) -> np.ndarray:
         """:meth:`value` of the positions ``P (B, 3)`` at the time steps ``times (B,)``."""
@@ -212,11 +219,8 @@ class _Keepout(_FrameFunction):
 
     def values(self, P: np.ndarray, times: np.ndarray) -> np.ndarray:
         if self.time_varying:  # the centre once per run of equal time steps of the batch
-            new = np.ones(times.shape[0], dtype=bool)
-            new[1:] = times[1:] != times[:-1]
-            firsts = np.flatnonzero(new)
-            runs = np.array([self._centre(times[b]) for b in firsts.tolist()])
-            C = runs[np.cumsum(new) - 1]
+            firsts, of = _runs(times[1:] != times[:-1])
+            C = np.array([self._centre(times[b]) for b in firsts.tolist()])[of]
         else:
             C = self.centre
         out: np.ndarray = np.sqrt(((P - C) ** 2).sum(axis=1)) - self.radius

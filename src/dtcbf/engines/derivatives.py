@@ -166,10 +166,13 @@ class DualRows(RowEmitter):
     def extra(self, j: int) -> Dual:
         return self._unit(self.cols.start + j)
 
-    def aux(self, j: int) -> float:
+    def _flat_aux(self) -> np.ndarray:
         if self.flat is None:
             self.flat = flatten_aux(self.state_aux)
-        return float(self.flat[j])
+        return self.flat
+
+    def aux(self, j: int) -> float:
+        return float(self._flat_aux()[j])
 
     def const(self, value: float) -> float:
         return value
@@ -213,31 +216,23 @@ class DualRows(RowEmitter):
         if linear is None:
             return self._curved_chain(seq, alphas, gains)
         # the value by the host's own chain (the same numbers); the gradient by the same
-        # chain on the gradients where it is linear (no gains of (23)), else by the rules above
+        # chain on the gradients where it is linear (no gains of (23)), else by the rules
+        n = seq.v.shape[0]
+        v2 = seq.v.reshape(n, -1)  # (n, 1), or (n, m) for a vector's components
         if gains is None:
-            n = seq.v.shape[0]
             grad = linear_psi(np.ascontiguousarray(seq.d.reshape(n, -1)), linear, None)
-            value = linear_psi(np.ascontiguousarray(seq.v.reshape(n, -1)), linear, None)
+            value = linear_psi(np.ascontiguousarray(v2), linear, None)
             return Dual(value.reshape((-1, *seq.v.shape[1:])), grad.reshape((-1, *seq.d.shape[1:])))
-        cur = seq
-        for j, gain in enumerate(linear):
-            now = cur[:-1]
-            a = now * float(gain)
-            if gains is not None:
-                a = gains[j] * a
-            cur = cur[1:] - now + a
-        timed = None
-        if gains is not None:
-            timed = [np.reshape(np.asarray(g.v if isinstance(g, Dual) else g, float), (-1, 1))
-                     for g in gains]  # fmt: skip
-        v2 = seq.v.reshape(seq.v.shape[0], -1)  # (n, 1), or (n, m) for a vector's components
+        cur = self._curved_chain(seq, alphas, gains)
+        timed = [np.reshape(np.asarray(g.v if isinstance(g, Dual) else g, float), (-1, 1))
+                 for g in gains]  # fmt: skip
         value = linear_psi(np.ascontiguousarray(v2), linear, timed)
         return Dual(value.reshape(cur.v.shape), cur.d)
 
     def _curved_chain(self, seq: Dual, alphas: Sequence[Any], gains: Sequence[Any] | None) -> Dual:
-        """The chain (16)/(23) with class-K functions given with their derivatives: the
-        value as :func:`~dtcbf.constraints.blocks.psi_table` computes it, the gradient by the
-        rules (``d alpha(r) = alpha'(r) dr``)."""
+        """The chain (16)/(23) by the rules (``d alpha(r) = alpha'(r) dr``, a linear
+        class-K's slope its gain), its value as :func:`~dtcbf.constraints.blocks.psi_table`
+        computes it."""
         for a in alphas:
             if getattr(a, "linear_gain", None) is None and getattr(a, "derivative", None) is None:
                 raise NoDerivative(
@@ -254,9 +249,7 @@ class DualRows(RowEmitter):
         return cur
 
     def integrator(self, offset: int, n: int, v: Any) -> Dual:
-        flat = self.flat if self.flat is not None else flatten_aux(self.state_aux)
-        self.flat = flat
-        S: list[Any] = flat[offset : offset + n].tolist()
+        S: list[Any] = self._flat_aux()[offset : offset + n].tolist()
         path = [S[0]]
         for _ in range(1, n + 1):
             S = [S[q] + S[q + 1] for q in range(n - 1)] + [S[n - 1] + v]
@@ -373,7 +366,7 @@ class ExactTangent:
         seen: set[int] = set()
         for b in self.blocks:
             for barrier in _barriers_of(b):
-                if id(barrier) not in seen and getattr(barrier, "has_gradient", False):
+                if id(barrier) not in seen:
                     seen.add(id(barrier))
                     judged |= self._check_barrier(barrier, tan, D)
         self.tried += 1
@@ -387,9 +380,9 @@ class ExactTangent:
 
     def _check_system(self, tan: _Rollout, u: np.ndarray, D: np.ndarray) -> bool:
         system, nu, judged = self.system, self.system.nu, False
-        for t in range(self.horizon):
+        for t in range(self.horizon):  # the rollout's sensitivities: tan.S[t + 1] of tan.S[t]
             x, S = tan.xs[t], tan.S[t]
-            exact = system.sensitivity(x, u, tan.k + t, None if t == 0 else S) * D[None, :]
+            exact = tan.S[t + 1] * D[None, :]
 
             def moved(
                 eps: float, j: int, x: np.ndarray = x, S: np.ndarray = S, kt: int = tan.k + t

@@ -142,11 +142,7 @@ class HostEvaluator:
         if not self.exact_derivatives or ex is None:
             return None
         self._hold(ctx)
-        affine = None
-        if self.system.uses_affine(2, self.horizon):  # x_{k+1} as the batches compute it
-            if self._held_affine is None:
-                self._held_affine = self.system.affine_at(ctx.x, ctx.k)
-            affine = self._held_affine
+        affine = self._affine(ctx, 2)  # x_{k+1} as the batches compute it
         z = np.ascontiguousarray(z, dtype=float)
         key = z.tobytes()
         last = self._last_tangent
@@ -194,12 +190,17 @@ class HostEvaluator:
         system, horizon = self.system, self.horizon
         if self._own_rollout:
             return system.rollout(ctx.x, U, ctx.k, horizon)
-        affine = None
-        if system.uses_affine(U.shape[0], horizon):
-            if self._held_affine is None:
-                self._held_affine = system.affine_at(ctx.x, ctx.k)
-            affine = self._held_affine
+        affine = self._affine(ctx, U.shape[0])
         return system.predict(ctx.x, U, ctx.k, horizon, affine=affine, last_reads=self.last_reads)
+
+    def _affine(self, ctx: StepContext, B: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(f0, G)`` at ``x_k`` (held for the step) where a prediction of ``B`` candidates
+        takes its first step from it, else ``None``."""
+        if not self.system.uses_affine(B, self.horizon):
+            return None
+        if self._held_affine is None:
+            self._held_affine = self.system.affine_at(ctx.x, ctx.k)
+        return self._held_affine
 
     def rows_exact(self, ctx: StepContext, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows at one point predicted with the system's own ``step`` (the plant's reference

@@ -357,27 +357,27 @@ class DiscreteManipulator(DiscreteSystem):
         model, n, T = self.model, self.n, self.T
         dB = cast(Callable[[np.ndarray, np.ndarray], np.ndarray], model.inertia_derivative)
         q, qd = x[:n], x[n:]
-        if reads is not None and S is not None and (not reads or max(reads) < n):
-            # positions only: dq_{k+1} = dq + a T dqd, no dynamics (the velocities nan)
-            a_ = 1.0 if self._unit else self.a(k)[:, None]
-            return np.vstack((S[:n] + a_ * (T * S[n:]), np.full((n, S.shape[1]), np.nan)))
-        q1 = self._q_next(q, qd, k)
-        M, M1 = self._inertia(q), self._inertia(q1)
-        dp = T * np.eye(n)
         if S is None:
             dq1 = np.zeros((n, n))
         else:
+            dq1 = S[:n] + (1.0 if self._unit else self.a(k)[:, None]) * (T * S[n:])
+        if reads is not None and S is not None and (not reads or max(reads) < n):
+            # positions only: dq_{k+1} = dq + a T dqd, no dynamics (the velocities nan)
+            return np.vstack((dq1, np.full((n, S.shape[1]), np.nan)))
+        q1 = self._q_next(q, qd, k)
+        M, M1 = self._inertia(q), self._inertia(q1)
+        dp = T * np.eye(n)
+        if S is not None:
             Sq, Sv = S[:n], S[n:]
-            dp += (M + T * dB(q, qd).T) @ Sv  # df/dqd = (d(B qd)/dq)^T (f = dL/dq)
+            dBq = dB(q, qd)
+            dp += (M + T * dBq.T) @ Sv  # df/dqd = (d(B qd)/dq)^T (f = dL/dq)
             if np.any(Sq):
                 if model.force_derivative is None:
                     raise ValidationError(
                         f"{self.model.name}: the sensitivity of x_(k+3) needs df/dq; give the "
                         "model force_derivative=(q, qd) -> df/dq"
                     )
-                dp += (dB(q, qd) + T * model.force_derivative(q, qd)) @ Sq
-            a = 1.0 if self._unit else self.a(k)[:, None]
-            dq1 = Sq + a * (T * Sv)
+                dp += (dBq + T * model.force_derivative(q, qd)) @ Sq
         p = M.dot(qd) + T * (self._force(q, qd) + u)
         qd1 = self._solve(M1, p, q1)
         if np.any(dq1):
@@ -411,9 +411,13 @@ class DiscreteManipulator(DiscreteSystem):
         if not entries or max(entries) >= n:
             return self._batch(X, U, k)
         out = np.full(X.shape, np.nan)
-        np.multiply(X[:, n:], self.T if self._unit else self.T * self.a(k), out=out[:, :n])
+        np.multiply(X[:, n:], self._position_step(k), out=out[:, :n])
         out[:, :n] += X[:, :n]
         return out
+
+    def _position_step(self, k: int) -> Any:
+        """``T a_k``: the batched steps' ``q_{k+1} = q_k + (T a_k) qd_k``."""
+        return self.T if self._unit else self.T * self.a(k)
 
     def _step_batch_impl(self, X: Any, U: Any, k: int) -> np.ndarray:
         X = np.asarray(X, dtype=float)
@@ -427,7 +431,7 @@ class DiscreteManipulator(DiscreteSystem):
         QD = X[:, n:]
         out = np.empty_like(X)
         Q1 = out[:, :n]
-        np.multiply(QD, self.T if self._unit else self.T * self.a(k), out=Q1)
+        np.multiply(QD, self._position_step(k), out=Q1)
         Q1 += Q
         P = self._inertia_many(Q) @ QD[:, :, None]  # (B, n, 1)
         F = self._force_many(Q, QD) + U
